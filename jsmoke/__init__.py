@@ -1,0 +1,29 @@
+"""jsmoke: real-time smoke with external shadows and SCAO (after C. J. Bass, "No Fire
+Without Smoke", Coventry 2010), differentiable in JAX, with a moderngl reference path."""
+
+from ._camera import View as View
+from ._camera import make_view as make_view
+from ._mesh import SceneMesh as SceneMesh
+from ._mesh import load_meshes as load_meshes
+from ._particles import ParticleState as ParticleState
+from ._particles import draw_noise as draw_noise
+from ._particles import make_consts as make_consts
+from ._particles import simulate as simulate
+from ._particles import step as step
+from ._render import FrameData as FrameData
+from ._render import Params as Params
+from ._render import Prepared as Prepared
+from ._render import RenderConfig as RenderConfig
+from ._render import prepare as prepare
+from ._render import render as render
+from ._render import render_jit as render_jit
+from ._render import render_stack_jit as render_stack_jit
+from ._render import smoke_layer as smoke_layer
+from ._scene import DEFAULT_SCENE as DEFAULT_SCENE
+from ._scene import PARAM_NAMES as PARAM_NAMES
+from ._scene import Scene as Scene
+from ._scene import SceneError as SceneError
+from ._scene import load_scene as load_scene
+from ._splat import FootprintError as FootprintError
+
+__version__ = "0.1.0"

@@ -1,0 +1,150 @@
+"""The `jsmoke` command line. Every user error is one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+EXIT_USAGE = 2
+
+
+class UserError(Exception):
+    """Anything the user can fix: printed as one line, exit code 2."""
+
+
+def _user_errors():
+    """The exception types that mean bad input rather than a bug."""
+    from ._io import OutputError
+    from ._scene import SceneError
+    from ._splat import FootprintError
+    kinds = [SceneError, FootprintError, OutputError, UserError]
+    try:
+        from .gl import GLUnavailable
+        kinds.append(GLUnavailable)
+    except ImportError:
+        pass
+    return tuple(kinds)
+
+
+def _add_scene_args(p: argparse.ArgumentParser):
+    p.add_argument("scene", nargs="?", default=None,
+                   help="scene TOML file (default: the bundled data/scenes/default.toml)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scene key, e.g. --set render.width=128 (TOML values)")
+    p.add_argument("--frames", type=int, default=None, help="number of frames")
+
+
+def _load(args):
+    from ._scene import load_scene
+    scene = load_scene(args.scene, args.overrides)
+    frames = args.frames if args.frames is not None else scene.render.frames
+    if frames < 1:
+        raise UserError(f"--frames must be >= 1, got {frames}")
+    return scene, frames
+
+
+def cmd_render(args) -> int:
+    from tqdm import tqdm
+
+    from ._io import check_writable, write_frames, write_raw
+    from ._render import Params
+
+    scene, frames = _load(args)
+    out = Path(args.output) if args.output else Path("jsmoke.png" if frames == 1 else "jsmoke.gif")
+    check_writable(out, frames)
+    if args.raw:
+        if Path(args.raw).suffix.lower() != ".npy":
+            raise UserError(f"--raw {args.raw}: must be a .npy file")
+        check_writable(Path(args.raw).with_suffix(".png"), 1)
+    params = Params.from_scene(scene)
+    imgs, stats = render_frames(scene, params, frames, args.backend, progress=tqdm)
+    write_frames(out, imgs, fps=1.0 / (scene.render.dt * scene.render.steps_per_frame))
+    if args.raw:
+        write_raw(args.raw, imgs[0] if frames == 1 else imgs)
+    r = scene.render
+    print(f"{args.backend}: {frames} frame(s) at {r.width}x{r.height}, "
+          f"{scene.smoke.count if scene.smoke else 0} particles; prepare {stats['prepare']:.2f} s, "
+          f"compile {stats['compile']:.2f} s, per frame {1e3 * stats['per_frame']:.1f} ms "
+          f"(median of {stats['timed']}); wrote {out}" + (f" and {args.raw}" if args.raw else ""))
+    return 0
+
+
+def render_frames(scene, params, frames: int, backend: str = "jax", progress=None):
+    """Render `frames` frames of camera 0; returns ([F, H, W, 3] float32, timing dict)."""
+    if backend == "gl":
+        from .gl import GLRenderer
+        t0 = time.perf_counter()
+        with GLRenderer() as gl:
+            res = gl.render_scene(scene, params, frames=frames, views=(0,))
+        total = time.perf_counter() - t0
+        return res.frames, {"prepare": 0.0, "compile": res.seconds.get("setup", 0.0),
+                            "per_frame": (total - res.seconds.get("setup", 0.0)) / frames,
+                            "timed": frames}
+    import jax
+
+    from ._render import prepare, render_jit
+
+    t0 = time.perf_counter()
+    prep = prepare(scene, frames=frames, views=(0,))
+    jax.block_until_ready(prep.frames)
+    t1 = time.perf_counter()
+    first = prep.frame(0)
+    img = render_jit(params, first, prep.cfg)
+    img.block_until_ready()
+    t2 = time.perf_counter()
+    out = []
+    times = []
+    it = range(frames)
+    if progress is not None and frames > 1:
+        it = progress(it, desc="render", unit="frame")
+    for k in it:
+        fr = prep.frame(k)
+        ta = time.perf_counter()
+        im = render_jit(params, fr, prep.cfg)
+        im.block_until_ready()
+        times.append(time.perf_counter() - ta)
+        out.append(np.asarray(im))
+    if frames == 1:  # one more run so the figure is steady-state, not the first call
+        ta = time.perf_counter()
+        render_jit(params, first, prep.cfg).block_until_ready()
+        times = [time.perf_counter() - ta]
+    return np.stack(out), {"prepare": t1 - t0, "compile": t2 - t1,
+                           "per_frame": float(np.median(times)), "timed": len(times)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="jsmoke", description="Real-time smoke with external "
+                                 "shadows and SCAO, in JAX, with a moderngl reference path.")
+    sub = ap.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("render", help="render frames of a scene")
+    _add_scene_args(r)
+    r.add_argument("-o", "--output", default=None,
+                   help="output .png (one frame) or .gif/.mp4 (animation)")
+    r.add_argument("--raw", default=None, metavar="OUT.npy",
+                   help="also write the float linear-RGB frame(s), (H,W,3) or (F,H,W,3)")
+    r.add_argument("--backend", choices=("jax", "gl"), default="jax")
+    r.set_defaults(func=cmd_render)
+    return ap
+
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return args.func(args)
+    except _user_errors() as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        print(f"jsmoke: error: {msg}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("jsmoke: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""Shadow-map lookups: the 4-tap bilinear footprint, and the two tests built on it.
+
+- `soft_lit`: the external shadow on smoke (thesis 5.2-5.3), a smooth weight between the
+  fragment's linear light depth and the map's; sigma((z_i + bias - z) / softness).
+- `pcf`: the mesh's own shadow, 2x2 bilinear percentage-closer filtering of the hard test.
+
+Both are computed by hand from a linear-depth map (what a `sampler2DShadow` returns is
+implementation-defined), exactly as the GL back end's shaders do.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._camera import View, project
+from ._types import ShadowMap
+
+
+class Taps(NamedTuple):
+    """weights [..., 4] bilinear weights b_i; depths [..., 4] stored depths z_i; z [...]
+    linear light depth of the query point; inside [...] bool, in the light's frustum."""
+    weights: jax.Array
+    depths: jax.Array
+    z: jax.Array
+    inside: jax.Array
+
+
+def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
+    """Look up the 4 texels around each world point (..., 3). Texel centres at (i+0.5)/S,
+    lookups clamped to the edge; rows of the map are t (row 0 at t = 0)."""
+    size = shadow_map.shape[0]
+    nx, ny, z = project(light, points)
+    s = 0.5 * (nx + 1.0)
+    t = 0.5 * (ny + 1.0)
+    inside = (z > light.near) & (z < light.far) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+    # Out-of-frustum points are answered with lit = 1 below; clamp them first so that their
+    # (unused) taps stay finite and their gradients are exact zeros rather than NaN.
+    s = jnp.where(inside, s, 0.5)
+    t = jnp.where(inside, t, 0.5)
+    u = s * size - 0.5
+    v = t * size - 0.5
+    i0 = jnp.floor(u)
+    j0 = jnp.floor(v)
+    fu = u - i0
+    fv = v - j0
+    i0 = i0.astype(jnp.int32)
+    j0 = j0.astype(jnp.int32)
+    ci = lambda i: jnp.clip(i, 0, size - 1)
+    ia, ib, ja, jb = ci(i0), ci(i0 + 1), ci(j0), ci(j0 + 1)
+    depths = jnp.stack([shadow_map[ja, ia], shadow_map[ja, ib],
+                        shadow_map[jb, ia], shadow_map[jb, ib]], -1)
+    weights = jnp.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], -1)
+    return Taps(weights, depths, z, inside)
+
+
+def soft_lit(taps: Taps, bias, softness):
+    """lit = sum_i b_i sigma((z_i + bias - z) / softness); 1 outside the frustum.
+
+    0.5 exactly where z = z_i + bias on every tap; the hard test as softness -> 0."""
+    arg = (taps.depths + bias - taps.z[..., None]) / softness
+    lit = jnp.sum(taps.weights * jax.nn.sigmoid(arg), -1)
+    return jnp.where(taps.inside, lit, 1.0)
+
+
+def hard_lit(taps: Taps, bias):
+    """The hard test z <= z_i + bias, bilinearly filtered (2x2 PCF); 1 outside."""
+    hit = (taps.z[..., None] <= taps.depths + bias).astype(taps.weights.dtype)
+    return jnp.where(taps.inside, jnp.sum(taps.weights * hit, -1), 1.0)
