@@ -1,0 +1,128 @@
+"""Scene files and the CLI: one-line errors with exit code 2, and the render command."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jsmoke import DEFAULT_SCENE, SceneError, load_scene
+from jsmoke._cli import main
+
+SMALL = ["render.width=40", "render.height=32", "smoke.per_slot=8", "light.shadow_map_size=64",
+         "render.warmup_steps=3", "render.splat_bound=40"]
+
+
+def write(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_default_scene_loads():
+    s = load_scene()
+    assert s.path == str(DEFAULT_SCENE)
+    assert len(s.meshes) == 4 and s.smoke is not None
+    assert {m.name for m in s.meshes} == {"floor", "wall", "figure", "torus"}
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("[render\nwidth = 3", "malformed TOML"),
+    ("[render]\nwidht = 64", "render.widht: unknown key"),
+    ("[render]\nwidth = 'big'", "render.width: expected a number"),
+    ("[render]\nwidth = 1.5", "render.width: expected an integer"),
+    ("[render]\nshadow_mode = 'soft'", "render.shadow_mode: expected one of pixel, center"),
+    ("[camera]\neye = [1, 2]", "camera.eye: expected a list of 3 numbers"),
+    ("[camera]\nnear = 2.0\nfar = 1.0", "camera.far: must exceed near"),
+    ("[light]\nbias = nan", "light.bias: must be finite"),
+    ("[params]\ndensity = -1", "params.density: must be >= 0"),
+    ("[lights]\nx = 1", "[lights]: unknown section"),
+    ("[[mesh]]\npath = 'nothere.obj'", "mesh[0].path: mesh file not found"),
+    ("[[mesh]]\nprimitive = 'teapot'", "mesh[0].primitive: expected one of"),
+    ("[[mesh]]\nalbedo = [1, 1, 1]", "mesh[0]: give exactly one of path or primitive"),
+    ("[light.orbit]\nradius = 'x'", "light.orbit.radius: expected a number"),
+    ("[smoke]\ngrid = [0, 2]", "smoke.grid: must be > 0"),
+])
+def test_bad_scene_files_name_the_key(tmp_path, text, needle):
+    p = write(tmp_path, text)
+    with pytest.raises(SceneError) as e:
+        load_scene(p)
+    msg = str(e.value)
+    assert needle in msg and str(p) in msg and "\n" not in msg
+
+
+def test_not_a_triangle_mesh(tmp_path):
+    (tmp_path / "pts.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")
+    p = write(tmp_path, "[[mesh]]\npath = 'pts.ply'\n")
+    from jsmoke import load_meshes
+    s = load_scene(p)
+    with pytest.raises(SceneError, match="not a triangle mesh"):
+        load_meshes(s.meshes, "flat", s.path)
+
+
+def test_overrides():
+    s = load_scene(None, ["render.width=64", "render.shadow_mode=center",
+                          "light.intensity=[2, 2, 2]", "mesh.0.albedo=[0.1, 0.2, 0.3]"])
+    assert s.render.width == 64 and s.render.shadow_mode == "center"
+    assert s.light.intensity == (2.0, 2.0, 2.0) and s.meshes[0].albedo == (0.1, 0.2, 0.3)
+    for bad, needle in [("render.width", "expected section.key=value"),
+                        ("render.width=nan", "must be finite"),
+                        ("render.width=inf", "must be finite"),
+                        ("mesh.9.albedo=[1,1,1]", "no entry '9'")]:
+        with pytest.raises(SceneError, match=needle):
+            load_scene(None, [bad])
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "jsmoke._cli", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["render", "/nonexistent/scene.toml"], "scene file not found"),
+    (["render", "--set", "render.width=oops"], "render.width: expected a number"),
+    (["render", "--set", "params.density=nan"], "must be finite"),
+    (["render", "-o", "/nonexistent/dir/x.png"], "does not exist"),
+    (["render", "-o", "x.bmp"], "unsupported output type"),
+    (["render", "--frames", "3", "-o", "x.png"], "need an animation"),
+    (["render", "--set", "render.splat_bound=4"], "raise splat_bound to at least"),
+])
+def test_cli_errors_are_one_line_exit_2(tmp_path, args, needle):
+    r = subprocess.run([sys.executable, "-m", "jsmoke._cli", *args], capture_output=True,
+                       text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jsmoke: error:") and needle in lines[0], \
+        r.stderr
+    assert "Traceback" not in r.stderr
+    assert not list(tmp_path.iterdir())   # no partial output
+
+
+def test_cli_render_png_and_raw(tmp_path):
+    out, raw = tmp_path / "f.png", tmp_path / "f.npy"
+    args = ["render", "-o", str(out), "--raw", str(raw)]
+    for s in SMALL:
+        args += ["--set", s]
+    assert main(args) == 0
+    import imageio.v3 as iio
+    img = iio.imread(out)
+    arr = np.load(raw)
+    assert img.shape == (32, 40, 3) and arr.shape == (32, 40, 3) and arr.dtype == np.float32
+    np.testing.assert_array_equal(img, np.round(255 * np.clip(arr, 0, 1)).astype(np.uint8))
+
+
+def test_cli_render_animation_with_orbit(tmp_path):
+    out, raw = tmp_path / "a.gif", tmp_path / "a.npy"
+    args = ["render", "-o", str(out), "--raw", str(raw), "--frames", "3",
+            "--set", "light.orbit={center=[0,0,-0.7], radius=3.0, height=2.0, angular_speed=4.0}"]
+    for s in SMALL:
+        args += ["--set", s]
+    assert main(args) == 0
+    arr = np.load(raw)
+    assert arr.shape == (3, 32, 40, 3)
+    # the light moves: the frames differ by more than the smoke's own motion would
+    assert np.abs(arr[0] - arr[2]).mean() > 1e-3
+    import imageio.v3 as iio
+    assert iio.imread(out).shape[0] == 3
