@@ -102,10 +102,12 @@ def _load(settings: MeshSettings, where: str) -> trimesh.Trimesh:
     try:
         loaded = trimesh.load(str(path), force=None, process=False)
     except Exception as e:  # trimesh raises many types for unreadable files
+        first = str(e).splitlines()[0] if str(e) else ""
         raise SceneError(f"{where}.path: cannot read mesh {path.name}: "
-                         f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+                         f"{type(e).__name__}: {first}") from None
     if isinstance(loaded, trimesh.Scene):
-        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)] if loaded.geometry else []
+        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)] \
+            if loaded.geometry else []
         loaded = trimesh.util.concatenate(geoms) if geoms else None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         kind = type(loaded).__name__ if loaded is not None else "nothing"

@@ -112,7 +112,8 @@ def frame_steps(render: RenderSettings, frames: int | None = None) -> np.ndarray
     return render.warmup_steps + np.arange(frames) * render.steps_per_frame
 
 
-def draw_noise(smoke: SmokeSettings, render: RenderSettings, frames: int | None = None) -> np.ndarray:
+def draw_noise(smoke: SmokeSettings, render: RenderSettings,
+               frames: int | None = None) -> np.ndarray:
     """Host-drawn standard normals for steps 1..n_last, (n_last, N, 3) float32; row n-1
     drives step n. Seeded from render.seed, so every run and both back ends agree."""
     n_last = int(frame_steps(render, frames)[-1])

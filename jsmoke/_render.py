@@ -8,7 +8,7 @@ thing a solver calls: mesh ambient + alpha-additive smoke, jit-compiled once per
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import jax
@@ -23,7 +23,7 @@ from ._raster import shadow_map as raster_shadow_map
 from ._scene import PARAM_NAMES, Scene, SceneError
 from ._shading import MeshLayer, mesh_color, mesh_layer
 from ._shadow import shadow_taps, soft_lit
-from ._splat import accumulate, check_footprint, coverage, patches
+from ._splat import accumulate, check_footprint, coverage, footprint_px, patches
 from ._types import Image
 
 
@@ -79,15 +79,21 @@ class RenderConfig:
     has_mesh: bool
     has_smoke: bool
     has_shadow: bool
+    buckets: tuple = ()   # ((B, capacity), ...): splat patch size and particle slots per class
 
 
 class SmokeFrame(NamedTuple):
-    """pos [N, 3] world; radius [N] billboard half-size (scene units); fade [N] life fade
-    f(a); coverage_sum [H, W] sum over fragments of kappa*f*phi (alpha / density), which the
-    ambient part of the smoke's colour needs and no parameter but density scales."""
+    """Particles sorted into footprint classes (`RenderConfig.buckets`): class k holds the
+    slots [sum of earlier capacities, + capacity_k), padded with invisible particles.
+
+    pos [M, 3] world; radius [M] billboard half-size (scene units); fade [M] life fade f(a);
+    order [M] int32 index of the particle in the system (-1 for padding); coverage_sum
+    [H, W] sum over fragments of kappa*f*phi (alpha / density), which the ambient part of
+    the smoke's colour needs and no parameter but density scales."""
     pos: jax.Array
     radius: jax.Array
     fade: jax.Array
+    order: jax.Array
     coverage_sum: jax.Array
 
 
@@ -182,12 +188,67 @@ def _radius_fade_consts(age, r0, g, fade_in, fade_out, lifetime):
     return r, f
 
 
-def _coverage_sum(view, pos, radius, fade, depth, width, height, bound, fade_distance):
-    pt = patches(view, width, height, bound, pos, radius)
-    return accumulate(coverage(pt, fade, depth, fade_distance), pt.index, width, height)
+def splat_sum(view, width, height, buckets, pos, radius, fade, depth, fade_distance,
+              weight=None):
+    """Sum over particles and fragments of kappa*f*phi [* weight(patches)] as an [H, W] image,
+    one footprint class at a time (each with its own patch size B)."""
+    total = jnp.zeros((height, width), pos.dtype)
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(view, width, height, bound, pos[sl], radius[sl])
+        cov = coverage(pt, fade[sl], depth, fade_distance)
+        if weight is not None:
+            cov = cov * weight(pt, sl)
+        total = total + accumulate(cov, pt.index, width, height)
+        start += cap
+    return total
 
 
-_coverage_sum_jit = jax.jit(_coverage_sum, static_argnames=("width", "height", "bound"))
+_footprint_jit = jax.jit(footprint_px, static_argnames=("height",))
+_splat_sum_jit = jax.jit(splat_sum, static_argnames=("width", "height", "buckets"))
+
+
+def bucket_sizes(bound: int, smallest: int = 8) -> tuple[int, ...]:
+    """Patch sizes of the footprint classes: the splat bound, then halves down to `smallest`.
+    A particle is drawn in the smallest class that holds it: the cost is the sum of the
+    particles' class areas rather than N * bound^2."""
+    sizes = [bound]
+    while sizes[-1] // 2 >= smallest:
+        sizes.append(sizes[-1] // 2)
+    return tuple(sizes)
+
+
+def assign_buckets(footprints: np.ndarray, bound: int):
+    """footprints [K, N] px for each prepared item -> (buckets ((B, capacity), ...), class
+    [K, N] index into buckets). Capacities are the max over items, rounded up to 8."""
+    sizes = bucket_sizes(bound)
+    cls = np.zeros(footprints.shape, np.int64)
+    for k, b in enumerate(sizes):
+        cls = np.where(footprints <= b - 2, k, cls)
+    counts = np.stack([(cls == k).sum(1) for k in range(len(sizes))], 1).max(0)
+    keep = [k for k in range(len(sizes)) if counts[k] > 0]
+    remap = np.full(len(sizes), -1)
+    remap[keep] = np.arange(len(keep))
+    buckets = tuple((sizes[k], int(-(-counts[k] // 8) * 8)) for k in keep)
+    return buckets, remap[cls]
+
+
+def _bucketed(pos, radius, fade, cls_row, buckets, eye):
+    """Reorder one item's particles into its class slots, padding with invisible ones (at
+    the eye: view depth 0, culled; fade 0)."""
+    idx = []
+    for k, (_, cap) in enumerate(buckets):
+        members = np.nonzero(cls_row == k)[0]
+        idx.append(np.concatenate([members, np.full(cap - len(members), -1)]))
+    order = np.concatenate(idx).astype(np.int32)
+    take = np.maximum(order, 0)
+    pad = order < 0
+    pos = np.where(pad[:, None], np.asarray(eye)[None], np.asarray(pos)[take])
+    radius = np.where(pad, 1.0, np.asarray(radius)[take])
+    fade = np.where(pad, 0.0, np.asarray(fade)[take])
+    f = lambda a: jnp.asarray(a, jnp.float32)
+    return f(pos), f(radius), f(fade), jnp.asarray(order)
 
 
 def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
@@ -245,31 +306,41 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
             cap = tile_capacity(cv, tris, r.width, r.height)
             gbuf[v] = _raster_jit(cv, tris, width=r.width, height=r.height, max_per_tile=cap)
 
-    items, fidx, vidx = [], [], []
+    pairs = [(f, v) for f in range(nframes) for v in views]
+    if smoke_states is not None:
+        fps = []
+        for f, v in pairs:
+            fp = _footprint_jit(cams[v], r.height, smoke_states[0][f], smoke_states[1][f])
+            check_footprint(cams[v], r.height, r.splat_bound, None, None, footprints=fp,
+                            where=f"{scene.path}: frame {f}, camera {v}: ")
+            fps.append(np.asarray(fp))
+        fps = np.stack(fps)
+        buckets, classes = assign_buckets(fps, r.splat_bound)
+        cfg = replace(cfg, buckets=buckets)
+
+    items = []
     intensity = jnp.asarray(scene.light.intensity, jnp.float32)
-    for f in range(nframes):
-        for v in views:
-            cv = cams[v]
-            layer = None
-            if mesh is not None:
-                layer = _mesh_layer_jit(cv, r.width, r.height, gbuf[v], marr,
-                                        jnp.asarray(lpos[f], jnp.float32), intensity,
-                                        lviews[f], smaps[f], cfg.bias, cfg.background)
-            smoke = None
-            if smoke_states is not None:
-                pos, rad, fade = (a[f] for a in smoke_states)
-                check_footprint(cv, r.height, r.splat_bound, pos, rad,
-                                where=f"{scene.path}: frame {f}, camera {v}: ")
-                depth = layer.depth if layer is not None else \
-                    jnp.full((r.height, r.width), cv.far, jnp.float32)
-                cov = _coverage_sum_jit(cv, pos, rad, fade, depth, r.width, r.height,
-                                        r.splat_bound, cfg.soft_fade_distance)
-                smoke = SmokeFrame(pos, rad, fade, cov)
-            items.append(FrameData(cv, lviews[f], intensity, layer, smaps[f], smoke))
-            fidx.append(f)
-            vidx.append(v)
+    for k, (f, v) in enumerate(pairs):
+        cv = cams[v]
+        layer = None
+        if mesh is not None:
+            layer = _mesh_layer_jit(cv, r.width, r.height, gbuf[v], marr,
+                                    jnp.asarray(lpos[f], jnp.float32), intensity,
+                                    lviews[f], smaps[f], cfg.bias, cfg.background)
+        smoke = None
+        if smoke_states is not None:
+            pos, rad, fade, order = _bucketed(*(a[f] for a in smoke_states), classes[k],
+                                              cfg.buckets, cv.eye)
+            depth = layer.depth if layer is not None else \
+                jnp.full((r.height, r.width), cv.far, jnp.float32)
+            cov = _splat_sum_jit(cv, r.width, r.height, cfg.buckets, pos, rad, fade, depth,
+                                 cfg.soft_fade_distance)
+            smoke = SmokeFrame(pos, rad, fade, order, cov)
+        items.append(FrameData(cv, lviews[f], intensity, layer, smaps[f], smoke))
+    fidx = tuple(f for f, _ in pairs)
+    vidx = tuple(v for _, v in pairs)
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *items)
-    return Prepared(scene, cfg, stacked, tuple(fidx), tuple(vidx), mesh, steps, lpos)
+    return Prepared(scene, cfg, stacked, fidx, vidx, mesh, steps, lpos)
 
 
 # --- what the solver calls ----------------------------------------------------------------
@@ -278,18 +349,16 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     """Sum over particles and fragments of alpha * c (alpha-additive), [H, W, 3] linear RGB:
     density * rho_s * (A_s * sum(kappa f phi) + I_L * sum(kappa f phi lit))."""
     sm = frame.smoke
-    w, h = cfg.width, cfg.height
     cov_sum = sm.coverage_sum
     if cfg.has_shadow:
-        pt = patches(frame.view, w, h, cfg.splat_bound, sm.pos, sm.radius)
-        depth = frame.mesh.depth
-        cov = coverage(pt, sm.fade, depth, cfg.soft_fade_distance)
-        where = pt.world if cfg.shadow_mode == "pixel" else sm.pos
-        lit = soft_lit(shadow_taps(frame.light_view, frame.shadow_map, where), cfg.bias,
-                       params.softness)
-        if cfg.shadow_mode != "pixel":
-            lit = lit[:, None, None]
-        lit_sum = accumulate(cov * lit, pt.index, w, h)
+        taps = lambda x: shadow_taps(frame.light_view, frame.shadow_map, x)
+        if cfg.shadow_mode == "pixel":
+            weight = lambda pt, sl: soft_lit(taps(pt.world), cfg.bias, params.softness)
+        else:  # one lookup per particle, at its centre
+            lit_c = soft_lit(taps(sm.pos), cfg.bias, params.softness)
+            weight = lambda pt, sl: lit_c[sl][:, None, None]
+        lit_sum = splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
+                            sm.fade, frame.mesh.depth, cfg.soft_fade_distance, weight)
     else:
         lit_sum = cov_sum  # nothing casts a shadow: lit = 1 everywhere
     albedo = jnp.asarray(cfg.smoke_albedo, cov_sum.dtype)

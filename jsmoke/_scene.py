@@ -53,7 +53,7 @@ def _show(v):
 
 # Each key: (kind, default). kind is a callable (value, where) -> parsed value.
 F = lambda **kw: (lambda v, w: _num(v, w, **kw))
-I = lambda **kw: (lambda v, w: _num(v, w, integer=True, **kw))
+Int = lambda **kw: (lambda v, w: _num(v, w, integer=True, **kw))
 V3 = lambda **kw: (lambda v, w: _vec(v, w, 3, **kw))
 I2 = lambda **kw: (lambda v, w: _vec(v, w, 2, integer=True, **kw))
 
@@ -201,24 +201,24 @@ class Scene:
 
 _KINDS: dict[type, dict[str, Any]] = {
     RenderSettings: dict(
-        width=I(positive=True), height=I(positive=True), background=V3(nonneg=True),
-        splat_bound=I(positive=True), shadow_mode=S("pixel", "center"),
-        scao_mode=S("flat", "smooth"), frames=I(positive=True), dt=F(positive=True),
-        warmup_steps=I(nonneg=True), seed=I(nonneg=True), steps_per_frame=I(positive=True)),
+        width=Int(positive=True), height=Int(positive=True), background=V3(nonneg=True),
+        splat_bound=Int(positive=True), shadow_mode=S("pixel", "center"),
+        scao_mode=S("flat", "smooth"), frames=Int(positive=True), dt=F(positive=True),
+        warmup_steps=Int(nonneg=True), seed=Int(nonneg=True), steps_per_frame=Int(positive=True)),
     CameraSettings: dict(eye=V3(), target=V3(), up=V3(), fov_deg=F(positive=True),
                          near=F(positive=True), far=F(positive=True)),
     Orbit: dict(center=V3(), radius=F(nonneg=True), height=F(), angular_speed=F()),
     LightSettings: dict(
         position=V3(), target=V3(), up=V3(), intensity=V3(nonneg=True), fov_deg=F(positive=True),
-        near=F(positive=True), far=F(positive=True), shadow_map_size=I(positive=True),
+        near=F(positive=True), far=F(positive=True), shadow_map_size=Int(positive=True),
         bias=F(nonneg=True), orbit=None),
     MeshSettings: dict(
         path=S(), primitive=S(*PRIMITIVES), scale=None, translate=V3(), rotate_deg=V3(),
         albedo=V3(nonneg=True), specular=F(nonneg=True), shininess=F(positive=True), scao=B,
-        rim=V3(nonneg=True), subdivisions=I(nonneg=True), crease_deg=F(nonneg=True),
+        rim=V3(nonneg=True), subdivisions=Int(nonneg=True), crease_deg=F(nonneg=True),
         casts_shadow=B, name=S()),
     SmokeSettings: dict(
-        grid=I2(positive=True), spacing=F(nonneg=True), center=V3(), per_slot=I(positive=True),
+        grid=I2(positive=True), spacing=F(nonneg=True), center=V3(), per_slot=Int(positive=True),
         lifetime=F(positive=True), rise_speed=F(), buoyancy=F(), drag=F(nonneg=True),
         jitter=F(nonneg=True), spawn_jitter=F(nonneg=True), radius=F(positive=True),
         growth=F(), fade_in=F(positive=True), fade_out=F(positive=True), albedo=V3(nonneg=True),

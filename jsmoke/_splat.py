@@ -59,9 +59,13 @@ def required_bound(max_footprint: float) -> int:
     return int(np.ceil(max_footprint - 1e-6)) + 2
 
 
-def check_footprint(view: View, height: int, bound: int, pos, radius, where: str = ""):
-    """Raise FootprintError when some particle's footprint would not fit the B x B patch."""
-    fp = np.asarray(jax.device_get(footprint_px(view, height, pos, radius)))
+def check_footprint(view: View, height: int, bound: int, pos, radius, where: str = "",
+                    footprints=None):
+    """Raise FootprintError when some particle's footprint would not fit the B x B patch.
+    `footprints` (from `footprint_px`) may be passed when already computed."""
+    if footprints is None:
+        footprints = footprint_px(view, height, pos, radius)
+    fp = np.asarray(jax.device_get(footprints))
     worst = float(fp.max()) if fp.size else 0.0
     if worst > bound - 2:
         n = int(np.sum(fp > bound - 2))

@@ -58,8 +58,8 @@ def test_count_constant_and_respawn_at_slots():
         xi = noise[n - 1]
         spawn = slots + 0.1 * xi * np.array([1.0, 0.0, 1.0])
         np.testing.assert_allclose(np.asarray(st.pos)[reset], spawn[reset], atol=1e-6)
-        np.testing.assert_allclose(np.asarray(st.vel)[reset], np.tile([0, 0.7, 0], (reset.sum(), 1)),
-                                   atol=1e-6)
+        np.testing.assert_allclose(np.asarray(st.vel)[reset],
+                                   np.tile([0, 0.7, 0], (reset.sum(), 1)), atol=1e-6)
         # age counter: 0 exactly on the reset step
         age = np.asarray(P.age(st, c))
         np.testing.assert_allclose(age[reset], 0.0)

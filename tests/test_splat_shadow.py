@@ -6,8 +6,17 @@ import pytest
 
 from jsmoke._camera import make_view
 from jsmoke._shadow import hard_lit, shadow_taps, soft_lit
-from jsmoke._splat import (KERNEL_INTEGRAL, FootprintError, accumulate, check_footprint,
-                           coverage, footprint_px, patches, required_bound, soft_particle)
+from jsmoke._splat import (
+    KERNEL_INTEGRAL,
+    FootprintError,
+    accumulate,
+    check_footprint,
+    coverage,
+    footprint_px,
+    patches,
+    required_bound,
+    soft_particle,
+)
 
 W, H = 96, 80
 VIEW = make_view((0.0, 0.0, 5.0), (0.0, 0.0, 0.0), (0, 1, 0), 40.0, W / H, 0.1, 50.0)

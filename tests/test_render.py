@@ -1,0 +1,109 @@
+"""The whole frame: prepare once, render per parameter set; the default scene's shadow."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jsmoke
+from jsmoke._render import Params, assign_buckets, bucket_sizes, smoke_layer, splat_sum
+
+SMALL = ["render.width=64", "render.height=48", "smoke.per_slot=16", "light.shadow_map_size=128",
+         "render.warmup_steps=20", "render.splat_bound=32"]
+
+
+@pytest.fixture(scope="module")
+def prepared():
+    scene = jsmoke.load_scene(None, SMALL)
+    return scene, jsmoke.prepare(scene)
+
+
+def test_buckets():
+    assert bucket_sizes(96) == (96, 48, 24, 12)
+    fp = np.array([[1.0, 9.0, 10.0, 11.0, 30.0, 94.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    buckets, cls = assign_buckets(fp, 96)
+    # 10 px fits 12 (12 - 2); 11 px needs 24; 30 px needs 48; 94 px fits 96
+    assert buckets == ((96, 8), (48, 8), (24, 8), (12, 8))
+    np.testing.assert_array_equal(cls[0], [3, 3, 3, 2, 1, 0])
+    buckets, cls = assign_buckets(fp[1:], 96)       # classes nobody needs are not built
+    assert buckets == ((12, 8),) and np.all(cls == 0)
+
+
+def test_bucketed_splat_equals_one_class(prepared):
+    scene, prep = prepared
+    fr = prep.frame(0)
+    sm, cfg = fr.smoke, prep.cfg
+    assert len(cfg.buckets) >= 2
+    real = np.asarray(sm.order) >= 0
+    assert real.sum() == scene.smoke.count
+    # every particle appears exactly once
+    assert sorted(np.asarray(sm.order)[real].tolist()) == list(range(scene.smoke.count))
+    pos, rad, fade = (jnp.asarray(np.asarray(a)[real]) for a in (sm.pos, sm.radius, sm.fade))
+    one = splat_sum(fr.view, cfg.width, cfg.height, ((cfg.splat_bound, int(real.sum())),),
+                    pos, rad, fade, fr.mesh.depth, cfg.soft_fade_distance)
+    np.testing.assert_allclose(np.asarray(sm.coverage_sum), np.asarray(one), rtol=1e-5,
+                               atol=1e-6)
+
+
+def test_figure_shadow_falls_through_smoke_and_on_wall(prepared):
+    scene, prep = prepared
+    fr, cfg = prep.frame(0), prep.cfg
+    p = Params.from_scene(scene)
+    smoke = np.asarray(smoke_layer(p, fr, cfg))
+    cov = np.asarray(fr.smoke.coverage_sum)
+    # lit fraction of the smoke, per pixel: (smoke / (density rho_s) - A_s cov) / (I_L cov)
+    rho = np.asarray(scene.smoke.albedo)
+    lit = (smoke[..., 0] / (p.density * rho[0]) - p.smoke_ambient * cov) / \
+        (scene.light.intensity[0] * np.maximum(cov, 1e-9))
+    dense = cov > 0.01 * cov.max()
+    assert lit[dense].min() < 0.2, "some smoke is in the figure's shadow"
+    assert lit[dense].max() > 0.9, "some smoke is lit"
+    # and the wall behind the smoke holds the figure's shadow (PCF factor 0 somewhere)
+    sh = np.asarray(fr.mesh.shadow)
+    assert (sh < 0.05).mean() > 0.02 and (sh > 0.95).mean() > 0.3
+
+
+def test_new_params_do_not_recompile(prepared):
+    scene, prep = prepared
+    f = jax.jit(jsmoke.render, static_argnames=("cfg",))
+    p = Params.from_scene(scene)
+    img = f(p, prep.frame(0), prep.cfg)
+    n = f._cache_size()
+    img2 = f(p._replace(density=p.density * 2, softness=p.softness * 0.5), prep.frame(0),
+             prep.cfg)
+    assert f._cache_size() == n
+    assert img.shape == (48, 64, 3) and np.all(np.isfinite(np.asarray(img2)))
+    assert float(jnp.abs(img2 - img).max()) > 1e-3
+
+
+def test_density_is_linear_in_smoke(prepared):
+    scene, prep = prepared
+    p = Params.from_scene(scene)
+    a = np.asarray(smoke_layer(p, prep.frame(0), prep.cfg))
+    b = np.asarray(smoke_layer(p._replace(density=p.density * 3), prep.frame(0), prep.cfg))
+    np.testing.assert_allclose(b, 3 * a, rtol=1e-5, atol=1e-7)
+
+
+def test_smoke_only_scene_builds_no_mesh_pass():
+    scene = jsmoke.load_scene(None, SMALL)
+    from dataclasses import replace
+    scene = replace(scene, meshes=())
+    prep = jsmoke.prepare(scene)
+    assert not prep.cfg.has_mesh and not prep.cfg.has_shadow
+    fr = prep.frame(0)
+    assert fr.mesh is None and fr.shadow_map is None
+    img = np.asarray(jsmoke.render(Params.from_scene(scene), fr, prep.cfg))
+    assert np.all(img >= np.asarray(scene.render.background) - 1e-7)
+
+
+def test_params_validation():
+    for bad, needle in [(dict(density=float("nan")), "finite"), (dict(softness=0.0), "> 0"),
+                        (dict(scao_gain=-1.0), ">= 0")]:
+        vals = dict(density=0.1, softness=0.1, smoke_ambient=0.1, scao_ambient=0.1,
+                    scao_gain=1.0, scao_ridge=1.0)
+        vals.update(bad)
+        with pytest.raises(ValueError, match=needle):
+            Params.make(**vals)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        Params.make(density=1, softness=1, smoke_ambient=1, scao_ambient=1, scao_gain=1,
+                    scao_ridge=1, colour=1)
