@@ -1,0 +1,270 @@
+"""Rasteriser against analytic depths and a brute-force reference (every triangle against
+every pixel centre, float64 numpy)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+from jsmoke._camera import look_at_basis, make_view
+from jsmoke._raster import rasterize, rasterize_jit, shadow_map, tile_capacity
+
+# Tolerances, one per buffer.
+DEPTH_RTOL = 1e-5  # analytic planes: float32 ray-plane depth
+REF_DEPTH_ATOL = 1e-4  # against the float64 reference where the faces agree
+REF_BARY_ATOL = 1e-3  # barycentrics of small far triangles are less well conditioned
+FACE_AGREE = 0.995  # fraction of pixels whose face id matches (edges may go either way)
+
+
+def _rays64(view, width, height, bottom_up=False):
+    """pixel_rays / texel_rays in float64 numpy, (H, W, 3)."""
+    f, r, u = (np.asarray(x, np.float64) for x in (view.forward, view.right, view.up))
+    t, a = float(view.tan_half_fov), float(view.aspect)
+    j = (np.arange(width) + 0.5) / width * 2.0 - 1.0
+    i = (np.arange(height) + 0.5) / height * 2.0 - 1.0
+    i = i if bottom_up else -i
+    return (f + j[None, :, None] * (t * a) * r + i[:, None, None] * t * u)
+
+
+def _reference(view, tris, width, height, bottom_up=False):
+    """(face, bary, depth, covered) by Moller-Trumbore on every (pixel, triangle) pair.
+    covered: (H*W, F) bool, the pixel centre hits the triangle within [near, far]."""
+    tris = np.asarray(tris, np.float64)
+    eye = np.asarray(view.eye, np.float64)
+    near, far = float(view.near), float(view.far)
+    d = _rays64(view, width, height, bottom_up).reshape(-1, 3)
+    v0, e1, e2 = tris[:, 0], tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+    p = np.cross(d[:, None, :], e2[None])
+    det = np.einsum("fk,pfk->pf", e1, p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        tv = eye[None] - v0
+        u = np.einsum("fk,pfk->pf", tv, p) * inv
+        q = np.cross(tv, e1)
+        v = (d @ q.T) * inv
+        t = (e2 * q).sum(-1)[None] * inv
+        hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= near) & (t <= far)
+    tt = np.where(hit, t, np.inf)
+    face = np.argmin(tt, axis=1)  # first minimum: lowest index on ties
+    pix = np.arange(d.shape[0])
+    any_hit = hit.any(axis=1)
+    depth = np.where(any_hit, tt[pix, face], far)
+    bary = np.stack([1 - u[pix, face] - v[pix, face], u[pix, face], v[pix, face]], -1)
+    bary = np.where(any_hit[:, None], bary, 0.0)
+    face = np.where(any_hit, face, -1)
+    shape = (height, width)
+    return face.reshape(shape), bary.reshape(shape + (3,)), depth.reshape(shape), hit
+
+
+def _quad(centre, ex, ey):
+    """Two triangles spanning centre +- ex +- ey, (2, 3, 3)."""
+    c, ex, ey = (np.asarray(x, np.float64) for x in (centre, ex, ey))
+    p = [c - ex - ey, c + ex - ey, c + ex + ey, c - ex + ey]
+    return np.array([[p[0], p[1], p[2]], [p[0], p[2], p[3]]], np.float32)
+
+
+_shadow_map = jax.jit(shadow_map, static_argnames=("size", "max_per_tile", "tile"))
+
+# The small scenes share one compiled program: 4 triangles, 48 x 32 (or 32 x 32 shadow
+# maps), max_per_tile 8.
+W, H, FEW = 48, 32, 8
+
+
+def _few(view, tris):
+    tris = jnp.asarray(tris, jnp.float32)
+    assert tris.shape == (4, 3, 3)
+    return rasterize_jit(view, tris, W, H, max_per_tile=FEW)
+
+
+def _raster(view, tris, width, height, tile=16):
+    tris = jnp.asarray(tris, jnp.float32)
+    k = tile_capacity(view, tris, width, height, tile=tile)
+    return rasterize_jit(view, tris, width, height, max_per_tile=k, tile=tile)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Icosphere and box seen from above at an angle; 61 x 45 so tiles are padded."""
+    s = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    b = trimesh.creation.box(extents=(1.2, 0.8, 1.6))
+    b.apply_translation((1.3, -0.2, 0.4))
+    m = trimesh.util.concatenate([s, b])
+    tris = np.asarray(m.vertices[m.faces], np.float32)
+    view = make_view([1.8, 1.1, 2.8], [0.4, 0.0, 0.0], [0, 1, 0], 45.0, 61 / 45, 0.1, 20.0)
+    w, h = 61, 45
+    return view, tris, w, h, _raster(view, tris, w, h)
+
+
+# A quad behind the camera of the small camera scenes, to make up 4 triangles.
+_AWAY = _quad([0, 0, 1e3], [1, 0, 0], [0, 1, 0])
+
+
+def test_perpendicular_plane_depth_and_ties():
+    """A plane facing the camera at depth 5, given twice: every pixel has depth 5 and goes
+    to the first copy (equal depth: the lowest face index)."""
+    view = make_view([0, 0, 5], [0, 0, 0], [0, 1, 0], 60.0, W / H, 0.1, 50.0)
+    quad = _quad([0, 0, 0], [100, 0, 0], [0, 100, 0])
+    fr = _few(view, np.concatenate([quad, quad]))
+    face = np.asarray(fr.face)
+    assert ((face == 0) | (face == 1)).all()
+    np.testing.assert_allclose(np.asarray(fr.depth), 5.0, rtol=DEPTH_RTOL)
+    np.testing.assert_allclose(np.asarray(fr.bary).sum(-1), 1.0, rtol=1e-6)
+
+
+def test_tilted_plane_matches_ray_plane_depth():
+    view = make_view([0, 5, 5], [0, 0, 0], [0, 1, 0], 40.0, W / H, 0.1, 100.0)
+    n = np.array([0.1, 1.0, 0.15])
+    n /= np.linalg.norm(n)
+    ex = np.cross(n, [0, 0, 1.0])
+    ex /= np.linalg.norm(ex)
+    ey = np.cross(n, ex)
+    fr = _few(view, np.concatenate([_quad([0, 0, 0], 50 * ex, 50 * ey), _AWAY]))
+    d = _rays64(view, W, H)
+    eye = np.asarray(view.eye, np.float64)
+    z = -(eye @ n) / (d @ n)  # plane through the origin: n . (eye + z d) = 0
+    assert (np.asarray(fr.face) >= 0).all()
+    np.testing.assert_allclose(np.asarray(fr.depth), z, rtol=DEPTH_RTOL)
+
+
+LIGHT = dict(eye=[0, 10, 0], target=[0, 0, 0], up=[0, 0, -1])
+DIST = 6.0  # the light's occluder planes are this far along its axis
+
+
+def _light_view(aspect=1.0):
+    return make_view(LIGHT["eye"], LIGHT["target"], LIGHT["up"], 60.0, aspect, 1.0, 30.0)
+
+
+def _light_quad(light, half_r, half_u, up_offset=0.0):
+    r, u, f = look_at_basis(LIGHT["eye"], LIGHT["target"], LIGHT["up"])
+    centre = np.asarray(light.eye, np.float64) + DIST * f + up_offset * u
+    return _quad(centre, half_r * r, half_u * u)
+
+
+def test_shadow_map_is_linear_light_depth():
+    light = _light_view()
+    big = jnp.asarray(_light_quad(light, 50, 50))
+    assert tile_capacity(light, big, 32, 32, bottom_up=True) == FEW
+    sm = np.asarray(_shadow_map(light, big, 32, max_per_tile=FEW))
+    np.testing.assert_allclose(sm, DIST, rtol=DEPTH_RTOL)
+
+    # a 1 x 1 quad spans tan = 0.5 / DIST of the tan(30 deg) half field: the texels whose
+    # centres lie inside it hold DIST, all others `far`.
+    sm = np.asarray(_shadow_map(light, jnp.asarray(_light_quad(light, 0.5, 0.5)), 32,
+                                max_per_tile=FEW))
+    c = (np.arange(32) + 0.5) / 32 * 2 - 1
+    half = 0.5 / DIST / np.tan(np.radians(30))
+    inside = (np.abs(c)[:, None] < half) & (np.abs(c)[None, :] < half)
+    assert inside.sum() > 0
+    np.testing.assert_allclose(sm[inside], DIST, rtol=DEPTH_RTOL)
+    assert (sm[~inside] == np.float32(light.far)).all()
+
+
+def test_orientation_up_half():
+    """Row 0 is the bottom of a shadow map (t = 0) and the top of a camera image."""
+    light = _light_view()
+    quad = _light_quad(light, 3.0, 1.5, up_offset=2.0)  # only in the +up half
+    sm = np.asarray(_shadow_map(light, jnp.asarray(quad), 32, max_per_tile=FEW))
+    filled = sm < np.float32(light.far)
+    assert filled[16:].any() and not filled[:16].any()
+
+    camera = _light_view(aspect=W / H)  # the same pose as a camera
+    filled = np.asarray(_few(camera, np.concatenate([quad, _AWAY])).face) >= 0
+    assert filled[: H // 2].any() and not filled[H // 2:].any()
+
+
+def test_matches_brute_force(scene):
+    view, tris, w, h, fr = scene
+    rf, rb, rd, _ = _reference(view, tris, w, h)
+    face = np.asarray(fr.face)
+    assert (face >= 0).mean() > 0.3  # the scene is in view
+    agree = face == rf
+    assert agree.mean() >= FACE_AGREE, agree.mean()
+    both = agree & (rf >= 0)
+    np.testing.assert_allclose(np.asarray(fr.depth)[both], rd[both], atol=REF_DEPTH_ATOL)
+    np.testing.assert_allclose(np.asarray(fr.bary)[both], rb[both], atol=REF_BARY_ATOL)
+    hitb = np.asarray(fr.bary)[face >= 0]
+    np.testing.assert_allclose(hitb.sum(-1), 1.0, rtol=1e-5)
+    assert (hitb >= 0).all()
+    assert (np.asarray(fr.bary)[face < 0] == 0).all()
+    assert (np.asarray(fr.depth)[face < 0] == np.float32(view.far)).all()
+
+
+def test_deterministic(scene):
+    view, tris, w, h, a = scene
+    b = _raster(view, tris, w, h)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_other_tile_size_same_image(scene):
+    view, tris, w, h, a = scene
+    b = _raster(view, tris, w, h, tile=8)
+    np.testing.assert_array_equal(np.asarray(a.face), np.asarray(b.face))
+    np.testing.assert_array_equal(np.asarray(a.depth), np.asarray(b.depth))
+
+
+def test_shared_edges_and_vertices_leave_no_holes():
+    """A plane cut into a grid whose vertices sit on pixel centres (so every edge runs
+    through centres), diagonals chosen at random, faces shuffled. (Edge functions of
+    eye-relative cross products, without a tolerance, leave ~15 holes here.)"""
+    depth = 5.0
+    offset = np.array([0.37, 0.11, 0.0])
+    view = make_view(offset + [0, 0, depth], offset, [0, 1, 0], 60.0, W / H, 0.1, 50.0)
+    px = 2 * depth * np.tan(np.radians(30)) / H  # one pixel at the plane
+    rng = np.random.default_rng(3)
+    xs = (np.arange(-W // 2 - 2, W // 2 + 3) + 0.5) * px
+    ys = (np.arange(-H // 2 - 2, H // 2 + 3) + 0.5) * px
+    gx, gy = np.meshgrid(xs, ys)
+    p = offset + np.stack([gx, gy, np.zeros_like(gx)], -1)
+    a, b, c, d = p[:-1, :-1], p[:-1, 1:], p[1:, 1:], p[1:, :-1]
+    flip = rng.random(a.shape[:2])[..., None, None] < 0.5
+    t1 = np.where(flip, np.stack([a, b, c], 2), np.stack([a, b, d], 2))
+    t2 = np.where(flip, np.stack([a, c, d], 2), np.stack([b, c, d], 2))
+    tris = np.concatenate([t1.reshape(-1, 3, 3), t2.reshape(-1, 3, 3)]).astype(np.float32)
+    tris = tris[rng.permutation(len(tris))]
+    fr = _raster(view, tris, W, H)
+    assert (np.asarray(fr.face) >= 0).all()
+    np.testing.assert_allclose(np.asarray(fr.depth), depth, rtol=DEPTH_RTOL)
+
+
+def test_near_plane_and_behind_camera():
+    """A ground quad running from behind the camera to far in front, a triangle straddling
+    the near plane with one vertex behind the eye, and one wholly behind it."""
+    near = 0.5
+    view = make_view([0, 0, 0], [0, 0, -1], [0, 1, 0], 70.0, W / H, near, 30.0)
+    ground = _quad([0, -1, 0], [20, 0, 0], [0, 0, 20])
+    straddle = np.array([[[-0.3, -0.2, 1.0], [0.4, -0.3, -0.7], [0.1, 0.4, -0.2]]], np.float32)
+    behind = np.array([[[-1, -1, 2.0], [1, -1, 2.0], [0, 1, 2.0]]], np.float32)
+    tris = np.concatenate([ground, straddle, behind])
+    fr = _few(view, tris)
+    depth, face = np.asarray(fr.depth), np.asarray(fr.face)
+    assert np.isfinite(depth).all() and np.isfinite(np.asarray(fr.bary)).all()
+    assert (depth >= near).all() and (depth <= np.float32(view.far)).all()
+    assert (face != 3).all()  # behind the eye
+    assert (face == 2).any()  # the straddling triangle shows where it is beyond near
+    rf, _, rd, _ = _reference(view, tris, W, H)
+    assert (face == rf).mean() >= FACE_AGREE
+    both = (face == rf) & (rf >= 0)
+    np.testing.assert_allclose(depth[both], rd[both], rtol=DEPTH_RTOL, atol=1e-6)
+
+
+def test_tile_capacity_bounds_true_overlap(scene):
+    """tile_capacity >= the most triangles that really cover a pixel centre of one tile
+    (the scene fixture, rasterised with exactly that capacity, matches the brute force)."""
+    view, tris, w, h, _ = scene
+    t = 16
+    _, _, _, covered = _reference(view, tris, w, h)  # (H*W, F)
+    cov = covered.reshape(h, w, -1)
+    true_max = max(int(cov[y:y + t, x:x + t].any(axis=(0, 1)).sum())
+                   for y in range(0, h, t) for x in range(0, w, t))
+    k = tile_capacity(view, jnp.asarray(tris), w, h, tile=t)
+    assert k % 8 == 0 and true_max <= k <= -(-tris.shape[0] // 8) * 8
+
+
+def test_bad_arguments():
+    view = make_view([0, 0, 5], [0, 0, 0], [0, 1, 0], 60.0, 1.0, 0.1, 50.0)
+    with pytest.raises(ValueError, match="F == 0"):
+        rasterize(view, jnp.zeros((0, 3, 3)), 16, 16, max_per_tile=8)
+    with pytest.raises(ValueError, match="square"):
+        rasterize(view, jnp.zeros((1, 3, 3)), 16, 8, max_per_tile=8, bottom_up=True)
