@@ -1,0 +1,508 @@
+"""The OpenGL reference back end (jsmoke.gl), stage by stage against the host and the JAX
+path: the same scene through both, compared buffer by buffer (particles, shadow map, view
+depth, mesh layer, smoke layer, final frame), one named tolerance per buffer.
+
+Needs an OpenGL 3.3 core context through EGL (Mesa's llvmpipe will do). Without one the
+tests skip with the reason, except under CI=true, where a missing context fails them.
+Failing comparisons write both buffers to test-failures/gl/ (an .npz and a .png of
+GL | JAX | 8 x |difference|).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from jsmoke import _particles as P
+from jsmoke import load_scene
+from jsmoke._mesh import MeshPart, load_meshes
+from jsmoke._render import Params, prepare, render_jit, smoke_layer_jit
+from jsmoke._scao import face_curvature, scao_scale, triangle_adjacency
+from jsmoke._shading import mesh_color
+from jsmoke.gl import GLRenderer, GLUnavailable, gl_available
+
+GL_OK, GL_WHY = gl_available()
+IN_CI = os.environ.get("CI", "").lower() == "true"
+pytestmark = [pytest.mark.gl,
+              pytest.mark.skipif(not GL_OK and not IN_CI, reason=GL_WHY)]
+
+FAILURES = Path(__file__).resolve().parent.parent / "test-failures" / "gl"
+
+# --- tolerances, one per buffer --------------------------------------------------------
+# Particles: both back ends run the same float32 operations in the same order on the same
+# noise. llvmpipe's transform feedback matches a strict-IEEE numpy float32 step bit for bit;
+# XLA:CPU contracts p + v dt (and others) into FMAs, so ~1% of coordinates differ by an ulp
+# after one step, and the differences stay below 4e-7 after 30 steps.
+PARTICLE_ATOL = 1e-4
+# Shadow map and view depth: the same perspective-correct linear depth. Texels/pixels whose
+# centre lies within ~1/256 px of a silhouette edge may be covered in one back end and not
+# the other: llvmpipe snaps vertices to 8 sub-pixel bits and applies the top-left rule, the
+# JAX rasteriser tests the exact centre with a 2^-20 tolerance (see _raster.py).
+DEPTH_RTOL = 1e-3
+DEPTH_FRACTION = 0.99
+# Images (linear RGB, unclamped; PSNR with peak 1): the same edge pixels take the other
+# face's shading (a different flat SCAO x, a different PCF tap at a shadow-map edge).
+IMAGE_PSNR_DB = 40.0
+IMAGE_ATOL = 2.0 / 255.0
+IMAGE_FRACTION = 0.99
+# SCAO's x = lambda H_f from the geometry shader vs _scao.face_curvature (float64): Mesa's
+# GLSL atan has a relative error of up to 2e-5 (measured: 350 ulp), and one edge's term
+# l beta lambda / (4 A) reaches ~3 on the figure's folds while their sum is small, so the
+# sum's absolute error reaches 6e-5. It moves ao by at most k_c * 1e-4.
+SCAO_X_ATOL = 1e-4
+
+SMALL = ("render.width=64", "render.height=64", "smoke.per_slot=16",
+         "light.shadow_map_size=64")
+
+# (a) smoke alone: no mesh, so no mesh pass and no shadow pass
+SMOKE_ONLY = """
+[render]
+width = 64
+height = 64
+splat_bound = 32
+warmup_steps = 20
+seed = 3
+
+[camera]
+eye = [0.0, 1.0, 3.0]
+target = [0.0, 0.8, 0.0]
+fov_deg = 50.0
+
+[light]
+position = [2.0, 3.0, 2.0]
+target = [0.0, 0.5, 0.0]
+
+[smoke]
+grid = [2, 2]
+spacing = 0.15
+per_slot = 32
+lifetime = 2.0
+rise_speed = 0.7
+radius = 0.1
+growth = 0.15
+"""
+
+# (b) box + sphere on a floor, the box's shadow across the smoke column; the external
+# shadow at the particle centres, SCAO interpolated from vertex averages. The floor casts
+# no shadow (it has nothing to shade but itself: acne at this map size).
+BOX_SPHERE = """
+[render]
+width = 64
+height = 64
+splat_bound = 32
+shadow_mode = "center"
+scao_mode = "smooth"
+warmup_steps = 25
+seed = 11
+
+[camera]
+eye = [1.8, 1.6, 3.2]
+target = [0.0, 0.6, 0.0]
+fov_deg = 45.0
+near = 0.1
+far = 20.0
+
+[light]
+position = [-3.0, 1.5, 1.0]
+target = [0.3, 0.5, -0.3]
+fov_deg = 70.0
+near = 0.5
+far = 15.0
+shadow_map_size = 64
+bias = 0.02
+
+[[mesh]]
+name = "floor"
+primitive = "plane"
+scale = [5.0, 1.0, 5.0]
+scao = false
+casts_shadow = false
+
+[[mesh]]
+primitive = "box"
+scale = [0.5, 0.7, 0.5]
+translate = [-0.6, 0.35, 0.1]
+albedo = [0.7, 0.4, 0.3]
+specular = 0.2
+
+[[mesh]]
+primitive = "sphere"
+scale = 0.6
+translate = [0.7, 0.3, 0.5]
+subdivisions = 2
+albedo = [0.3, 0.5, 0.8]
+specular = 0.4
+shininess = 20.0
+
+[smoke]
+grid = [2, 2]
+spacing = 0.1
+center = [0.1, 0.0, -0.3]
+per_slot = 24
+lifetime = 2.5
+radius = 0.09
+growth = 0.12
+
+[params]
+density = 0.1
+softness = 0.05
+"""
+
+# (c) the thesis's orbiting light, two frames half a second apart; a torus with the rim
+# (Fresnel) term on; seen from two cameras (K = 2 frames x 2 views, frame-major).
+ORBIT_TORUS = """
+[render]
+width = 64
+height = 64
+splat_bound = 32
+frames = 2
+steps_per_frame = 15
+warmup_steps = 10
+seed = 5
+
+[camera]
+eye = [0.0, 1.4, 2.6]
+target = [0.0, 0.3, 0.0]
+fov_deg = 45.0
+
+[light]
+target = [0.0, 0.2, 0.0]
+fov_deg = 75.0
+near = 0.5
+far = 12.0
+shadow_map_size = 64
+orbit = { center = [0.0, 0.0, 0.0], radius = 2.5, height = 2.5, angular_speed = 1.5 }
+
+[[mesh]]
+name = "floor"
+primitive = "plane"
+scale = [4.0, 1.0, 4.0]
+scao = false
+casts_shadow = false
+
+[[mesh]]
+primitive = "torus"
+scale = 1.2
+translate = [0.0, 0.25, 0.0]
+rotate_deg = [20.0, 0.0, 0.0]
+subdivisions = 1
+albedo = [0.6, 0.5, 0.4]
+specular = 0.3
+rim = [0.3, 0.35, 0.5]
+
+[[view]]
+eye = [-2.2, 1.0, 1.2]
+target = [0.0, 0.4, -0.2]
+fov_deg = 50.0
+
+[smoke]
+grid = [2, 2]
+spacing = 0.1
+center = [0.0, 0.0, -0.5]
+per_slot = 24
+lifetime = 2.0
+radius = 0.08
+growth = 0.1
+"""
+
+SCENES = {"default": None, "smoke_only": SMOKE_ONLY, "box_sphere": BOX_SPHERE,
+          "orbit_torus": ORBIT_TORUS}
+
+
+@pytest.fixture(scope="module")
+def gl():
+    if not GL_OK:  # only reached under CI=true: a missing context is a failure there
+        pytest.fail(GL_WHY)
+    r = GLRenderer()
+    yield r
+    r.release()
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("gl_scenes")
+    for name, text in SCENES.items():
+        if text is not None:
+            (d / f"{name}.toml").write_text(text)
+    return d
+
+
+def _load(scene_dir, name):
+    if SCENES[name] is None:
+        return load_scene(None, SMALL)
+    return load_scene(scene_dir / f"{name}.toml")
+
+
+# --- metrics and failure output -------------------------------------------------------
+
+
+def psnr(a, b) -> float:
+    mse = float(np.mean((np.asarray(a, np.float64) - b) ** 2))
+    return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+
+
+def within(a, b, atol) -> float:
+    """Fraction of pixels whose largest channel error is <= atol."""
+    d = np.abs(np.asarray(a, np.float64) - b)
+    return float(np.mean((d.max(-1) if d.ndim == 3 else d) <= atol))
+
+
+def within_rel(a, b, rtol) -> float:
+    d = np.abs(np.asarray(a, np.float64) - b)
+    return float(np.mean(d <= rtol * np.abs(np.asarray(b, np.float64))))
+
+
+def _dump(tag, a, b):
+    FAILURES.mkdir(parents=True, exist_ok=True)
+    np.savez(FAILURES / f"{tag}.npz", gl=a, jax=b)
+    try:
+        import imageio.v3 as iio
+    except ImportError:
+        return
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.ndim == 2:  # depth-like: normalise both by the same range
+        lo, hi = min(a.min(), b.min()), max(a.max(), b.max())
+        a, b = ((x - lo) / max(hi - lo, 1e-12) for x in (a, b))
+        a, b = a[..., None].repeat(3, -1), b[..., None].repeat(3, -1)
+    img = np.concatenate([a, b, 8.0 * np.abs(a - b)], axis=1)
+    iio.imwrite(FAILURES / f"{tag}.png", (np.clip(img, 0, 1) * 255).round().astype(np.uint8))
+
+
+def check_image(tag, a, b):
+    p, w = psnr(a, b), within(a, b, IMAGE_ATOL)
+    if not (p >= IMAGE_PSNR_DB and w >= IMAGE_FRACTION):
+        _dump(tag, a, b)
+    assert p >= IMAGE_PSNR_DB, f"{tag}: PSNR {p:.2f} dB < {IMAGE_PSNR_DB}"
+    assert w >= IMAGE_FRACTION, f"{tag}: {100 * w:.3f}% of pixels within 2/255"
+
+
+def check_depth(tag, a, b):
+    w = within_rel(a, b, DEPTH_RTOL)
+    if w < DEPTH_FRACTION:
+        _dump(tag, a, b)
+    assert w >= DEPTH_FRACTION, f"{tag}: {100 * w:.3f}% within {DEPTH_RTOL} relative"
+
+
+# --- the two back ends on one scene ----------------------------------------------------
+
+_PARITY: dict = {}
+
+
+@pytest.fixture(scope="module")
+def parity(gl, scene_dir):
+    """name -> (Scene, Prepared, GLResult, the JAX buffers), computed once per scene."""
+    def get(name):
+        if name not in _PARITY:
+            scene = _load(scene_dir, name)
+            prep = prepare(scene)
+            params = Params.from_scene(scene)
+            res = gl.render_scene(scene, params, mesh=prep.mesh)
+            jx = dict(frames=[], smoke=[], mesh=[], depth=[], shadow=[])
+            for k in range(prep.count):
+                fr = prep.frame(k)
+                jx["frames"].append(np.asarray(render_jit(params, fr, prep.cfg)))
+                if prep.cfg.has_smoke:
+                    jx["smoke"].append(np.asarray(smoke_layer_jit(params, fr, prep.cfg)))
+                if prep.cfg.has_mesh:
+                    jx["mesh"].append(np.asarray(mesh_color(
+                        fr.mesh, params.scao_ambient, params.scao_gain, params.scao_ridge)))
+                    jx["depth"].append(np.asarray(fr.mesh.depth))
+                if prep.cfg.has_shadow:
+                    jx["shadow"].append(np.asarray(fr.shadow_map))
+            if scene.smoke is not None:
+                r = scene.render
+                consts = P.make_consts(scene.smoke, r.dt)
+                noise = P.draw_noise(scene.smoke, r)
+                jx["particles"] = np.asarray(P.simulate_jit(
+                    consts, noise, warmup=r.warmup_steps, steps_per_frame=r.steps_per_frame,
+                    frames=r.frames).pos)
+            assert res.frame_index == prep.frame_index and res.view_index == prep.view_index
+            assert res.frames.shape[0] == prep.count == scene.render.frames * len(scene.cameras)
+            assert res.steps == prep.steps
+            _PARITY[name] = (scene, prep, res, jx)
+        return _PARITY[name]
+    return get
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_parity_particles(parity, name):
+    scene, _, res, jx = parity(name)
+    assert res.particles.shape == (scene.render.frames, scene.smoke.count, 3)
+    err = np.abs(res.particles - jx["particles"]).max()
+    assert err <= PARTICLE_ATOL, f"{name}: particle positions differ by {err:.3g}"
+
+
+@pytest.mark.parametrize("name", [n for n in SCENES if n != "smoke_only"])
+def test_parity_shadow_map(parity, name):
+    _, prep, res, jx = parity(name)
+    assert res.shadow_maps.shape[0] == len(prep.steps)
+    for k in range(prep.count):
+        f = prep.frame_index[k]
+        check_depth(f"{name}_shadow_f{f}", res.shadow_maps[f], jx["shadow"][k])
+
+
+@pytest.mark.parametrize("name", [n for n in SCENES if n != "smoke_only"])
+def test_parity_depth(parity, name):
+    _, prep, res, jx = parity(name)
+    for k in range(prep.count):
+        check_depth(f"{name}_depth_{k}", res.depth[k], jx["depth"][k])
+
+
+@pytest.mark.parametrize("name", [n for n in SCENES if n != "smoke_only"])
+def test_parity_mesh_layer(parity, name):
+    _, prep, res, jx = parity(name)
+    for k in range(prep.count):
+        check_image(f"{name}_mesh_{k}", res.mesh[k], jx["mesh"][k])
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_parity_smoke_layer(parity, name):
+    _, prep, res, jx = parity(name)
+    for k in range(prep.count):
+        assert jx["smoke"][k].max() > 0.05, "the smoke is not in view"
+        check_image(f"{name}_smoke_{k}", res.smoke[k], jx["smoke"][k])
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_parity_frame(parity, name):
+    _, prep, res, jx = parity(name)
+    assert res.frames.shape == (prep.count, prep.cfg.height, prep.cfg.width, 3)
+    for k in range(prep.count):
+        check_image(f"{name}_frame_{k}", res.frames[k], jx["frames"][k])
+
+
+def test_orbiting_light_moves_the_shadow(parity):
+    _, _, res, _ = parity("orbit_torus")
+    a, b = res.shadow_maps
+    assert np.mean(np.abs(a - b) > 1e-3) > 0.01  # the torus seen from elsewhere
+
+
+# --- single stages against the host ----------------------------------------------------
+
+
+def test_scao_geometry_shader_matches_host(gl):
+    """H_f from the GS (triangle adjacency) against _scao.face_curvature, per face: the
+    default scene's meshes, and an open sphere cap with a zero-length-edge face (the
+    boundary and degeneracy rules)."""
+    mesh = load_meshes(load_scene(None).meshes, "flat")
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    v = np.asarray(sphere.vertices)
+    f = sphere.faces[v[sphere.faces].mean(1)[:, 1] < 0.5]
+    f = np.concatenate([f, [[f[0, 0], f[0, 0], f[0, 1]]]]).astype(np.int32)
+    adj = triangle_adjacency(f)
+    cap = MeshPart(mesh.parts[0].settings, v, f, adj, scao_scale(v), 0, len(f))
+    open_edges = adj[:, 1::2] == np.roll(adj[:, 0::2], -2, axis=1)
+    assert open_edges.any()
+    for part in mesh.parts + (cap,):
+        host = part.scale * face_curvature(part.vertices, part.adjacency)
+        shader = part.scale * gl.face_curvature(part).astype(np.float64)
+        assert np.isfinite(shader).all()
+        err = np.abs(shader - host).max()
+        assert err <= SCAO_X_ATOL, f"{part.settings.name}: x differs by {err:.3g}"
+    assert shader[-1] == 0.0  # the degenerate face
+
+
+def test_transform_feedback_matches_simulate(gl, scene_dir):
+    """Long enough for every particle to be reset at least once (life 60 steps)."""
+    scene = load_scene(scene_dir / "smoke_only.toml",
+                       ["render.frames=3", "render.steps_per_frame=25"])
+    pos = gl.simulate(scene)
+    r = scene.render
+    ref = P.simulate_jit(P.make_consts(scene.smoke, r.dt), P.draw_noise(scene.smoke, r),
+                         warmup=r.warmup_steps, steps_per_frame=r.steps_per_frame,
+                         frames=r.frames).pos
+    assert pos.shape == (3, scene.smoke.count, 3)
+    assert np.abs(pos - np.asarray(ref)).max() <= PARTICLE_ATOL
+    # step 0 is _particles.initial_state, bit for bit
+    start = gl.simulate(load_scene(scene_dir / "smoke_only.toml", ["render.warmup_steps=0"]))
+    init = P.initial_state(P.make_consts(scene.smoke, r.dt)).pos
+    np.testing.assert_array_equal(start[0], np.asarray(init))
+
+
+def test_shadow_map_of_a_plane_at_known_depth(gl, scene_dir):
+    """A plane facing a light 5 units above it: linear light depth 5 in every texel, in
+    GL's row order; and the inside/outside split of a small square."""
+    text = """
+[render]
+width = 16
+height = 16
+[camera]
+eye = [0.0, 3.0, 3.0]
+[light]
+position = [0.0, 5.0, 0.0]
+target = [0.0, 0.0, 0.0]
+up = [0.0, 0.0, -1.0]
+fov_deg = 60.0
+shadow_map_size = 32
+[[mesh]]
+primitive = "plane"
+scale = [40.0, 1.0, 40.0]
+subdivisions = 0
+"""
+    path = scene_dir / "plane.toml"
+    path.write_text(text)
+    res = gl.render_scene(load_scene(path))
+    sm = res.shadow_maps[0]
+    assert sm.shape == (32, 32)
+    np.testing.assert_allclose(sm, 5.0, rtol=1e-5)
+
+    # a 1 x 1 square 5 units below the light, offset to +z (the light's -up, so t < 0.5:
+    # the lower rows of the map, row 0 at t = 0)
+    path.write_text(text.replace('scale = [40.0, 1.0, 40.0]',
+                                 'scale = [1.0, 1.0, 1.0]\ntranslate = [0.0, 0.0, 1.0]'))
+    sm = gl.render_scene(load_scene(path)).shadow_maps[0]
+    c = (np.arange(32) + 0.5) / 32 * 2 - 1
+    tan = np.tan(np.radians(30.0))
+    x_in = np.abs(c * tan * 5.0) < 0.5
+    y_in = np.abs(c * tan * 5.0 + 1.0) < 0.5  # row coordinate: y = -z
+    inside = y_in[:, None] & x_in[None, :]
+    np.testing.assert_allclose(sm[inside], 5.0, rtol=1e-5)
+    assert (sm[~inside] == np.float32(30.0)).all()  # light.far by default
+    assert inside[:16].any() and not inside[16:].any()
+
+
+def test_layers_and_parameters(gl, parity):
+    """density = 0 leaves the mesh layer as the frame; a dict of some parameters replaces
+    the scene's; without a mesh the opaque layer is the background at depth far."""
+    scene, prep, res, _ = parity("box_sphere")
+    none = gl.render_scene(scene, {"density": 0.0}, mesh=prep.mesh)
+    assert not none.smoke.any()
+    np.testing.assert_array_equal(none.frames, none.mesh)
+    np.testing.assert_array_equal(none.mesh, res.mesh)
+    brighter = gl.render_scene(scene, {"scao_ambient": 0.6}, mesh=prep.mesh)
+    assert (brighter.mesh >= res.mesh).all() and (brighter.mesh > res.mesh).any()
+    with pytest.raises(ValueError, match="unknown parameter"):
+        gl.render_scene(scene, {"densty": 0.1})
+    with pytest.raises(ValueError, match="softness"):
+        gl.render_scene(scene, {"softness": 0.0})
+
+    scene, _, res, _ = parity("smoke_only")
+    bg = np.asarray(scene.render.background, np.float32)
+    assert res.shadow_maps is None
+    assert (res.mesh == bg).all() and (res.depth == np.float32(scene.camera.far)).all()
+    assert set(res.seconds) >= {"particles", "shadow", "mesh", "smoke", "total"}
+
+
+def test_unavailable_is_one_line(monkeypatch):
+    import moderngl
+
+    from jsmoke.gl import _context
+
+    def fail(**kw):
+        raise Exception("eglInitialize failed\n(no display)")
+
+    monkeypatch.setattr(moderngl, "create_standalone_context", fail)
+    with pytest.raises(GLUnavailable) as e:
+        _context.create_context()
+    msg = str(e.value)
+    assert "\n" not in msg and "eglInitialize failed" in msg and "apt-get install" in msg
+    assert isinstance(e.value, RuntimeError)
+
+
+def test_gl_available_names_the_renderer(gl):
+    ok, info = gl_available()
+    assert ok and info == gl.info
