@@ -79,11 +79,15 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
         from .gl import GLRenderer
         t0 = time.perf_counter()
         with GLRenderer() as gl:
+            t1 = time.perf_counter()
+            # the first draw makes llvmpipe (or the driver) compile the shaders: time the
+            # second run, whole (upload, particle steps, passes, readback) over its frames
+            gl.render_scene(scene, params, frames=frames, views=(0,))
+            t2 = time.perf_counter()
             res = gl.render_scene(scene, params, frames=frames, views=(0,))
-        total = time.perf_counter() - t0
-        return res.frames, {"prepare": 0.0, "compile": res.seconds.get("setup", 0.0),
-                            "per_frame": (total - res.seconds.get("setup", 0.0)) / frames,
-                            "timed": frames}
+            t3 = time.perf_counter()
+        return res.frames, {"prepare": t1 - t0, "compile": (t2 - t1) - (t3 - t2),
+                            "per_frame": (t3 - t2) / frames, "timed": frames}
     import jax
 
     from ._render import prepare, render_jit
@@ -116,6 +120,36 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
                            "per_frame": float(np.median(times)), "timed": len(times)}
 
 
+def cmd_compare(args) -> int:
+    from ._compare import compare, format_table, jax_buffers
+    from ._io import check_writable, write_frames
+    from ._render import Params, prepare
+    from .gl import GLRenderer
+
+    scene, frames = _load(args)
+    diff = Path(args.diff)
+    check_writable(diff, 1)
+    params = Params.from_scene(scene)
+    t0 = time.perf_counter()
+    prep = prepare(scene, frames=frames)
+    jx = jax_buffers(scene, prep, params)
+    t1 = time.perf_counter()
+    with GLRenderer() as gl:
+        res = gl.render_scene(scene, params, frames=frames, mesh=prep.mesh)
+    t2 = time.perf_counter()
+    rows = compare(res, jx)
+    r = scene.render
+    print(f"{scene.path}: {frames} frame(s) x {len(scene.cameras)} camera(s) at "
+          f"{r.width}x{r.height}, {scene.smoke.count if scene.smoke else 0} particles; "
+          f"JAX {t1 - t0:.1f} s (with compile), GL {t2 - t1:.1f} s")
+    print(format_table(rows))
+    # the diff image: GL | JAX | 10 x |GL - JAX| of the first frame
+    a, b = res.frames[0], jx["frames"][0]
+    write_frames(diff, np.concatenate([a, b, 10.0 * np.abs(a - b)], axis=1))
+    print(f"wrote {diff} (GL | JAX | 10 x |difference|, frame 0)")
+    return 0 if all(row.ok for row in rows) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="jsmoke", description="Real-time smoke with external "
                                  "shadows and SCAO, in JAX, with a moderngl reference path.")
@@ -128,6 +162,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write the float linear-RGB frame(s), (H,W,3) or (F,H,W,3)")
     r.add_argument("--backend", choices=("jax", "gl"), default="jax")
     r.set_defaults(func=cmd_render)
+    c = sub.add_parser("compare", help="render both back ends and compare buffer by buffer")
+    _add_scene_args(c)
+    c.add_argument("--diff", default="jsmoke-diff.png",
+                   help="diff image GL | JAX | 10 x |difference| (default jsmoke-diff.png)")
+    c.set_defaults(func=cmd_compare)
+    from ._fit_cli import add_fit_parser
+    add_fit_parser(sub)
     return ap
 
 

@@ -19,10 +19,21 @@ import trimesh
 
 from jsmoke import _particles as P
 from jsmoke import load_scene
+from jsmoke._compare import (
+    DEPTH_FRACTION,
+    DEPTH_RTOL,
+    IMAGE_ATOL,
+    IMAGE_FRACTION,
+    IMAGE_PSNR_DB,
+    PARTICLE_ATOL,
+    jax_buffers,
+    psnr,
+    within,
+    within_rel,
+)
 from jsmoke._mesh import MeshPart, load_meshes
-from jsmoke._render import Params, prepare, render_jit, smoke_layer_jit
+from jsmoke._render import Params, prepare
 from jsmoke._scao import face_curvature, scao_scale, triangle_adjacency
-from jsmoke._shading import mesh_color
 from jsmoke.gl import GLRenderer, GLUnavailable, gl_available
 
 GL_OK, GL_WHY = gl_available()
@@ -32,23 +43,17 @@ pytestmark = [pytest.mark.gl,
 
 FAILURES = Path(__file__).resolve().parent.parent / "test-failures" / "gl"
 
-# --- tolerances, one per buffer --------------------------------------------------------
+# --- tolerances, one per buffer (the bars live in jsmoke._compare; why each is what it is:)
 # Particles: both back ends run the same float32 operations in the same order on the same
 # noise. llvmpipe's transform feedback matches a strict-IEEE numpy float32 step bit for bit;
 # XLA:CPU contracts p + v dt (and others) into FMAs, so ~1% of coordinates differ by an ulp
 # after one step, and the differences stay below 4e-7 after 30 steps.
-PARTICLE_ATOL = 1e-4
 # Shadow map and view depth: the same perspective-correct linear depth. Texels/pixels whose
 # centre lies within ~1/256 px of a silhouette edge may be covered in one back end and not
 # the other: llvmpipe snaps vertices to 8 sub-pixel bits and applies the top-left rule, the
 # JAX rasteriser tests the exact centre with a 2^-20 tolerance (see _raster.py).
-DEPTH_RTOL = 1e-3
-DEPTH_FRACTION = 0.99
 # Images (linear RGB, unclamped; PSNR with peak 1): the same edge pixels take the other
 # face's shading (a different flat SCAO x, a different PCF tap at a shadow-map edge).
-IMAGE_PSNR_DB = 40.0
-IMAGE_ATOL = 2.0 / 255.0
-IMAGE_FRACTION = 0.99
 # SCAO's x = lambda H_f from the geometry shader vs _scao.face_curvature (float64): Mesa's
 # GLSL atan has a relative error of up to 2e-5 (measured: 350 ulp), and one edge's term
 # l beta lambda / (4 A) reaches ~3 on the figure's folds while their sum is small, so the
@@ -240,22 +245,6 @@ def _load(scene_dir, name):
 # --- metrics and failure output -------------------------------------------------------
 
 
-def psnr(a, b) -> float:
-    mse = float(np.mean((np.asarray(a, np.float64) - b) ** 2))
-    return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
-
-
-def within(a, b, atol) -> float:
-    """Fraction of pixels whose largest channel error is <= atol."""
-    d = np.abs(np.asarray(a, np.float64) - b)
-    return float(np.mean((d.max(-1) if d.ndim == 3 else d) <= atol))
-
-
-def within_rel(a, b, rtol) -> float:
-    d = np.abs(np.asarray(a, np.float64) - b)
-    return float(np.mean(d <= rtol * np.abs(np.asarray(b, np.float64))))
-
-
 def _dump(tag, a, b):
     FAILURES.mkdir(parents=True, exist_ok=True)
     np.savez(FAILURES / f"{tag}.npz", gl=a, jax=b)
@@ -301,25 +290,7 @@ def parity(gl, scene_dir):
             prep = prepare(scene)
             params = Params.from_scene(scene)
             res = gl.render_scene(scene, params, mesh=prep.mesh)
-            jx = dict(frames=[], smoke=[], mesh=[], depth=[], shadow=[])
-            for k in range(prep.count):
-                fr = prep.frame(k)
-                jx["frames"].append(np.asarray(render_jit(params, fr, prep.cfg)))
-                if prep.cfg.has_smoke:
-                    jx["smoke"].append(np.asarray(smoke_layer_jit(params, fr, prep.cfg)))
-                if prep.cfg.has_mesh:
-                    jx["mesh"].append(np.asarray(mesh_color(
-                        fr.mesh, params.scao_ambient, params.scao_gain, params.scao_ridge)))
-                    jx["depth"].append(np.asarray(fr.mesh.depth))
-                if prep.cfg.has_shadow:
-                    jx["shadow"].append(np.asarray(fr.shadow_map))
-            if scene.smoke is not None:
-                r = scene.render
-                consts = P.make_consts(scene.smoke, r.dt)
-                noise = P.draw_noise(scene.smoke, r)
-                jx["particles"] = np.asarray(P.simulate_jit(
-                    consts, noise, warmup=r.warmup_steps, steps_per_frame=r.steps_per_frame,
-                    frames=r.frames).pos)
+            jx = jax_buffers(scene, prep, params)
             assert res.frame_index == prep.frame_index and res.view_index == prep.view_index
             assert res.frames.shape[0] == prep.count == scene.render.frames * len(scene.cameras)
             assert res.steps == prep.steps
@@ -339,10 +310,10 @@ def test_parity_particles(parity, name):
 @pytest.mark.parametrize("name", [n for n in SCENES if n != "smoke_only"])
 def test_parity_shadow_map(parity, name):
     _, prep, res, jx = parity(name)
+    assert res.shadow_maps.shape == jx["shadow"].shape
     assert res.shadow_maps.shape[0] == len(prep.steps)
-    for k in range(prep.count):
-        f = prep.frame_index[k]
-        check_depth(f"{name}_shadow_f{f}", res.shadow_maps[f], jx["shadow"][k])
+    for f in range(len(prep.steps)):
+        check_depth(f"{name}_shadow_f{f}", res.shadow_maps[f], jx["shadow"][f])
 
 
 @pytest.mark.parametrize("name", [n for n in SCENES if n != "smoke_only"])
