@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _fragcache
 from . import _particles as P
 from ._camera import View, make_view
 from ._mesh import SceneMesh, load_meshes
@@ -80,6 +81,7 @@ class RenderConfig:
     has_smoke: bool
     has_shadow: bool
     buckets: tuple = ()   # ((B, capacity), ...): splat patch size and particle slots per class
+    cached: bool = False  # the smoke's fragments are cached (see _fragcache)
 
 
 class SmokeFrame(NamedTuple):
@@ -89,12 +91,15 @@ class SmokeFrame(NamedTuple):
     pos [M, 3] world; radius [M] billboard half-size (scene units); fade [M] life fade f(a);
     order [M] int32 index of the particle in the system (-1 for padding); coverage_sum
     [H, W] sum over fragments of kappa*f*phi (alpha / density), which the ambient part of
-    the smoke's colour needs and no parameter but density scales."""
+    the smoke's colour needs and no parameter but density scales. cache, lit_outside: the
+    fragment cache (see `_fragcache`), when `RenderConfig.cached`."""
     pos: jax.Array
     radius: jax.Array
     fade: jax.Array
     order: jax.Array
     coverage_sum: jax.Array
+    cache: tuple | None = None
+    lit_outside: jax.Array | None = None
 
 
 class FrameData(NamedTuple):
@@ -337,10 +342,29 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
                                  cfg.soft_fade_distance)
             smoke = SmokeFrame(pos, rad, fade, order, cov)
         items.append(FrameData(cv, lviews[f], intensity, layer, smaps[f], smoke))
+    if cfg.has_shadow and cfg.has_smoke:
+        items, cfg = _with_fragment_cache(items, cfg, r.fragment_cache_mb)
     fidx = tuple(f for f, _ in pairs)
     vidx = tuple(v for _, v in pairs)
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *items)
     return Prepared(scene, cfg, stacked, fidx, vidx, mesh, steps, lpos)
+
+
+def _with_fragment_cache(items, cfg: RenderConfig, budget_mb: float):
+    """Attach the fragment cache to every item when its estimate fits the budget."""
+    args = lambda fr: (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
+                       cfg.buckets, fr.smoke.pos, fr.smoke.radius, fr.smoke.fade, fr.mesh.depth,
+                       cfg.soft_fade_distance, cfg.shadow_mode)
+    counts = [int(_fragcache.count_jit(*args(fr))) for fr in items]
+    capacity = max(-(-max(counts) // 1024) * 1024, 1024)
+    mb = len(items) * capacity * _fragcache.bytes_per_fragment(cfg.shadow_mode) / 2**20
+    if mb > budget_mb:
+        return items, cfg
+    out = []
+    for fr in items:
+        cache, lit_outside = _fragcache.build_jit(*args(fr), capacity=capacity)
+        out.append(fr._replace(smoke=fr.smoke._replace(cache=cache, lit_outside=lit_outside)))
+    return out, replace(cfg, cached=True)
 
 
 # --- what the solver calls ----------------------------------------------------------------
@@ -350,7 +374,10 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     density * rho_s * (A_s * sum(kappa f phi) + I_L * sum(kappa f phi lit))."""
     sm = frame.smoke
     cov_sum = sm.coverage_sum
-    if cfg.has_shadow:
+    if cfg.cached:
+        lit_sum = _fragcache.lit_sum(sm.cache, sm.lit_outside, params.softness, cfg.width,
+                                     cfg.height)
+    elif cfg.has_shadow:
         taps = lambda x: shadow_taps(frame.light_view, frame.shadow_map, x)
         if cfg.shadow_mode == "pixel":
             weight = lambda pt, sl: soft_lit(taps(pt.world), cfg.bias, params.softness)

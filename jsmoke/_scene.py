@@ -90,6 +90,7 @@ class RenderSettings:
     warmup_steps: int = 0
     seed: int = 0
     steps_per_frame: int = 1
+    fragment_cache_mb: float = 1024.0
 
 
 @dataclass(frozen=True)
@@ -204,7 +205,8 @@ _KINDS: dict[type, dict[str, Any]] = {
         width=Int(positive=True), height=Int(positive=True), background=V3(nonneg=True),
         splat_bound=Int(positive=True), shadow_mode=S("pixel", "center"),
         scao_mode=S("flat", "smooth"), frames=Int(positive=True), dt=F(positive=True),
-        warmup_steps=Int(nonneg=True), seed=Int(nonneg=True), steps_per_frame=Int(positive=True)),
+        warmup_steps=Int(nonneg=True), seed=Int(nonneg=True), steps_per_frame=Int(positive=True),
+        fragment_cache_mb=F(nonneg=True)),
     CameraSettings: dict(eye=V3(), target=V3(), up=V3(), fov_deg=F(positive=True),
                          near=F(positive=True), far=F(positive=True)),
     Orbit: dict(center=V3(), radius=F(nonneg=True), height=F(), angular_speed=F()),

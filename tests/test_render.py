@@ -107,3 +107,22 @@ def test_params_validation():
     with pytest.raises(ValueError, match="unknown parameter"):
         Params.make(density=1, softness=1, smoke_ambient=1, scao_ambient=1, scao_gain=1,
                     scao_ridge=1, colour=1)
+
+
+@pytest.mark.parametrize("mode", ["pixel", "center"])
+def test_fragment_cache_equals_direct_path(mode):
+    over = SMALL + [f"render.shadow_mode={mode}"]
+    cached = jsmoke.load_scene(None, over)
+    direct = jsmoke.load_scene(None, over + ["render.fragment_cache_mb=0"])
+    pc, pd = jsmoke.prepare(cached), jsmoke.prepare(direct)
+    assert pc.cfg.cached and not pd.cfg.cached
+    p = Params.from_scene(cached)
+    for soft in (p.softness, p.softness * 0.1):
+        q = p._replace(softness=soft)
+        a = np.asarray(smoke_layer(q, pc.frame(0), pc.cfg))
+        b = np.asarray(smoke_layer(q, pd.frame(0), pd.cfg))
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    # and their gradients with respect to softness agree
+    g = lambda prep: jax.grad(lambda s: jnp.sum(smoke_layer(p._replace(softness=s), prep.frame(0),
+                                                            prep.cfg)))(p.softness)
+    np.testing.assert_allclose(float(g(pc)), float(g(pd)), rtol=1e-3)

@@ -1,0 +1,121 @@
+"""The smoke's fragments, cached: everything of the external shadow that the fit does not
+change, computed once per frame so that a solver step only evaluates sigmoids and one sum.
+
+For a fragment, lit = sum_i b_i sigma((z_i + bias - z_w) / softness): the bilinear weights
+b_i, the stored depths z_i and the fragment's light depth z_w do not depend on any fitted
+parameter, nor does its coverage kappa f phi. So `build` keeps, for every fragment that can
+contribute (coverage > 0; the square patches are mostly empty corners and padding), its
+pixel and, in `pixel` mode, (cov * b_i, z_i + bias - z_w) for the 4 taps; fragments outside
+the light's frustum (lit = 1) go into a fixed image instead. In `center` mode each particle
+keeps its 4 taps and each fragment its coverage and particle.
+
+Fragments are sorted by pixel, which the scatter-add can exploit. This trades memory (36
+bytes a live fragment in pixel mode, 12 in center mode) for the projection and the 4
+gathers per fragment per step, which dominate on a CPU; `prepare` uses it when the
+estimate fits `render.fragment_cache_mb`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._shadow import shadow_taps
+from ._splat import coverage, patches
+
+
+class FragmentCache(NamedTuple):
+    """C live fragments (padded to a static capacity with index = H*W, weight 0).
+
+    index [C] int32 flat pixel, sorted. pixel mode: weight [C, 4] cov*b_i, margin [C, 4]
+    z_i + bias - z_w (scene units); particle, taps, inside None. center mode: weight [C]
+    cov; particle [C] int32; margin [M, 4], taps [M, 4] b_i and inside [M] bool per
+    particle (a particle outside the light's frustum is lit)."""
+    index: jax.Array
+    weight: jax.Array
+    margin: jax.Array
+    particle: jax.Array | None = None
+    taps: jax.Array | None = None
+    inside: jax.Array | None = None
+
+
+def bytes_per_fragment(mode: str) -> int:
+    return 4 + (32 if mode == "pixel" else 8)
+
+
+def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
+               depth, fade_distance, mode):
+    """All patch fragments, flat: (index, cov, weight4, margin4, particle, outside)."""
+    idx, cov, w4, m4, part, outside = [], [], [], [], [], []
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(view, width, height, bound, pos[sl], radius[sl])
+        c = coverage(pt, fade[sl], depth, fade_distance)
+        idx.append(pt.index.reshape(-1))
+        cov.append(c.reshape(-1))
+        part.append(jnp.broadcast_to(jnp.arange(start, start + cap, dtype=jnp.int32)
+                                     [:, None, None], c.shape).reshape(-1))
+        if mode == "pixel":
+            t = shadow_taps(light_view, shadow_map, pt.world)
+            ins = t.inside[..., None]
+            w4.append(jnp.where(ins, c[..., None] * t.weights, 0.0).reshape(-1, 4))
+            m4.append(jnp.where(ins, t.depths + bias - t.z[..., None], 0.0).reshape(-1, 4))
+            outside.append(jnp.where(t.inside, 0.0, c).reshape(-1))
+        start += cap
+    cat = lambda xs: jnp.concatenate(xs) if xs else None
+    return cat(idx), cat(cov), cat(w4), cat(m4), cat(part), cat(outside)
+
+
+def count(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
+          fade_distance, mode):
+    """Number of live fragments (coverage > 0) of one frame."""
+    _, cov, *_ = _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos,
+                            radius, fade, depth, fade_distance, mode)
+    return jnp.sum(cov > 0)
+
+
+def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
+          fade_distance, mode, capacity):
+    """-> (FragmentCache with `capacity` slots, lit_outside [H, W]: the coverage of pixel-mode
+    fragments outside the light's frustum, whose lit is 1 whatever the softness)."""
+    idx, cov, w4, m4, part, outside = _fragments(
+        view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
+        fade_distance, mode)
+    hw = width * height
+    lit_outside = jnp.zeros(hw, cov.dtype)
+    if mode == "pixel":
+        lit_outside = lit_outside.at[idx].add(outside, mode="drop")
+    live = cov > 0
+    key = jnp.where(live, idx, hw)
+    order = jnp.argsort(key, stable=True)[:capacity]
+    keep = live[order]
+    index = jnp.where(keep, idx[order], hw)
+    if mode == "pixel":
+        cache = FragmentCache(index, jnp.where(keep[:, None], w4[order], 0.0),
+                              jnp.where(keep[:, None], m4[order], 0.0))
+    else:
+        t = shadow_taps(light_view, shadow_map, pos)
+        cache = FragmentCache(index, jnp.where(keep, cov[order], 0.0), t.depths + bias -
+                              t.z[:, None], part[order], t.weights, t.inside)
+    return cache, lit_outside.reshape(height, width)
+
+
+_STATIC = ("width", "height", "buckets", "mode")
+count_jit = jax.jit(count, static_argnames=_STATIC)
+build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity",))
+
+
+def lit_sum(cache: FragmentCache, lit_outside, softness, width, height):
+    """sum over fragments of kappa f phi lit, [H, W], from the cache."""
+    if cache.taps is None:          # pixel mode
+        val = jnp.sum(cache.weight * jax.nn.sigmoid(cache.margin / softness), -1)
+    else:
+        lit = jnp.sum(cache.taps * jax.nn.sigmoid(cache.margin / softness), -1)
+        lit = jnp.where(cache.inside, lit, 1.0)
+        val = cache.weight * lit[cache.particle]
+    out = jnp.zeros(width * height, val.dtype).at[cache.index].add(
+        val, mode="drop", indices_are_sorted=True)
+    return lit_outside + out.reshape(height, width)
