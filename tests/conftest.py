@@ -1,10 +1,5 @@
-import os
-
-# Tests are small; keep XLA from spreading one test over threads it then waits on.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
-
-import jax  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import pytest
 
 
 @pytest.fixture

@@ -1,0 +1,339 @@
+"""Fitting (jsmoke._fit, `jsmoke fit`): recovery from JAX and GL targets, multi-frame and
+multi-view fits, identifiability, one compile per scene shape, failures that say how.
+
+GL tests skip with the reason when no OpenGL context can be made, except under CI=true,
+where that fails them.
+"""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jsmoke._cli import main
+from jsmoke._fit import SINGULAR_RTOL, TRACE_COUNT, FitError, fit, perturbed, render_params
+from jsmoke._render import prepare
+from jsmoke._scene import PARAM_NAMES, load_scene
+
+SCENES = Path(__file__).resolve().parent / "scenes"
+
+# Recovery bars (issue 4). JAX targets are the model itself: only float32 rounding is left
+# (the fits below reach ~1e-6), so 0.1% is the bar with room.
+JAX_RTOL = 1e-3
+# GL targets: the reference back end, with its own rasterisation and depth precision.
+GL_RTOL = 1e-2
+MAX_STEPS = 50
+# Every parameter starts 50% off the truth, alternately high and low, and the other way.
+STARTS = ((1.5, 0.5, 1.5, 0.5, 1.5, 0.5), (0.5, 1.5, 0.5, 1.5, 0.5, 1.5))
+
+# The default scene at test size. 96 px, not 48: at 48 x 48 two silhouette pixels (of 2304;
+# rows 33, columns 6 and 38: figure vs floor, torus vs floor) are covered by different
+# meshes in GL and JAX, differ by up to 0.64, and alone pull scao_ridge 21% off; at 96 px
+# such pixels weigh less and the GL fit is within 0.4%.
+DEFAULT_SMALL = ["render.width=96", "render.height=96", "smoke.per_slot=24",
+                 "light.shadow_map_size=64", "render.splat_bound=24"]
+# The orbiting light of the thesis; 10 steps between frames so the two frames differ.
+ORBIT = ["light.orbit={center=[0.0, 0.0, -0.7], radius=3.0, height=2.0, angular_speed=0.8}",
+         "render.frames=2", "render.steps_per_frame=10"]
+
+IN_CI = os.environ.get("CI", "").lower() == "true"
+
+
+def truth_of(scene) -> dict:
+    return {k: getattr(scene.params, k) for k in PARAM_NAMES}
+
+
+class Case:
+    """A prepared scene and its truth (module-scoped fixtures: prepare once)."""
+
+    def __init__(self, path, overrides=()):
+        self.scene = load_scene(path, list(overrides))
+        self.prepared = prepare(self.scene)
+        self.truth = truth_of(self.scene)
+        self._jax = None
+
+    @property
+    def jax_targets(self):
+        if self._jax is None:
+            self._jax = render_params(self.prepared, self.truth)
+        return self._jax
+
+    def gl_targets(self):
+        try:
+            from jsmoke.gl import GLRenderer, gl_available
+            ok, why = gl_available()
+        except ImportError as e:
+            ok, why = False, f"jsmoke.gl cannot be imported: {e}"
+        if not ok:
+            (pytest.fail if IN_CI else pytest.skip)(f"no OpenGL context: {why}")
+        views = tuple(range(len(self.scene.cameras)))
+        with GLRenderer() as gl:
+            res = gl.render_scene(self.scene, self.truth, frames=self.scene.render.frames,
+                                  views=views)
+        frames = np.asarray(res.frames, np.float32)
+        assert frames.shape == self.jax_targets.shape
+        return frames
+
+
+@pytest.fixture(scope="module")
+def default_case():
+    return Case(None, DEFAULT_SMALL)
+
+
+@pytest.fixture(scope="module")
+def softness_case():
+    return Case(SCENES / "fit_softness.toml")
+
+
+@pytest.fixture(scope="module")
+def orbit_case():
+    return Case(SCENES / "fit_softness.toml", ORBIT)
+
+
+@pytest.fixture(scope="module")
+def two_views_case():
+    return Case(SCENES / "fit_two_views.toml")
+
+
+@pytest.fixture(scope="module")
+def smoke_only_case():
+    return Case(SCENES / "fit_smoke_only.toml")
+
+
+def assert_recovered(res, rtol, names=PARAM_NAMES):
+    assert res.converged, res.failure
+    assert res.num_steps <= MAX_STEPS
+    err = res.relative_error
+    assert set(err) == set(names)
+    bad = {k: v for k, v in err.items() if not v < rtol}
+    assert not bad, f"relative errors above {rtol}: {bad} ({res.summary()})"
+
+
+def fit_from(case, targets, factors, **kw):
+    init = perturbed(case.truth, PARAM_NAMES, factors)
+    return fit(case.prepared, targets, PARAM_NAMES, init, case.truth, max_steps=MAX_STEPS, **kw)
+
+
+# --- recovery --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("factors", STARTS)
+def test_default_scene_jax_targets(default_case, factors):
+    # In the default scene the smoke lies ~2.6 units behind the figure in light depth, so
+    # sigma((z_i + bias - z) / softness) is saturated (0 or 1) at every fragment: softness
+    # does not reach the image. It must be named and frozen, and the rest recovered.
+    res = fit_from(default_case, default_case.jax_targets, factors, auto_freeze=True)
+    assert res.auto_frozen == ("softness",)
+    assert "softness" in res.first_pass["unidentifiable"]
+    assert res.identifiability["auto_frozen"] == ["softness"]
+    assert_recovered(res, JAX_RTOL, [n for n in PARAM_NAMES if n != "softness"])
+
+
+@pytest.mark.parametrize("case", ["softness_case", "orbit_case", "two_views_case"])
+@pytest.mark.parametrize("factors", STARTS)
+def test_jax_targets_recovered(case, factors, request):
+    c = request.getfixturevalue(case)
+    res = fit_from(c, c.jax_targets, factors)
+    assert not res.identifiability["unidentifiable"]
+    assert_recovered(res, JAX_RTOL)
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("case", ["default_case", "softness_case", "orbit_case",
+                                  "two_views_case"])
+def test_gl_targets_recovered(case, request):
+    c = request.getfixturevalue(case)
+    targets = c.gl_targets()
+    for factors in STARTS:
+        res = fit_from(c, targets, factors, auto_freeze=case == "default_case")
+        names = [n for n in PARAM_NAMES if n not in res.auto_frozen]
+        assert_recovered(res, GL_RTOL, names)
+
+
+def test_multi_frame_and_multi_view_stack_all_images(orbit_case, two_views_case):
+    assert orbit_case.prepared.frame_index == (0, 1)
+    assert two_views_case.prepared.view_index == (0, 1)
+    for c in (orbit_case, two_views_case):
+        t = c.jax_targets
+        assert t.shape[0] == 2 and np.abs(t[0] - t[1]).max() > 0.05  # two different images
+
+
+# --- identifiability -------------------------------------------------------------------------
+
+def test_unidentifiable_parameters_are_named(smoke_only_case):
+    c = smoke_only_case
+    res = fit_from(c, c.jax_targets, STARTS[0])
+    ident = res.identifiability
+    # no mesh: the SCAO constants and softness have exactly zero Jacobian columns
+    for n in ("softness", "scao_ambient", "scao_gain", "scao_ridge"):
+        assert n in ident["unidentifiable"]
+        assert ident["column_norms"][n] == 0.0
+        assert "do not depend" in ident["reasons"][n]
+    # white light, lit = 1: smoke = density * albedo * (A_s + 1) * coverage, one direction
+    ratios = ident["singular_value_ratios"]
+    assert sum(r < SINGULAR_RTOL for r in ratios) == 5
+    assert "smoke_ambient" in ident["unidentifiable"]
+    assert "density" in ident["reasons"]["smoke_ambient"]
+    assert "density" not in ident["unidentifiable"]
+
+
+def test_auto_freeze_refits_with_unidentifiable_frozen(smoke_only_case):
+    c = smoke_only_case
+    res = fit_from(c, c.jax_targets, STARTS[0], auto_freeze=True)
+    assert res.converged, res.failure
+    assert set(res.auto_frozen) == {"softness", "smoke_ambient", "scao_ambient", "scao_gain",
+                                    "scao_ridge"}
+    assert res.fitted == ("density",)
+    for n in res.auto_frozen:
+        assert res.params_fit[n] == res.params_init[n]
+    # density now absorbs the frozen A_s: density * (A_s + 1) is what the images fix
+    a0, a1 = c.truth["smoke_ambient"], res.params_fit["smoke_ambient"]
+    want = c.truth["density"] * (a0 + 1.0) / (a1 + 1.0)
+    assert abs(res.params_fit["density"] / want - 1.0) < JAX_RTOL
+    rep = res.to_report()
+    assert rep["auto_frozen"] == list(res.auto_frozen)
+    assert rep["first_pass"]["fitted"] == list(PARAM_NAMES)
+
+
+# --- compile once ----------------------------------------------------------------------------
+
+def test_new_target_and_start_do_not_recompile(softness_case):
+    c = softness_case
+    fit_from(c, c.jax_targets, STARTS[0])     # compiled here or by an earlier test
+    before = dict(TRACE_COUNT)
+    other = dict(c.truth, density=0.07, softness=0.1, scao_gain=2.0)
+    targets = render_params(c.prepared, other)
+    init = perturbed(other, PARAM_NAMES, STARTS[1])
+    res = fit(c.prepared, targets, PARAM_NAMES, init, other, max_steps=MAX_STEPS)
+    assert TRACE_COUNT == before
+    assert res.seconds_compile == 0.0
+    assert_recovered(res, JAX_RTOL)
+    # max_steps is traced too: a short fit reuses the same executable
+    fit(c.prepared, targets, PARAM_NAMES, init, other, max_steps=3)
+    assert TRACE_COUNT == before
+
+
+# --- failures --------------------------------------------------------------------------------
+
+def test_max_steps_failure_says_how(softness_case):
+    c = softness_case
+    steps = []
+    res = fit(c.prepared, c.jax_targets, PARAM_NAMES, perturbed(c.truth, PARAM_NAMES, STARTS[0]),
+              c.truth, max_steps=2, progress=lambda k, loss, du: steps.append((k, loss, du)))
+    assert not res.converged
+    assert res.result == "nonlinear_max_steps_reached"
+    assert res.failure.startswith("max steps reached (2)")
+    assert res.num_steps == 2 and len(res.history) == 3 and len(res.trajectory) == 3
+    assert [k for k, _, _ in steps] == [1, 2]
+    assert steps[-1][1] == pytest.approx(res.history[-1])
+
+
+def test_non_finite_start_fails_as_non_finite(softness_case):
+    c = softness_case
+    init = dict(c.truth, density=1e30)   # the loss overflows float32
+    res = fit(c.prepared, c.jax_targets, PARAM_NAMES, init, c.truth, max_steps=MAX_STEPS)
+    assert not res.converged
+    assert res.result == "nonfinite"
+    assert "non-finite" in res.failure
+
+
+@pytest.mark.parametrize("solver", ["gn", "dogleg", "bfgs", "nelder-mead"])
+def test_other_solvers(smoke_only_case, solver):
+    c = smoke_only_case
+    init = dict(c.truth, density=1.5 * c.truth["density"])
+    res = fit(c.prepared, c.jax_targets, ("density",), init, c.truth, solver=solver,
+              max_steps=200)
+    assert res.solver == solver
+    assert res.converged, res.failure
+    assert res.relative_error["density"] < JAX_RTOL
+
+
+def test_bad_inputs_are_one_line_errors(smoke_only_case):
+    c = smoke_only_case
+    t = c.jax_targets
+    cases = [
+        (dict(names=("bogus",)), "unknown parameter 'bogus'"),
+        (dict(names=("density", "density")), "named twice"),
+        (dict(init={"softness": 0.0}), "softness must be > 0"),
+        (dict(init={"density": float("nan")}), "must be finite"),
+        (dict(init={"density": 0.0}), "cannot fit density from 0"),
+        (dict(solver="adam"), "unknown solver 'adam'"),
+        (dict(targets=t[:, :40]), "expected shape (1, 48, 48, 3)"),
+        (dict(max_steps=0), "max_steps must be >= 1"),
+    ]
+    for kw, msg in cases:
+        args = dict(targets=t, names=("density",), init=None, solver="lm", max_steps=5)
+        args.update(kw)
+        with pytest.raises(FitError) as e:
+            fit(c.prepared, args["targets"], args["names"], args["init"], None,
+                solver=args["solver"], max_steps=args["max_steps"])
+        assert msg in str(e.value) and "\n" not in str(e.value), (kw, str(e.value))
+
+
+# --- the command line ------------------------------------------------------------------------
+
+def test_cli_fit_writes_report_and_pictures(tmp_path, capsys, softness_case):
+    report = tmp_path / "report.json"
+    rc = main(["fit", str(SCENES / "fit_softness.toml"), "--target-backend", "jax",
+               "--report", str(report), "--out", str(tmp_path / "out")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "step   1" in out and "loss" in out and "|du|" in out
+    rep = json.loads(report.read_text(), parse_constant=lambda s: pytest.fail(f"JSON has {s}"))
+    for key in ("params_true", "params_init", "params_fit", "relative_error", "converged",
+                "result", "num_steps", "loss_init", "loss_final", "seconds_compile",
+                "seconds_solve", "solver", "history", "identifiability"):
+        assert key in rep, key
+    assert rep["converged"] and rep["result"] == "successful" and rep["solver"] == "lm"
+    assert rep["params_init"]["density"] == pytest.approx(1.5 * rep["params_true"]["density"])
+    assert max(rep["relative_error"].values()) < JAX_RTOL
+    assert len(rep["history"]) == rep["num_steps"] + 1
+    assert set(rep["identifiability"]) >= {"singular_values", "column_norms", "unidentifiable",
+                                           "frozen"}
+    import imageio.v3 as iio
+    panel = iio.imread(tmp_path / "out" / "panel.png")
+    assert panel.shape[1] == 4 * panel.shape[0]    # target | start | fit | diff, one row
+    assert (tmp_path / "out" / "loss.png").stat().st_size > 0
+
+
+def test_cli_failed_fit_exits_1(tmp_path, capsys):
+    rc = main(["fit", str(SCENES / "fit_smoke_only.toml"), "--target-backend", "jax",
+               "--params", "density", "--max-steps", "1", "-q",
+               "--report", str(tmp_path / "r.json")])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert "fit failed: max steps reached (1)" in err
+    assert json.loads((tmp_path / "r.json").read_text())["converged"] is False
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["--init", "softness=0"], "softness must be > 0"),
+    (["--init", "softness=-1"], "softness must be > 0"),
+    (["--init", "bogus=1"], "unknown parameter 'bogus'"),
+    (["--init", "density=nan"], "must be finite"),
+    (["--init", "density=inf"], "must be finite"),
+    (["--init", "density"], "expected name=value"),
+    (["--params", "density,bogus"], "unknown parameter 'bogus'"),
+    (["--report", "r.txt"], "must be a .json file"),
+    (["--max-steps", "0"], "--max-steps must be >= 1"),
+])
+def test_cli_user_errors_exit_2(argv, msg, capsys):
+    rc = main(["fit", str(SCENES / "fit_smoke_only.toml"), "--target-backend", "jax"] + argv)
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and msg in err, err
+
+
+def test_cli_wrong_target_shape(tmp_path, capsys):
+    bad = tmp_path / "t.npy"
+    np.save(bad, np.zeros((40, 48, 3), np.float32))
+    rc = main(["fit", str(SCENES / "fit_smoke_only.toml"), "--target", str(bad)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1
+    assert "expected 48x48 images" in err and "(40, 48, 3)" in err
+    two = tmp_path / "two.npy"
+    np.save(two, np.zeros((2, 48, 48, 3), np.float32))
+    rc = main(["fit", str(SCENES / "fit_smoke_only.toml"), "--target", str(two), "--frames", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "expected 1 image(s)" in err and "got 2" in err
