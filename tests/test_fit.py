@@ -120,10 +120,18 @@ def fit_from(case, targets, factors, **kw):
 
 @pytest.mark.parametrize("factors", STARTS)
 def test_default_scene_jax_targets(default_case, factors):
-    # In the default scene the smoke lies ~2.6 units behind the figure in light depth, so
-    # sigma((z_i + bias - z) / softness) is saturated (0 or 1) at every fragment: softness
-    # does not reach the image. It must be named and frozen, and the rest recovered.
     res = fit_from(default_case, default_case.jax_targets, factors, auto_freeze=True)
+    assert res.auto_frozen == ()
+    assert_recovered(res, JAX_RTOL)
+
+
+def test_saturated_soft_weight_leaves_softness_unidentifiable():
+    # The default scene with a hard-ish softness (0.04 units): the smoke lies ~2.6 units
+    # behind the figure in light depth, so sigma((z_i + bias - z) / softness) is saturated
+    # (0 or 1) at every fragment and softness does not reach the image. It must be named and
+    # frozen, and the rest recovered.
+    case = Case(None, DEFAULT_SMALL + ["params.softness=0.04"])
+    res = fit_from(case, case.jax_targets, STARTS[0], auto_freeze=True)
     assert res.auto_frozen == ("softness",)
     assert "softness" in res.first_pass["unidentifiable"]
     assert res.identifiability["auto_frozen"] == ["softness"]
@@ -146,9 +154,9 @@ def test_gl_targets_recovered(case, request):
     c = request.getfixturevalue(case)
     targets = c.gl_targets()
     for factors in STARTS:
-        res = fit_from(c, targets, factors, auto_freeze=case == "default_case")
-        names = [n for n in PARAM_NAMES if n not in res.auto_frozen]
-        assert_recovered(res, GL_RTOL, names)
+        res = fit_from(c, targets, factors)
+        assert not res.identifiability["unidentifiable"]
+        assert_recovered(res, GL_RTOL)
 
 
 def test_multi_frame_and_multi_view_stack_all_images(orbit_case, two_views_case):
