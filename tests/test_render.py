@@ -48,7 +48,8 @@ def test_bucketed_splat_equals_one_class(prepared):
 def test_figure_shadow_falls_through_smoke_and_on_wall(prepared):
     scene, prep = prepared
     fr, cfg = prep.frame(0), prep.cfg
-    p = Params.from_scene(scene)
+    # a hard-ish shadow (the scene's own softness, 0.6, lets light into the shadow's core)
+    p = Params.from_scene(scene)._replace(softness=jnp.float32(0.04))
     smoke = np.asarray(smoke_layer(p, fr, cfg))
     cov = np.asarray(fr.smoke.coverage_sum)
     # lit fraction of the smoke, per pixel: (smoke / (density rho_s) - A_s cov) / (I_L cov)
