@@ -150,6 +150,36 @@ def cmd_compare(args) -> int:
     return 0 if all(row.ok for row in rows) else 1
 
 
+def cmd_bench(args) -> int:
+    import jax
+
+    from . import _bench as B
+
+    out = Path(args.out)
+    gpu = jax.default_backend() == "gpu"
+    tag = "gpu" if gpu else "cpu"
+    print(f"bench on {jax.devices()[0].device_kind} ({tag}); writing {out}/")
+    rows = B.run_sweep(out, gpu=gpu, quick=args.quick, repeats=args.repeats,
+                       with_gl=not args.no_gl)
+    raster = B.bench_raster(size=128 if args.quick else 512, repeats=args.repeats)
+    print(f"G-buffer + shadow map: {raster}")
+    over = ["render.width=64", "render.height=64", "smoke.per_slot=16",
+            "render.splat_bound=24"] if args.quick else \
+        (["render.width=512", "render.height=512", "smoke.per_slot=7282",
+          "render.splat_bound=96"] if gpu else [])
+    fit = B.fit_seconds(None, over)
+    print(f"fit: {fit}")
+    if not args.no_solvers:
+        B.run_solvers(out, None, over if args.quick else ["render.width=96", "render.height=96",
+                      "smoke.per_slot=24", "render.splat_bound=24"], tag=tag)
+    lines = B.targets_report(rows, raster, fit, gpu)
+    import json
+    (out / f"summary_{tag}.json").write_text(json.dumps(
+        dict(device=rows[0].device, raster=raster, fit=fit, targets=lines), indent=2))
+    print("\n".join(["targets:"] + ["  " + x for x in lines]))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="jsmoke", description="Real-time smoke with external "
                                  "shadows and SCAO, in JAX, with a moderngl reference path.")
@@ -167,6 +197,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--diff", default="jsmoke-diff.png",
                    help="diff image GL | JAX | 10 x |difference| (default jsmoke-diff.png)")
     c.set_defaults(func=cmd_compare)
+    b = sub.add_parser("bench", help="speed against accuracy: sweeps, charts, speed targets")
+    b.add_argument("--out", default="bench-out", help="folder for CSV, charts and summary")
+    b.add_argument("--quick", action="store_true", help="tiny settings (a smoke test)")
+    b.add_argument("--repeats", type=int, default=10)
+    b.add_argument("--no-gl", action="store_true", help="skip the GL back end")
+    b.add_argument("--no-solvers", action="store_true", help="skip the per-solver fit chart")
+    b.set_defaults(func=cmd_bench)
     from ._fit_cli import add_fit_parser
     add_fit_parser(sub)
     return ap
