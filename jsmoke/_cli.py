@@ -57,9 +57,7 @@ def cmd_render(args) -> int:
     out = Path(args.output) if args.output else Path("jsmoke.png" if frames == 1 else "jsmoke.gif")
     check_writable(out, frames)
     if args.raw:
-        if Path(args.raw).suffix.lower() != ".npy":
-            raise UserError(f"--raw {args.raw}: must be a .npy file")
-        check_writable(Path(args.raw).with_suffix(".png"), 1)
+        check_writable(args.raw, frames, kinds=(".npy",))
     params = Params.from_scene(scene)
     imgs, stats = render_frames(scene, params, frames, args.backend, progress=tqdm)
     write_frames(out, imgs, fps=1.0 / (scene.render.dt * scene.render.steps_per_frame))
@@ -69,12 +67,16 @@ def cmd_render(args) -> int:
     print(f"{args.backend}: {frames} frame(s) at {r.width}x{r.height}, "
           f"{scene.smoke.count if scene.smoke else 0} particles; prepare {stats['prepare']:.2f} s, "
           f"compile {stats['compile']:.2f} s, per frame {1e3 * stats['per_frame']:.1f} ms "
-          f"(median of {stats['timed']}); wrote {out}" + (f" and {args.raw}" if args.raw else ""))
+          f"(median of {stats['timed']}"
+          + (f" batches on {stats['devices']} devices" if stats.get("devices", 1) > 1 else "")
+          + f"); wrote {out}" + (f" and {args.raw}" if args.raw else ""))
     return 0
 
 
 def render_frames(scene, params, frames: int, backend: str = "jax", progress=None):
-    """Render `frames` frames of camera 0; returns ([F, H, W, 3] float32, timing dict)."""
+    """Render `frames` frames of camera 0; returns ([F, H, W, 3] float32, timing dict).
+    With several JAX devices the frames are split across them and rendered in batches of
+    one frame per device; per_frame is then a batch's time / its frames (see _sharding)."""
     if backend == "gl":
         from .gl import GLRenderer
         t0 = time.perf_counter()
@@ -91,11 +93,18 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
     import jax
 
     from ._render import prepare, render_jit
+    from ._sharding import frame_devices, render_batched
 
     t0 = time.perf_counter()
     prep = prepare(scene, frames=frames, views=(0,))
     jax.block_until_ready(prep.frames)
     t1 = time.perf_counter()
+    devices = frame_devices(None, frames)
+    if len(devices) > 1:
+        imgs, t_compile, times = render_batched(params, prep.frames, prep.cfg, devices, progress)
+        return imgs, {"prepare": t1 - t0, "compile": t_compile,
+                      "per_frame": float(np.median(times)), "timed": len(times),
+                      "devices": len(devices)}
     first = prep.frame(0)
     img = render_jit(params, first, prep.cfg)
     img.block_until_ready()
@@ -180,8 +189,16 @@ def cmd_bench(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line naming the cause (like every other user error)
+    instead of the usage block and a second line. Subparsers inherit the class."""
+
+    def error(self, message):
+        self.exit(EXIT_USAGE, f"jsmoke: error: {self.prog}: {message} (see {self.prog} -h)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="jsmoke", description="Real-time smoke with external "
+    ap = _Parser(prog="jsmoke", description="Real-time smoke with external "
                                  "shadows and SCAO, in JAX, with a moderngl reference path.")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("render", help="render frames of a scene")
@@ -212,7 +229,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     ap = build_parser()
-    args = ap.parse_args(argv)
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as e:     # a usage error (printed) or --help: the exit code, in-process
+        return e.code if isinstance(e.code, int) else EXIT_USAGE
     try:
         return args.func(args)
     except _user_errors() as e:
