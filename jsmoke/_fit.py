@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from . import _sharding
 from ._render import Params, Prepared, RenderConfig, render_stack
 from ._scene import PARAM_NAMES
 
@@ -108,6 +109,8 @@ def _to_params(u, scale, fit_index: tuple) -> Params:
 
 
 def _residual(u, scale, targets, frames, cfg: RenderConfig, fit_index: tuple):
+    if isinstance(frames, _sharding.ShardedFrames):  # several devices: see _sharding
+        return _sharding.sharded_residual(_to_params(u, scale, fit_index), targets, frames, cfg)
     return (render_stack(_to_params(u, scale, fit_index), frames, cfg) - targets).reshape(-1)
 
 
@@ -199,7 +202,10 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
         assert eqx.tree_equal(static, new_static) is True
         loss = loss_at(new_u, new_st)
         size = jnp.sqrt(jnp.sum(jnp.square(new_u - u)))
-        jax.debug.callback(_emit, k + 1, loss, size, ordered=True)
+        # ordered effects are single-device only; on a mesh the loop's own sequence orders
+        # the callbacks
+        jax.debug.callback(_emit, k + 1, loss, size,
+                           ordered=not isinstance(frames, _sharding.ShardedFrames))
         return (new_u, k + 1, new_dyn, term, res, losses.at[k + 1].set(loss),
                 sizes.at[k + 1].set(size), path.at[k + 1].set(new_u))
 
@@ -444,7 +450,7 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
         init: dict | None = None, truth: dict | None = None, *, solver: str = "lm",
         max_steps: int = 50, rtol: float = 1e-5, atol: float = 1e-4,
         progress: Callable[[int, float, float], None] | None = None,
-        auto_freeze: bool = False) -> FitResult:
+        auto_freeze: bool = False, devices=None) -> FitResult:
     """Fit the parameters `names` of a prepared scene to `targets` [K, H, W, 3] linear RGB
     (K = prepared.count, frames x views in prepared order).
 
@@ -454,7 +460,9 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     rtol, atol: the solver's tolerances on the scaled unknowns u and on the residuals.
     progress(step, loss, step_size) is called after each solver step. auto_freeze: refit
     with the parameters found unidentifiable frozen at their initial values (the report
-    says which)."""
+    says which). devices: None for all of jax.devices(), an int n for the first n, or a list
+    of jax devices; the K items are split across them (at most K of them; see _sharding).
+    With one device there is no mesh: the single-device fit, unchanged."""
     if solver not in SOLVERS:
         raise FitError(f"unknown solver {solver!r} (known: {', '.join(SOLVERS)})")
     if int(max_steps) < 1:
@@ -476,8 +484,10 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
                            "start); give a positive start")
     t = _check_targets(prepared, targets)
 
+    devs = _sharding.frame_devices(devices, prepared.count)
+    sharded = _sharding.shard_frames(prepared.frames, devs) if len(devs) > 1 else None
     res = _fit_once(prepared, t, names, start, truth, solver, int(max_steps), rtol, atol,
-                    progress)
+                    progress, sharded)
     if not auto_freeze:
         return res
     ident = res.identifiability
@@ -497,7 +507,7 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
              "unidentifiable": list(drop), "seconds_solve": res.seconds_solve,
              "failure": res.failure, "identifiability": ident}
     res2 = _fit_once(prepared, t, keep, start, truth, solver, int(max_steps), rtol, atol,
-                     progress)
+                     progress, sharded)
     res2.auto_frozen = drop
     res2.first_pass = first
     res2.identifiability["frozen"] = list(res2.frozen)
@@ -507,16 +517,20 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
 
 
 def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, atol,
-              progress) -> FitResult:
+              progress, sharded: _sharding.ShardedFrames | None = None) -> FitResult:
     cfg = prepared.cfg
     fit_index = tuple(PARAM_NAMES.index(n) for n in names)
     frozen = tuple(n for n in PARAM_NAMES if n not in names)
     scale = jnp.asarray([start[k] for k in PARAM_NAMES], jnp.float32)
     u0 = jnp.zeros((len(names),), jnp.float32)
     tj = jnp.asarray(targets)
+    frames = prepared.frames
+    if sharded is not None:
+        tj, frames = _sharding.shard_targets(targets, sharded), sharded
+        scale, u0 = _sharding.replicate((scale, u0), sharded)
     # the history's length is static: round it up so that most max_steps share one compile
     capacity = max(64, 1 << (max_steps - 1).bit_length())
-    args = (u0, scale, tj, prepared.frames, jnp.asarray(max_steps, jnp.int32))
+    args = (u0, scale, tj, frames, jnp.asarray(max_steps, jnp.int32))
     static = dict(cfg=cfg, fit_index=fit_index, solver_name=solver, rtol=float(rtol),
                   atol=float(atol), capacity=capacity)
     solve, t_compile = _compiled("solve", _solve, args, static)
@@ -536,17 +550,22 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     sizes = np.asarray(sizes, np.float64)[: k + 1]
     path = np.asarray(path, np.float64)[: k + 1]
     scale_np = np.asarray([start[n] for n in names], np.float64)
-    trajectory = [{n: float(v) for n, v in zip(names, scale_np * np.exp(row))} for row in path]
     u = np.asarray(u, np.float64)
-    p_fit = dict(start)
-    for n, ui in zip(names, u):
-        p_fit[n] = float(start[n] * math.exp(ui)) if math.isfinite(ui) else float("nan")
+    # a diverging solver can leave u finite but past exp's range (u ~ 800 after a wild
+    # Gauss-Newton step): p is then inf, reported as non-finite below, not an OverflowError
+    with np.errstate(over="ignore", invalid="ignore"):
+        trajectory = [{n: float(v) for n, v in zip(names, scale_np * np.exp(row))}
+                      for row in path]
+        p_fit = dict(start)
+        for n, ui in zip(names, u):
+            p_fit[n] = float(start[n] * np.exp(ui)) if math.isfinite(ui) else float("nan")
     result = _RESULT_NAMES.get(int(code), str(int(code)))
     loss_init = float(losses[0])
     loss_final = float(losses[-1])
 
     failure = None
-    if not (np.all(np.isfinite(u)) and math.isfinite(loss_final)) or result == "nonfinite":
+    finite_p = all(math.isfinite(p_fit[n]) for n in names)
+    if not (finite_p and math.isfinite(loss_final)) or result == "nonfinite":
         bad = int(np.argmax(~np.isfinite(losses))) if not np.all(np.isfinite(losses)) else k
         failure = f"non-finite parameters or loss at step {bad}"
         result = "nonfinite"
@@ -565,7 +584,7 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
 
     ident = {"error": "not computed (non-finite solution)"}
     if failure is None or result != "nonfinite":
-        jac_args = (jnp.asarray(u, jnp.float32), scale, tj, prepared.frames)
+        jac_args = (jnp.asarray(u, jnp.float32), scale, tj, frames)
         jac, t_jac = _compiled("jacobian", _jacobian, jac_args,
                                dict(cfg=cfg, fit_index=fit_index))
         t_compile += t_jac
@@ -589,7 +608,8 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         seconds_compile=t_compile, seconds_solve=t_solve,
         history=[float(x) for x in losses], step_sizes=[float(x) for x in sizes],
         trajectory=trajectory,
-        identifiability=ident, max_steps=max_steps, num_residuals=int(np.asarray(targets).size))
+        identifiability=ident, max_steps=max_steps, num_residuals=int(np.asarray(targets).size),
+        extra={} if sharded is None else {"devices": sharded.num_devices})
 
 
 def render_params(prepared: Prepared, params: dict) -> np.ndarray:
