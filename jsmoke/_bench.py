@@ -51,7 +51,7 @@ class Row:
     shadow_mode: str
     scao_mode: str
     device: str
-    prepare_s: float
+    prepare_s: float          # with the compile of its stages
     compile_forward_s: float
     forward_ms: float
     smoke_ms: float
@@ -91,12 +91,9 @@ def _gl_times(gl, scene, repeats: int):
 
 def bench_one(scene, knob: str, value, repeats: int, gl=None, reference=None) -> Row:
     t0 = time.perf_counter()
-    prepare(scene)               # first call: compiles the preparation's stages
-    t1 = time.perf_counter()
-    prep = prepare(scene)
+    prep = prepare(scene)        # once per setting: its time includes compiling its stages
     jax.block_until_ready(prep.frames)
-    t_prep = time.perf_counter() - t1
-    del t0
+    t_prep = time.perf_counter() - t0
     fr, cfg = prep.frame(0), prep.cfg
     p = Params.from_scene(scene)
     fwd = jax.jit(render, static_argnames=("cfg",))
@@ -134,9 +131,11 @@ def sweeps(gpu: bool, quick: bool):
     if gpu:
         base = dict(particles=65536, size=512, shadow_map=512, bound_scale=1.0,
                     shadow_mode="pixel", scao_mode="flat")
-        parts = [1024, 4096, 16384, 65536, 262144, 1048576]
-        sizes = [128, 256, 512, 1024]
-        maps = [128, 256, 512, 1024, 2048]
+        # 1M particles is left out: without the fragment cache every particle's B x B patch
+        # is materialised, ~5,000 fragments a particle at 512^2, beyond the card's memory
+        parts = [4096, 16384, 65536, 262144]
+        sizes = [256, 512, 1024]
+        maps = [256, 1024, 2048]
     else:
         base = dict(particles=16384, size=256, shadow_map=512, bound_scale=1.0,
                     shadow_mode="pixel", scao_mode="flat")
