@@ -159,6 +159,9 @@ def run_sweep(out_dir: Path, gpu: bool = False, quick: bool = False, repeats: in
     gl = GLRenderer() if with_gl and gl_available()[0] else None
     rows = []
     refs: dict = {}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag = "gpu" if gpu else "cpu"
+    csv_path = out_dir / f"bench_{tag}.csv"
     try:
         for knob, values in plan:
             for v in values:
@@ -178,16 +181,14 @@ def run_sweep(out_dir: Path, gpu: bool = False, quick: bool = False, repeats: in
                                 reference)
                 rows.append(row)
                 log(format_row(row))
+                # rewrite the CSV after every setting: a run cut short keeps what it measured
+                with open(csv_path, "w", newline="") as f:
+                    w = csv.DictWriter(f, fieldnames=list(asdict(rows[0])))
+                    w.writeheader()
+                    w.writerows(asdict(r) for r in rows)
     finally:
         if gl is not None:
             gl.release()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tag = "gpu" if gpu else "cpu"
-    with open(out_dir / f"bench_{tag}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(asdict(rows[0])))
-        w.writeheader()
-        for r in rows:
-            w.writerow(asdict(r))
     chart_time_vs_error(rows, out_dir / f"bench_{tag}.png", tag)
     return rows
 
