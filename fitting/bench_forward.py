@@ -34,6 +34,7 @@ def main():
     ap.add_argument("--shadow-map", type=int, default=512)
     ap.add_argument("--shadow-mode", default="pixel")
     ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--set", dest="extra", action="append", default=[])
     a = ap.parse_args()
     base = jsmoke.load_scene()
     slots = base.smoke.grid[0] * base.smoke.grid[1]
@@ -42,7 +43,7 @@ def main():
     scene = jsmoke.load_scene(None, [f"render.width={a.size}", f"render.height={a.size}",
                                      f"smoke.per_slot={per_slot}", f"render.splat_bound={bound}",
                                      f"light.shadow_map_size={a.shadow_map}",
-                                     f"render.shadow_mode={a.shadow_mode}"])
+                                     f"render.shadow_mode={a.shadow_mode}"] + a.extra)
     t0 = time.perf_counter()
     prep = jsmoke.prepare(scene)
     jax.block_until_ready(prep.frames)

@@ -215,12 +215,16 @@ _splat_sum_jit = jax.jit(splat_sum, static_argnames=("width", "height", "buckets
 
 
 def bucket_sizes(bound: int, smallest: int = 8) -> tuple[int, ...]:
-    """Patch sizes of the footprint classes: the splat bound, then halves down to `smallest`.
-    A particle is drawn in the smallest class that holds it: the cost is the sum of the
-    particles' class areas rather than N * bound^2."""
+    """Patch sizes of the footprint classes: the splat bound, then steps of 1/sqrt(2) (even
+    sizes) down to `smallest`. A particle is drawn in the smallest class that holds it: the
+    cost is the sum of the particles' class areas rather than N * bound^2, and a class is at
+    most twice the area its particles need."""
     sizes = [bound]
-    while sizes[-1] // 2 >= smallest:
-        sizes.append(sizes[-1] // 2)
+    while True:
+        nxt = 2 * int(round(sizes[-1] / np.sqrt(2.0) / 2.0))
+        if nxt < smallest or nxt >= sizes[-1]:
+            break
+        sizes.append(nxt)
     return tuple(sizes)
 
 

@@ -19,14 +19,16 @@ def prepared():
 
 
 def test_buckets():
-    assert bucket_sizes(96) == (96, 48, 24, 12)
+    assert bucket_sizes(96) == (96, 68, 48, 34, 24, 16, 12, 8)
+    assert bucket_sizes(9) == (9,)
     fp = np.array([[1.0, 9.0, 10.0, 11.0, 30.0, 94.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
     buckets, cls = assign_buckets(fp, 96)
-    # 10 px fits 12 (12 - 2); 11 px needs 24; 30 px needs 48; 94 px fits 96
-    assert buckets == ((96, 8), (48, 8), (24, 8), (12, 8))
-    np.testing.assert_array_equal(cls[0], [3, 3, 3, 2, 1, 0])
-    buckets, cls = assign_buckets(fp[1:], 96)       # classes nobody needs are not built
-    assert buckets == ((12, 8),) and np.all(cls == 0)
+    # a class of size B holds footprints up to B - 2 px: 1 -> 8, 9 and 10 -> 12, 11 -> 16,
+    # 30 -> 34, 94 -> 96; classes nobody needs are not built
+    assert buckets == ((96, 8), (34, 8), (16, 8), (12, 8), (8, 8))
+    np.testing.assert_array_equal(cls[0], [4, 3, 3, 2, 1, 0])
+    buckets, cls = assign_buckets(fp[1:], 96)
+    assert buckets == ((8, 8),) and np.all(cls == 0)
 
 
 def test_bucketed_splat_equals_one_class(prepared):
