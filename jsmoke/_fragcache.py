@@ -17,12 +17,13 @@ estimate fits `render.fragment_cache_mb`.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from ._shadow import shadow_taps
+from ._shadow import SOFTNESS_FLOOR, shadow_taps, soft_step
 from ._splat import coverage, patches
 
 
@@ -108,14 +109,44 @@ count_jit = jax.jit(count, static_argnames=_STATIC)
 build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity",))
 
 
-def lit_sum(cache: FragmentCache, lit_outside, softness, width, height):
-    """sum over fragments of kappa f phi lit, [H, W], from the cache."""
+def _fragment_values(cache: FragmentCache, softness):
+    """Per-fragment kappa f phi lit and its derivative with respect to softness, [C] each."""
+    s = jnp.maximum(softness, SOFTNESS_FLOOR)
+    sig = soft_step(cache.margin, softness)
+    # d sigma(m / s) / ds = -sigma (1 - sigma) m / s^2; 0 below the floor, where s is clamped
+    dsig = jnp.where(softness > SOFTNESS_FLOOR, -sig * (1.0 - sig) * cache.margin / (s * s), 0.0)
     if cache.taps is None:          # pixel mode
-        val = jnp.sum(cache.weight * jax.nn.sigmoid(cache.margin / softness), -1)
-    else:
-        lit = jnp.sum(cache.taps * jax.nn.sigmoid(cache.margin / softness), -1)
-        lit = jnp.where(cache.inside, lit, 1.0)
-        val = cache.weight * lit[cache.particle]
-    out = jnp.zeros(width * height, val.dtype).at[cache.index].add(
-        val, mode="drop", indices_are_sorted=True)
-    return lit_outside + out.reshape(height, width)
+        return jnp.sum(cache.weight * sig, -1), jnp.sum(cache.weight * dsig, -1)
+    lit = jnp.where(cache.inside, jnp.sum(cache.taps * sig, -1), 1.0)
+    dlit = jnp.where(cache.inside, jnp.sum(cache.taps * dsig, -1), 0.0)
+    return cache.weight * lit[cache.particle], cache.weight * dlit[cache.particle]
+
+
+def _scatter(val, index, width, height):
+    out = jnp.zeros(width * height, val.dtype).at[index].add(val, mode="drop",
+                                                             indices_are_sorted=True)
+    return out.reshape(height, width)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3, 4))
+def _lit_sum(softness, cache, lit_outside, width, height):
+    val, _ = _fragment_values(cache, softness)
+    return lit_outside + _scatter(val, cache.index, width, height)
+
+
+@_lit_sum.defjvp
+def _lit_sum_jvp(width, height, primals, tangents):
+    # Only softness reaches the lit sum (the cache and lit_outside are fixed per frame, see
+    # the module docstring), so the tangent is d(lit sum)/d softness times softness's
+    # tangent: one derivative image, however many tangents a jacfwd pushes through (the
+    # Levenberg-Marquardt Jacobian pushes one per fitted parameter).
+    softness, cache, lit_outside = primals
+    val, dval = _fragment_values(cache, softness)
+    out = lit_outside + _scatter(val, cache.index, width, height)
+    return out, _scatter(dval, cache.index, width, height) * tangents[0]
+
+
+def lit_sum(cache: FragmentCache, lit_outside, softness, width, height):
+    """sum over fragments of kappa f phi lit, [H, W], from the cache. Differentiable in
+    softness only (by a custom JVP; the cache's arrays are constants of the frame)."""
+    return _lit_sum(softness, cache, lit_outside, width, height)
