@@ -42,6 +42,21 @@ class FragmentCache(NamedTuple):
     inside: jax.Array | None = None
 
 
+def budget_mb(setting) -> float:
+    """`render.fragment_cache_mb`: a number, or "auto": a quarter of the device's memory on
+    an accelerator (an H100 holds the default scene's 65k particles at 512^2 that way), 1 GiB
+    on a CPU (host memory is shared with everything else)."""
+    if setting != "auto":
+        return float(setting)
+    dev = jax.devices()[0]
+    if dev.platform != "cpu":
+        stats = dev.memory_stats() or {}
+        limit = stats.get("bytes_limit")
+        if limit:
+            return 0.25 * limit / 2**20
+    return 1024.0
+
+
 def bytes_per_fragment(mode: str) -> int:
     return 4 + (32 if mode == "pixel" else 8)
 
@@ -122,9 +137,37 @@ def _fragment_values(cache: FragmentCache, softness):
     return cache.weight * lit[cache.particle], cache.weight * dlit[cache.particle]
 
 
+# Fragments are summed in runs of this many before they reach the image: a pixel under the
+# dense core of the smoke gets thousands of fragments, and one atomic add each serialises on
+# a GPU. Sorted by pixel, a run of CHUNK mostly covers one or two pixels, so the scatter does
+# at most one add per pixel per run. (GPU only; see _scatter.)
+CHUNK = 256
+
+
+def _run_sums(val, index, hw):
+    """(values, indices) with the fragments of each run of equal `index` inside a chunk of
+    CHUNK summed onto the run's last fragment (others get index hw: dropped)."""
+    v = val.reshape(-1, CHUNK)
+    i = index.reshape(-1, CHUNK)
+    csum = jnp.cumsum(v, axis=1)
+    end = jnp.concatenate([i[:, 1:] != i[:, :-1], jnp.ones((i.shape[0], 1), bool)], axis=1)
+    pos = jnp.arange(CHUNK, dtype=jnp.int32)
+    last_end = jax.lax.cummax(jnp.where(end, pos, -1), axis=1)
+    prev_end = jnp.concatenate([jnp.full((i.shape[0], 1), -1, jnp.int32), last_end[:, :-1]],
+                               axis=1)
+    base = jnp.where(prev_end >= 0,
+                     jnp.take_along_axis(csum, jnp.maximum(prev_end, 0), axis=1), 0.0)
+    runs = jnp.where(end, csum - base, 0.0).reshape(-1)
+    return runs, jnp.where(end, i, hw).reshape(-1)
+
+
 def _scatter(val, index, width, height):
-    out = jnp.zeros(width * height, val.dtype).at[index].add(val, mode="drop",
-                                                             indices_are_sorted=True)
+    hw = width * height
+    # on a CPU the scatter is a serial loop that contention does not slow: the run sums
+    # would only add work there
+    if jax.default_backend() == "gpu" and val.shape[0] % CHUNK == 0:
+        val, index = _run_sums(val, index, hw)
+    out = jnp.zeros(hw, val.dtype).at[index].add(val, mode="drop", indices_are_sorted=True)
     return out.reshape(height, width)
 
 

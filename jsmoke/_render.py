@@ -354,7 +354,7 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     return Prepared(scene, cfg, stacked, fidx, vidx, mesh, steps, lpos)
 
 
-def _with_fragment_cache(items, cfg: RenderConfig, budget_mb: float):
+def _with_fragment_cache(items, cfg: RenderConfig, budget_mb):
     """Attach the fragment cache to every item when its estimate fits the budget."""
     args = lambda fr: (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
                        cfg.buckets, fr.smoke.pos, fr.smoke.radius, fr.smoke.fade, fr.mesh.depth,
@@ -362,7 +362,7 @@ def _with_fragment_cache(items, cfg: RenderConfig, budget_mb: float):
     counts = [int(_fragcache.count_jit(*args(fr))) for fr in items]
     capacity = max(-(-max(counts) // 1024) * 1024, 1024)
     mb = len(items) * capacity * _fragcache.bytes_per_fragment(cfg.shadow_mode) / 2**20
-    if mb > budget_mb:
+    if mb > _fragcache.budget_mb(budget_mb):
         return items, cfg
     out = []
     for fr in items:

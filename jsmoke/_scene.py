@@ -90,7 +90,7 @@ class RenderSettings:
     warmup_steps: int = 0
     seed: int = 0
     steps_per_frame: int = 1
-    fragment_cache_mb: float = 1024.0
+    fragment_cache_mb: float | str = "auto"
 
 
 @dataclass(frozen=True)
@@ -206,7 +206,7 @@ _KINDS: dict[type, dict[str, Any]] = {
         splat_bound=Int(positive=True), shadow_mode=S("pixel", "center"),
         scao_mode=S("flat", "smooth"), frames=Int(positive=True), dt=F(positive=True),
         warmup_steps=Int(nonneg=True), seed=Int(nonneg=True), steps_per_frame=Int(positive=True),
-        fragment_cache_mb=F(nonneg=True)),
+        fragment_cache_mb=lambda v, w: v if v == "auto" else _num(v, w, nonneg=True)),
     CameraSettings: dict(eye=V3(), target=V3(), up=V3(), fov_deg=F(positive=True),
                          near=F(positive=True), far=F(positive=True)),
     Orbit: dict(center=V3(), radius=F(nonneg=True), height=F(), angular_speed=F()),
@@ -225,7 +225,10 @@ _KINDS: dict[type, dict[str, Any]] = {
         jitter=F(nonneg=True), spawn_jitter=F(nonneg=True), radius=F(positive=True),
         growth=F(), fade_in=F(positive=True), fade_out=F(positive=True), albedo=V3(nonneg=True),
         soft_fade_distance=F(positive=True)),
-    ParamSettings: {k: F(nonneg=True) for k in PARAM_NAMES},
+    # softness divides the soft weight's argument: 0 is rejected here, not as a ValueError
+    # (a traceback) from Params.make after the scene has loaded
+    ParamSettings: {k: F(positive=True) if k == "softness" else F(nonneg=True)
+                    for k in PARAM_NAMES},
 }
 
 
@@ -301,7 +304,8 @@ def parse_scene(data: dict, path: str | Path = "<scene>", base: Path | None = No
         for k, v in init.items():
             _check(k in PARAM_NAMES, f"{path}: init.{k}: unknown parameter "
                    f"(known: {', '.join(PARAM_NAMES)})")
-            pairs.append((k, _num(v, f"{path}: init.{k}", nonneg=True)))
+            pairs.append((k, _num(v, f"{path}: init.{k}", nonneg=k != "softness",
+                                  positive=k == "softness")))
         kw["init"] = tuple(pairs)
     if "view" in data:
         views = data["view"]
