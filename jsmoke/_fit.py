@@ -62,6 +62,14 @@ DOMINANT_SHARE = 0.9
 # loss must also exceed STALL_FLOOR of the starting loss, about a 1e-4 relative error in u.
 STALL_SHARE = 0.1
 STALL_FLOOR = 1e-8
+# ... and one that "converged" where a Gauss-Newton step (over the directions the images
+# constrain, singular values >= SINGULAR_RTOL of the largest) would still move some
+# parameter by more than this in u = log(p / p_init), about its relative error, stopped
+# short too. The share test alone misses it when the start was far off: BFGS on the default
+# scene from 4x starts stops at loss ~1e-8 of the start with softness 22% off. At a
+# minimum the step is rounding noise (~1e-6 at the float32 floor, at most the solvers'
+# atol of 1e-4 after LM's last step).
+STALL_STEP = 1e-3
 
 # Python-side trace counters: each increments only while JAX traces (= compiles) the
 # function, so tests can assert that a new target does not recompile.
@@ -219,7 +227,8 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
 
 def _jacobian(u, scale, targets, frames, *, cfg, fit_index):
     """Scaled Jacobian dr/du at u: column norms, singular values and right singular vectors,
-    and the share of the loss that one Gauss-Newton step would remove."""
+    the share of the loss that one Gauss-Newton step would remove, and that step [n] over
+    the constrained directions (singular values >= SINGULAR_RTOL of the largest)."""
     TRACE_COUNT["jacobian"] += 1
 
     def f(v):
@@ -230,7 +239,9 @@ def _jacobian(u, scale, targets, frames, *, cfg, fit_index):
     uu, s, vt = jnp.linalg.svd(jac, full_matrices=False)
     # share of the loss a Gauss-Newton step from u would remove: ~0 at a minimum
     decrease = jnp.sum(jnp.square(uu.T @ r)) / jnp.maximum(jnp.sum(jnp.square(r)), 1e-30)
-    return jnp.sqrt(jnp.sum(jnp.square(jac), 0)), s, vt, decrease
+    keep = s >= SINGULAR_RTOL * jnp.max(s)
+    step = -vt.T @ jnp.where(keep, (uu.T @ r) / jnp.where(keep, s, 1.0), 0.0)
+    return jnp.sqrt(jnp.sum(jnp.square(jac), 0)), s, vt, decrease, step
 
 
 _COMPILED: dict = {}
@@ -588,15 +599,22 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         jac, t_jac = _compiled("jacobian", _jacobian, jac_args,
                                dict(cfg=cfg, fit_index=fit_index))
         t_compile += t_jac
-        cols, s, vt, decrease = jac(*jac_args)
+        cols, s, vt, decrease, gn_step = jac(*jac_args)
         ident = identifiability(cols, s, vt, names, loss_final, int(np.asarray(targets).size))
         ident["gauss_newton_decrease"] = float(decrease)
+        gn_step = np.abs(np.asarray(gn_step, np.float64))
+        ident["gauss_newton_step"] = {n: float(v) for n, v in zip(names, gn_step)}
         removable = float(decrease) * loss_final / loss_init if loss_init > 0 else 0.0
+        worst = int(np.argmax(gn_step)) if gn_step.size else 0
         if failure is None and float(decrease) > STALL_SHARE and removable > STALL_FLOOR:
             # a solver that stopped where a linear model still promises most of the loss
             # away (Nelder-Mead's simplex collapsing, say) has not found a minimum
             failure = (f"stalled: stopped at loss {loss_final:.4g}, of which one Gauss-Newton "
                        f"step would remove {100 * float(decrease):.0f}%")
+            result = "stalled"
+        elif failure is None and gn_step.size and gn_step[worst] > STALL_STEP:
+            failure = (f"stalled: stopped at loss {loss_final:.4g}, where one Gauss-Newton "
+                       f"step would still move {names[worst]} by {100 * gn_step[worst]:.2g}%")
             result = "stalled"
     ident["frozen"] = list(frozen)
     ident["auto_frozen"] = []

@@ -204,6 +204,8 @@ def _check_outputs(args):
         if report.suffix.lower() != ".json":
             raise UserError(f"--report {report}: must be a .json file")
         d = report.parent if str(report.parent) else Path(".")
+        if d.exists() and not d.is_dir():
+            raise OutputError(f"{report}: cannot write: {d} is not a folder")
         if not d.is_dir():
             raise OutputError(f"{report}: cannot write: folder {d} does not exist")
         if report.is_dir():
@@ -237,8 +239,10 @@ def cmd_fit(args) -> int:
 
     if args.max_steps < 1:
         raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
-    if not (args.rtol > 0 and args.atol > 0):
-        raise UserError("--rtol and --atol must be > 0")
+    for name in ("rtol", "atol"):     # argparse's float() takes nan and inf
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v > 0):
+            raise UserError(f"--{name} must be finite and > 0, got {v}")
     report_path, out_dir = _check_outputs(args)
     scene = load_scene(args.scene, args.overrides)
     if args.frames is not None and args.frames < 1:

@@ -35,6 +35,8 @@ def check_writable(path: str | Path, frames: int = 1, kinds=STILL + ANIMATION) -
     if suffix in STILL and frames > 1:
         raise OutputError(f"{p}: {frames} frames need an animation (.gif or .mp4), or --frames 1")
     d = p.parent if str(p.parent) else Path(".")
+    if d.exists() and not d.is_dir():
+        raise OutputError(f"{p}: cannot write: {d} is not a folder")
     if not d.is_dir():
         raise OutputError(f"{p}: cannot write: folder {d} does not exist")
     if not os.access(d, os.W_OK):

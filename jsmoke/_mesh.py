@@ -168,14 +168,15 @@ def load_meshes(meshes: tuple, scao_mode: str, scene_path: str = "<scene>") -> S
         m = _load(s, where)
         m = trimesh.Trimesh(np.asarray(m.vertices, np.float64), np.asarray(m.faces), process=False)
         m.apply_transform(_placement(s))
+        # before merging: trimesh's merge casts NaN to int (a RuntimeWarning on stderr)
+        if not np.all(np.isfinite(m.vertices)):
+            raise SceneError(f"{where}: mesh has non-finite vertices")
         if np.linalg.det(_placement(s)[:3, :3]) < 0:
             m.invert()  # a mirroring scale would turn the faces inside out
         # merge coincident vertices so that adjacency sees through seams of the file
         m.merge_vertices(merge_tex=True, merge_norm=True)
         vertices = np.asarray(m.vertices, np.float64)
         faces = np.asarray(m.faces, np.int64)
-        if not np.all(np.isfinite(vertices)):
-            raise SceneError(f"{where}: mesh has non-finite vertices")
         adj = triangle_adjacency(faces)
         if s.scao:
             x = mesh_scao(vertices, faces, scao_mode)

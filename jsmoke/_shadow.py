@@ -56,12 +56,24 @@ def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
     return Taps(weights, depths, z, inside)
 
 
+# Softness is clamped at this floor (scene units) inside the sigmoid. Below it the weight is
+# the hard test to float precision anyway (a depth margin is 0 or at least ~1e-7 of a scene
+# unit in float32), but d/d softness carries 1/softness^2, which overflows float32 below
+# ~5e-20 and turned the zero gradient of a saturated sigmoid into 0 * inf = NaN.
+SOFTNESS_FLOOR = 1e-12
+
+
+def soft_step(margin, softness):
+    """sigma(margin / softness), margin = z_i + bias - z (scene units); finite value and
+    gradient for every softness > 0 (see SOFTNESS_FLOOR)."""
+    return jax.nn.sigmoid(margin / jnp.maximum(softness, SOFTNESS_FLOOR))
+
+
 def soft_lit(taps: Taps, bias, softness):
     """lit = sum_i b_i sigma((z_i + bias - z) / softness); 1 outside the frustum.
 
     0.5 exactly where z = z_i + bias on every tap; the hard test as softness -> 0."""
-    arg = (taps.depths + bias - taps.z[..., None]) / softness
-    lit = jnp.sum(taps.weights * jax.nn.sigmoid(arg), -1)
+    lit = jnp.sum(taps.weights * soft_step(taps.depths + bias - taps.z[..., None], softness), -1)
     return jnp.where(taps.inside, lit, 1.0)
 
 

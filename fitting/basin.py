@@ -1,0 +1,180 @@
+"""Basin of convergence: how often each solver recovers the default scene's parameters from
+starts further and further off, drawn as a chart.
+
+    python fitting/basin.py [--size 96] [--starts 20] [--levels 0.1,0.25,0.5,1,2,3]
+                            [--solvers lm,gn,dogleg,bfgs,nelder-mead] [--seed 0]
+                            [--csv docs/basin.csv] [--png docs/basin.png]
+
+Targets are rendered by the JAX path at the scene's [params] (the model itself: a start that
+the solver brings back is recovered to float32 rounding). At perturbation level d each of
+the six parameters starts at p * (1 + d) or p / (1 + d), the sign drawn at random per
+parameter and start (seeded): 300% means 4x too large or 4x too small, 10% within 1.1x. The
+same starts are given to every solver. A start counts as a success when the fit reports
+convergence and every parameter is within BAR (relative) of the truth. A fit that reports
+convergence with a parameter off by more is counted apart: "flagged" when its
+identifiability report names a parameter the images do not pin there (softness on the
+hard-shadow plateau, where its gradient vanishes), "silent" when nothing says so. The
+rest are fits that report their failure. Each solver gets its own step budget (MAX_STEPS);
+one compile per solver serves all its starts.
+
+Writes one CSV row per (solver, level) and the chart; prints the table.
+"""
+
+import argparse
+import csv
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import jsmoke
+from jsmoke._fit import SOLVERS, fit, render_params
+
+ROOT = Path(__file__).resolve().parent.parent
+# the test size of tests/test_fit.py (a 64-texel shadow map, a bound that holds 96 px)
+SMALL = ["smoke.per_slot=24", "light.shadow_map_size=64", "render.splat_bound=24"]
+BAR = 1e-3
+# least squares converge in ~10 steps from anywhere they converge at all; BFGS needs a few
+# dozen; Nelder-Mead stops by itself (its simplex collapses) well before 1000
+MAX_STEPS = {"lm": 50, "gn": 50, "dogleg": 50, "bfgs": 200, "nelder-mead": 1000}
+
+
+def starts(truth: dict, names, level: float, count: int, seed: int):
+    rng = np.random.default_rng([seed, int(round(level * 1000))])
+    for _ in range(count):
+        signs = rng.choice([-1.0, 1.0], size=len(names))
+        yield {**truth, **{n: truth[n] * (1.0 + level) ** s for n, s in zip(names, signs)}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scene", nargs="?", default=None, help="scene TOML (default: the bundled one)")
+    ap.add_argument("--size", type=int, default=96, help="image width = height in pixels")
+    ap.add_argument("--starts", type=int, default=20, help="starts per level and solver")
+    ap.add_argument("--levels", default="0.1,0.25,0.5,1,2,3",
+                    help="relative perturbations (1 = 100%%)")
+    ap.add_argument("--solvers", default=",".join(SOLVERS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--csv", default=str(ROOT / "docs" / "basin.csv"))
+    ap.add_argument("--png", default=str(ROOT / "docs" / "basin.png"))
+    a = ap.parse_args(argv)
+    levels = [float(x) for x in a.levels.split(",")]
+    solvers = [s.strip() for s in a.solvers.split(",")]
+    for s in solvers:
+        if s not in SOLVERS:
+            ap.error(f"unknown solver {s!r} (known: {', '.join(SOLVERS)})")
+
+    scene = jsmoke.load_scene(a.scene, [f"render.width={a.size}", f"render.height={a.size}"]
+                              + SMALL)
+    t0 = time.perf_counter()
+    prepared = jsmoke.prepare(scene)
+    truth = {k: getattr(scene.params, k) for k in jsmoke.PARAM_NAMES}
+    names = jsmoke.PARAM_NAMES
+    targets = render_params(prepared, truth)
+    print(f"{scene.path} at {a.size}x{a.size}, {scene.smoke.count} particles; JAX targets at "
+          f"[params]; fitting {', '.join(names)}; {a.starts} starts per level; prepared in "
+          f"{time.perf_counter() - t0:.1f} s")
+
+    rows = []
+    for solver in solvers:
+        compile_s = 0.0
+        for level in levels:
+            ok = flagged = silent = failed = 0
+            steps, secs, reasons = [], [], {}
+            for init in starts(truth, names, level, a.starts, a.seed):
+                res = fit(prepared, targets, names, init, truth, solver=solver,
+                          max_steps=MAX_STEPS[solver])
+                compile_s += res.seconds_compile
+                err = res.max_relative_error
+                steps.append(res.num_steps)
+                secs.append(res.seconds_solve)
+                if res.converged and err is not None and err < BAR:
+                    ok += 1
+                    continue
+                if res.converged and res.identifiability.get("unidentifiable"):
+                    flagged += 1
+                    key = "flagged: " + ",".join(res.identifiability["unidentifiable"])
+                elif res.converged:
+                    silent += 1
+                    key = "silent"
+                else:
+                    failed += 1
+                    key = res.result
+                reasons[key] = reasons.get(key, 0) + 1
+            row = dict(solver=solver, perturbation=level, starts=a.starts, success=ok,
+                       success_rate=ok / a.starts, converged_flagged=flagged,
+                       converged_silent=silent, failed_reported=failed,
+                       median_steps=statistics.median(steps),
+                       median_solve_seconds=round(statistics.median(secs), 4),
+                       max_steps=MAX_STEPS[solver],
+                       outcomes="; ".join(f"{k}: {v}" for k, v in sorted(reasons.items())))
+            rows.append(row)
+            print(f"  {solver:11s} {100 * level:5.0f}%  success {ok:3d}/{a.starts}  "
+                  f"flagged {flagged:2d}  silent {silent:2d}  failed {failed:2d}  median steps "
+                  f"{row['median_steps']:6.1f}  {row['outcomes']}", flush=True)
+        print(f"  {solver}: compile {compile_s:.1f} s")
+
+    out = Path(a.csv)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {out}")
+    chart(rows, solvers, levels, Path(a.png), a.size, a.starts)
+    print(f"wrote {a.png}")
+    print()
+    print(table(rows, solvers, levels))
+    return 0
+
+
+def chart(rows, solvers, levels, path: Path, size: int, count: int):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.2, 3.8), dpi=110)
+    markers = dict(zip(SOLVERS, "osD^v"))
+    for s in solvers:
+        r = [row for row in rows if row["solver"] == s]
+        ax.plot([100 * row["perturbation"] for row in r],
+                [100 * row["success_rate"] for row in r], marker=markers.get(s, "o"), label=s,
+                zorder=3 if s == "lm" else 2, lw=2.4 if s == "lm" else 1.5)
+    ax.set_xscale("log")
+    ax.set_xticks([100 * x for x in levels])
+    ax.set_xticklabels([f"{100 * x:g}%" for x in levels])
+    ax.set_ylim(-3, 103)
+    ax.set_xlabel("start perturbation (each parameter x or / (1 + d))")
+    ax.set_ylabel(f"success rate, % of {count} starts")
+    ax.set_title(f"Basin of convergence, default scene {size}x{size}, 6 parameters")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def table(rows, solvers, levels) -> str:
+    head = "| solver | " + " | ".join(f"{100 * x:g}%" for x in levels) + " |"
+    lines = [head, "|" + " --- |" * (len(levels) + 1)]
+    for s in solvers:
+        cells = []
+        for x in levels:
+            r = next(row for row in rows if row["solver"] == s and
+                     math.isclose(row["perturbation"], x))
+            cell = f"{r['success']}/{r['starts']}"
+            if r["converged_flagged"]:
+                cell += f" ({r['converged_flagged']} flagged)"
+            if r["converged_silent"]:
+                cell += f" (**{r['converged_silent']} silent**)"
+            cells.append(cell)
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
