@@ -500,6 +500,13 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     res = _fit_once(prepared, t, names, start, truth, solver, int(max_steps), rtol, atol,
                     progress, sharded)
     if not auto_freeze:
+        # a value for a parameter the images do not constrain is not a result: say so
+        unident = [n for n in names if n in res.identifiability.get("unidentifiable", ())]
+        if res.converged and unident:
+            res.converged = False
+            res.result = "unidentifiable"
+            res.failure = (f"{', '.join(unident)} not constrained by the images (fit them "
+                           "frozen, or with auto_freeze)")
         return res
     ident = res.identifiability
     drop = list(ident.get("unidentifiable", ())) + [d["freeze"] for d in
