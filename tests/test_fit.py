@@ -184,6 +184,10 @@ def test_unidentifiable_parameters_are_named(smoke_only_case):
     assert "smoke_ambient" in ident["unidentifiable"]
     assert "density" in ident["reasons"]["smoke_ambient"]
     assert "density" not in ident["unidentifiable"]
+    # and such a fit is not "converged": the values of those parameters are no answer
+    assert not res.converged and res.result in ("unidentifiable", "stalled"), res.result
+    if res.result == "unidentifiable":
+        assert "not constrained by the images" in res.failure
 
 
 def test_auto_freeze_refits_with_unidentifiable_frozen(smoke_only_case):
