@@ -15,16 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import jsmoke
+from jsmoke._bench import median_seconds
 from jsmoke._render import Params, render
-
-
-def median_time(fn, repeats):
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
 
 
 def main():
@@ -54,7 +46,7 @@ def main():
     t0 = time.perf_counter()
     fwd_c = fwd.lower(p, fr, cfg).compile()
     t_cfwd = time.perf_counter() - t0
-    t_fwd = median_time(lambda: fwd_c(p, fr), a.repeats + 2)
+    t_fwd = median_seconds(lambda: fwd_c(p, fr), a.repeats + 2)
 
     names = jsmoke.PARAM_NAMES[:5]
 
@@ -69,7 +61,7 @@ def main():
     t0 = time.perf_counter()
     jj_c = jj.lower(vec, fr).compile()
     t_cjac = time.perf_counter() - t0
-    t_jac = median_time(lambda: jj_c(vec, fr), a.repeats + 2)
+    t_jac = median_seconds(lambda: jj_c(vec, fr), a.repeats + 2)
     out = dict(device=str(jax.devices()[0].device_kind), size=a.size,
                particles=scene.smoke.count, buckets=cfg.buckets, prepare_s=t_prep,
                compile_forward_s=t_cfwd, forward_ms=1e3 * t_fwd, compile_jac_s=t_cjac,

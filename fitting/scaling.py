@@ -32,20 +32,11 @@ COLUMNS = ("devices", "devices_used", "items", "items_per_device", "render_compi
            "fit_s_per_step", "fit_speedup", "fit_converged", "fit_max_relative_error")
 
 
-def median_time(fn, repeats: int) -> float:
-    import jax
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
-
-
 def time_render(params, prep, devices, repeats):
     """(compile seconds, median seconds of one call rendering all K items)."""
     import jax
 
+    from jsmoke._bench import median_seconds
     from jsmoke._render import render_stack
     from jsmoke._sharding import render_sharded, replicate, shard_frames
     # fresh jits: the library's own may hold this scene compiled already (the targets)
@@ -54,14 +45,14 @@ def time_render(params, prep, devices, repeats):
         exe = jax.jit(render_stack, static_argnames=("cfg",)).lower(
             params, prep.frames, prep.cfg).compile()
         t_compile = time.perf_counter() - t0
-        return t_compile, median_time(lambda: exe(params, prep.frames), repeats)
+        return t_compile, median_seconds(lambda: exe(params, prep.frames), repeats)
     sh = shard_frames(prep.frames, devices)
     jax.block_until_ready(sh)
     p = replicate(params, sh)
     t0 = time.perf_counter()
     exe = jax.jit(render_sharded, static_argnames=("cfg",)).lower(p, sh, prep.cfg).compile()
     t_compile = time.perf_counter() - t0
-    return t_compile, median_time(lambda: exe(p, sh), repeats)
+    return t_compile, median_seconds(lambda: exe(p, sh), repeats)
 
 
 def time_fit(prep, targets, truth, devices, max_steps, runs):

@@ -189,7 +189,7 @@ def write_loss_curve(path: Path, res):
 
 
 def _check_outputs(args):
-    from ._io import OutputError
+    from ._io import OutputError, check_writable
     report = out = None
     if args.out:
         out = Path(args.out)
@@ -203,13 +203,7 @@ def _check_outputs(args):
         report = Path(args.report)
         if report.suffix.lower() != ".json":
             raise UserError(f"--report {report}: must be a .json file")
-        d = report.parent if str(report.parent) else Path(".")
-        if d.exists() and not d.is_dir():
-            raise OutputError(f"{report}: cannot write: {d} is not a folder")
-        if not d.is_dir():
-            raise OutputError(f"{report}: cannot write: folder {d} does not exist")
-        if report.is_dir():
-            raise OutputError(f"{report}: cannot write: is a folder")
+        check_writable(report, 1, kinds=(".json",))
     return report, out
 
 
