@@ -3,6 +3,8 @@ Without Smoke", Coventry 2010), differentiable in JAX, with a moderngl reference
 
 from ._camera import View as View
 from ._camera import make_view as make_view
+from ._fit import FitResult as FitResult
+from ._fit import fit as fit
 from ._mesh import SceneMesh as SceneMesh
 from ._mesh import load_meshes as load_meshes
 from ._particles import ParticleState as ParticleState
@@ -24,6 +26,8 @@ from ._scene import PARAM_NAMES as PARAM_NAMES
 from ._scene import Scene as Scene
 from ._scene import SceneError as SceneError
 from ._scene import load_scene as load_scene
+from ._sharding import render_sharded as render_sharded
+from ._sharding import shard_frames as shard_frames
 from ._splat import FootprintError as FootprintError
 
 __version__ = "0.1.0"
