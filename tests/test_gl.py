@@ -477,3 +477,31 @@ def test_unavailable_is_one_line(monkeypatch):
 def test_gl_available_names_the_renderer(gl):
     ok, info = gl_available()
     assert ok and info == gl.info
+
+
+# 64 px as in SMALL: at 48 px two silhouette pixels of the default scene fall to other
+# meshes in the two back ends (see test_fit.py's DEFAULT_SMALL) and PSNR drops to 37.5 dB
+CLI_SMALL = [a for s in SMALL for a in ("--set", s)]
+
+
+def test_cli_render_backend_gl_and_compare(gl, tmp_path, capsys):
+    from jsmoke._cli import main
+
+    raw_gl, raw_jax = tmp_path / "gl.npy", tmp_path / "jax.npy"
+    assert main(["render", "--backend", "gl", "-o", str(tmp_path / "gl.png"), "--raw",
+                 str(raw_gl), *CLI_SMALL]) == 0
+    assert main(["render", "-o", str(tmp_path / "jax.png"), "--raw", str(raw_jax),
+                 *CLI_SMALL]) == 0
+    a, b = np.load(raw_gl), np.load(raw_jax)
+    assert a.shape == b.shape == (64, 64, 3)
+    assert psnr(a, b) >= IMAGE_PSNR_DB
+    capsys.readouterr()
+    diff = tmp_path / "diff.png"
+    rc = main(["compare", "--diff", str(diff), *CLI_SMALL])
+    out = capsys.readouterr().out
+    for buffer in ("particles", "shadow map", "mesh depth", "mesh shading", "smoke layer",
+                   "final frame"):
+        assert buffer in out
+    assert diff.is_file()
+    # exit 0 exactly when every buffer meets its bar
+    assert (rc == 0) == ("FAIL" not in out)
