@@ -82,20 +82,16 @@ def write_frames(path: str | Path, frames, fps: float = 30.0):
             h, w = data.shape[1:3]
             pad = ((0, 0), (0, h % 2), (0, w % 2), (0, 0))
             data = np.pad(data, pad, mode="edge")
-            _atomic(p, lambda t: iio.imwrite(t, data, fps=fps, codec="libx264",
-                                             plugin="pyav" if _has_pyav() else None))
+            import imageio.v2 as iio2
+
+            # imageio-ffmpeg; macro_block_size=1 keeps the frame size (even sizes suffice
+            # for yuv420p, see the padding above) instead of resizing to multiples of 16
+            _atomic(p, lambda t: iio2.mimwrite(t, data, format="FFMPEG", fps=fps,
+                                               codec="libx264", macro_block_size=1))
         else:
             raise OutputError(f"{p}: unsupported output type {suffix}")
     except OSError as e:
         raise OutputError(f"{p}: cannot write: {e.strerror or e}") from None
-
-
-def _has_pyav() -> bool:
-    try:
-        import av  # noqa: F401
-        return True
-    except ImportError:
-        return False
 
 
 def write_raw(path: str | Path, frames):

@@ -126,3 +126,14 @@ def test_cli_render_animation_with_orbit(tmp_path):
     assert np.abs(arr[0] - arr[2]).mean() > 1e-3
     import imageio.v3 as iio
     assert iio.imread(out).shape[0] == 3
+
+
+def test_write_frames_mp4_keeps_size(tmp_path):
+    import imageio.v3 as iio
+
+    from jsmoke._io import write_frames
+    frames = np.random.default_rng(0).uniform(0, 1, (4, 34, 48, 3)).astype(np.float32)
+    write_frames(tmp_path / "a.mp4", frames, fps=10)
+    back = iio.imread(tmp_path / "a.mp4")
+    assert back.shape == (4, 34, 48, 3)
+    assert [p.name for p in tmp_path.iterdir()] == ["a.mp4"]   # no temporary left behind
