@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -186,11 +187,11 @@ _shadow_jit = jax.jit(raster_shadow_map, static_argnames=("size", "max_per_tile"
 _mesh_layer_jit = jax.jit(mesh_layer, static_argnames=("width", "height"))
 
 
-@jax.jit
-def _radius_fade_consts(age, r0, g, fade_in, fade_out, lifetime):
-    r = r0 + g * age
-    f = jnp.clip(age / fade_in, 0.0, 1.0) * jnp.clip((lifetime - age) / fade_out, 0.0, 1.0)
-    return r, f
+@partial(jax.jit, static_argnums=2)
+def _radius_fade(states, consts, smoke):
+    """Billboard half-size and life fade [F, N] of the stacked states, from their ages."""
+    ages = jax.vmap(P.age, in_axes=(0, None))(states, consts)
+    return P.radius_and_fade(ages, smoke)
 
 
 def splat_sum(view, width, height, buckets, pos, radius, fade, depth, fade_distance,
@@ -285,10 +286,7 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
             np.zeros((0, sm.count, 3), np.float32)
         st = P.simulate_jit(consts, noise, warmup=r.warmup_steps,
                             steps_per_frame=r.steps_per_frame, frames=nframes)
-        ages = ((consts.phase[None] + st.n[:, None]) % consts.life_steps).astype(jnp.float32) \
-            * consts.dt
-        radius, fade = _radius_fade_consts(ages, sm.radius, sm.growth, sm.fade_in, sm.fade_out,
-                                           sm.lifetime)
+        radius, fade = _radius_fade(st, consts, sm)
         smoke_states = (st.pos, radius, fade)
 
     # lights and shadow maps: once if the light is still, per frame if it orbits
