@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _particles as P
 from ._render import Params, prepare, render_jit, smoke_layer_jit
 from ._shading import mesh_color
 
@@ -61,13 +60,18 @@ def jax_buffers(scene, prep=None, params: Params | None = None) -> dict:
         first = [prep.frame_index.index(f) for f in sorted(set(prep.frame_index))]
         out["shadow"] = [np.asarray(prep.frame(k).shadow_map) for k in first]
     out = {k: np.stack(v) for k, v in out.items() if len(v)}
-    if scene.smoke is not None:
-        r = scene.render
-        consts = P.make_consts(scene.smoke, r.dt)
-        noise = P.draw_noise(scene.smoke, r, len(prep.steps))
-        out["particles"] = np.asarray(P.simulate_jit(
-            consts, noise, warmup=r.warmup_steps, steps_per_frame=r.steps_per_frame,
-            frames=len(prep.steps)).pos)
+    if prep.cfg.has_smoke:
+        # the prepared particles, back in system order (prepare sorts them into footprint
+        # classes and pads them), one set per frame
+        parts = []
+        for f in sorted(set(prep.frame_index)):
+            sm = prep.frame(prep.frame_index.index(f)).smoke
+            order = np.asarray(sm.order)
+            real = order >= 0
+            pos = np.empty((int(real.sum()), 3), np.float32)
+            pos[order[real]] = np.asarray(sm.pos)[real]
+            parts.append(pos)
+        out["particles"] = np.stack(parts)
     return out
 
 
