@@ -121,10 +121,12 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
         im.block_until_ready()
         times.append(time.perf_counter() - ta)
         out.append(np.asarray(im))
-    if frames == 1:  # one more run so the figure is steady-state, not the first call
-        ta = time.perf_counter()
-        render_jit(params, first, prep.cfg).block_until_ready()
-        times = [time.perf_counter() - ta]
+    if frames == 1:  # a few more runs, so that the figure is a steady-state median
+        times = []
+        for _ in range(5):
+            ta = time.perf_counter()
+            render_jit(params, first, prep.cfg).block_until_ready()
+            times.append(time.perf_counter() - ta)
     return np.stack(out), {"prepare": t1 - t0, "compile": t2 - t1,
                            "per_frame": float(np.median(times)), "timed": len(times)}
 
