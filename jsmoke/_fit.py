@@ -90,6 +90,18 @@ def loss_of(residual) -> jax.Array:
 
 # --- parameters <-> the solver's unknowns --------------------------------------------------
 
+def check_names(names: tuple) -> tuple:
+    """The fitted parameters' names: at least one, each known, none twice (FitError)."""
+    if not names:
+        raise FitError("no parameters to fit")
+    for n in names:
+        if n not in PARAM_NAMES:
+            raise FitError(f"unknown parameter {n!r} (known: {', '.join(PARAM_NAMES)})")
+    if len(set(names)) != len(names):
+        raise FitError(f"parameter named twice in {', '.join(names)}")
+    return names
+
+
 def check_params(values: dict, where: str = "") -> dict[str, float]:
     """Validate a {name: value} dict of model parameters; returns plain floats."""
     out = {}
@@ -478,14 +490,7 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
         raise FitError(f"unknown solver {solver!r} (known: {', '.join(SOLVERS)})")
     if int(max_steps) < 1:
         raise FitError(f"max_steps must be >= 1, got {max_steps}")
-    names = tuple(PARAM_NAMES) if names is None else tuple(names)
-    if not names:
-        raise FitError("no parameters to fit")
-    for n in names:
-        if n not in PARAM_NAMES:
-            raise FitError(f"unknown parameter {n!r} (known: {', '.join(PARAM_NAMES)})")
-    if len(set(names)) != len(names):
-        raise FitError(f"parameter named twice in {', '.join(names)}")
+    names = check_names(tuple(PARAM_NAMES) if names is None else tuple(names))
     start = {k: float(getattr(prepared.scene.params, k)) for k in PARAM_NAMES}
     start.update(check_params(init or {}, "init: "))
     truth = None if truth is None else check_params(truth, "truth: ")

@@ -58,18 +58,13 @@ def add_fit_parser(subparsers) -> argparse.ArgumentParser:
 # --- argument parsing ----------------------------------------------------------------------
 
 def parse_names(text: str | None, default: tuple) -> tuple:
-    from ._scene import PARAM_NAMES
+    from ._fit import FitError, check_names
     if text is None:
         return default
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
-    if not names:
-        raise UserError("--params: give at least one parameter name")
-    for n in names:
-        if n not in PARAM_NAMES:
-            raise UserError(f"--params: unknown parameter {n!r} (known: {', '.join(PARAM_NAMES)})")
-    if len(set(names)) != len(names):
-        raise UserError(f"--params: a parameter is named twice in {text!r}")
-    return names
+    try:
+        return check_names(tuple(n.strip() for n in text.split(",") if n.strip()))
+    except FitError as e:
+        raise UserError(f"--params: {e}") from None
 
 
 def parse_init(items: list) -> dict:
