@@ -288,12 +288,15 @@ def run_solvers(out_dir: Path, scene_path=None, overrides=(), starts: int = 3, l
     return rows
 
 
-def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10) -> dict:
-    """Camera G-buffer plus shadow map of a ~10,000-triangle mesh (icosphere, 10,240 faces)."""
+def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
+                 tile: int = 16, uniform: bool = False) -> dict:
+    """Camera G-buffer plus shadow map of a ~10,000-triangle mesh (icosphere, 10,240 faces),
+    with tile classes as `prepare` sizes them (uniform=True: every tile tests the most
+    candidates of any tile, the design before classes)."""
     import trimesh
 
     from ._camera import make_view
-    from ._raster import rasterize, tile_capacity
+    from ._raster import rasterize, tile_capacity, tile_classes, tile_counts
     from ._raster import shadow_map as raster_shadow_map
 
     m = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
@@ -302,20 +305,26 @@ def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10) -> d
                        jnp.float32)
     cam = make_view((0, 0.5, 4.5), (0, 0, 0), (0, 1, 0), 45.0, 1.0, 0.1, 20.0)
     light = make_view((3, 4, 3), (0, 0, 0), (0, 1, 0), 60.0, 1.0, 0.5, 20.0)
-    kc = tile_capacity(cam, tris, size, size)
-    kl = tile_capacity(light, tris, shadow_map, shadow_map, bottom_up=True)
+    if uniform:
+        kc = tile_capacity(cam, tris, size, size, tile=tile)
+        kl = tile_capacity(light, tris, shadow_map, shadow_map, bottom_up=True, tile=tile)
+    else:
+        kc = tile_classes(tile_counts(cam, tris, size, size, tile=tile))
+        kl = tile_classes(tile_counts(light, tris, shadow_map, shadow_map, bottom_up=True,
+                                      tile=tile))
 
     def both(tris):
-        g = rasterize(cam, tris, size, size, max_per_tile=kc)
-        s = raster_shadow_map(light, tris, shadow_map, max_per_tile=kl)
+        g = rasterize(cam, tris, size, size, max_per_tile=kc, tile=tile)
+        s = raster_shadow_map(light, tris, shadow_map, max_per_tile=kl, tile=tile)
         return g.depth, s
 
     t = time.perf_counter()
     c = jax.jit(both).lower(tris).compile()
     comp = time.perf_counter() - t
     ms = 1e3 * median_seconds(lambda: c(tris), repeats)
-    return dict(faces=int(tris.shape[0]), size=size, shadow_map=shadow_map, compile_s=comp,
-                gbuffer_and_shadow_ms=ms, device=jax.devices()[0].device_kind)
+    return dict(faces=int(tris.shape[0]), size=size, shadow_map=shadow_map, tile=tile,
+                uniform=uniform, compile_s=comp, gbuffer_and_shadow_ms=ms,
+                device=jax.devices()[0].device_kind)
 
 
 def fit_seconds(scene_path=None, overrides=()) -> dict:

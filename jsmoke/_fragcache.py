@@ -23,6 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import _litsum_gpu
 from ._shadow import SOFTNESS_FLOOR, shadow_taps, soft_step
 from ._splat import coverage, patches
 
@@ -171,8 +172,23 @@ def _scatter(val, index, width, height):
     return out.reshape(height, width)
 
 
+def _kernel_applies(cache: FragmentCache) -> bool:
+    # pixel mode on a GPU: one Pallas kernel (see _litsum_gpu); center mode's gather of the
+    # particle's lit and the CPU keep the XLA path
+    return (cache.taps is None and jax.default_backend() == "gpu"
+            and cache.index.shape[0] % _litsum_gpu.BLOCK == 0)
+
+
+def _kernel_sums(cache, softness, width, height, deriv):
+    out = _litsum_gpu.lit_sums(softness, SOFTNESS_FLOOR, cache.weight, cache.margin,
+                               cache.index, width * height, deriv=deriv)
+    return tuple(o.reshape(height, width) for o in out)
+
+
 @partial(jax.custom_jvp, nondiff_argnums=(3, 4))
 def _lit_sum(softness, cache, lit_outside, width, height):
+    if _kernel_applies(cache):
+        return lit_outside + _kernel_sums(cache, softness, width, height, False)[0]
     val, _ = _fragment_values(cache, softness)
     return lit_outside + _scatter(val, cache.index, width, height)
 
@@ -184,6 +200,9 @@ def _lit_sum_jvp(width, height, primals, tangents):
     # tangent: one derivative image, however many tangents a jacfwd pushes through (the
     # Levenberg-Marquardt Jacobian pushes one per fitted parameter).
     softness, cache, lit_outside = primals
+    if _kernel_applies(cache):
+        out, dout = _kernel_sums(cache, softness, width, height, True)
+        return lit_outside + out, dout * tangents[0]
     val, dval = _fragment_values(cache, softness)
     out = lit_outside + _scatter(val, cache.index, width, height)
     return out, _scatter(dval, cache.index, width, height) * tangents[0]

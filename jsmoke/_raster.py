@@ -29,11 +29,14 @@ guess); triangles entirely nearer than `near`, beyond `far`, or covering no pixe
 dropped. Each tile gets a fixed-capacity list of `max_per_tile` candidates in increasing
 face order (one sort of all (tile, triangle) pairs), and a `lax.scan` over chunks of that
 list tests each tile's pixels against its candidates only: memory O(pixels), work
-O(pixels * max_per_tile).
+O(pixels * max_per_tile). Candidate counts are very uneven (a tile on a mesh's silhouette
+holds 9x the average), so `prepare` passes tile classes instead (`tile_classes`): tiles
+sorted by count, each class scanned with its own capacity, for work O(sum of counts).
 
-`rasterize` assumes max_per_tile >= tile_capacity(...) for the same arguments: a tile with
-more candidates than that keeps only its lowest-indexed ones, and the image is then wrong
-there without any error. Size it with `tile_capacity` (host side, outside jit).
+`rasterize` assumes max_per_tile >= tile_capacity(...) (or classes from `tile_classes`) for
+the same arguments: a tile with more candidates than that keeps only its lowest-indexed
+ones, and the image is then wrong there without any error. Size it with `tile_capacity` or
+`tile_classes` (host side, outside jit).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from ._camera import View, pixel_rays, texel_rays, to_view_space
@@ -136,7 +140,8 @@ def _tile_ranges(view: View, tri, width: int, height: int, bottom_up: bool, tile
 
 
 @functools.partial(jax.jit, static_argnames=("width", "height", "bottom_up", "tile"))
-def _max_tile_count(view, tri, width, height, bottom_up, tile):
+def _tile_counts(view, tri, width, height, bottom_up, tile):
+    """(NT,) int32: the number of (near-clipped) triangle boxes meeting each tile."""
     ntx, nty = _tile_grid(width, height, tile)
     tx0, tx1, ty0, ty1, live = _tile_ranges(view, tri, width, height, bottom_up, tile)
     one = live.astype(jnp.int32)
@@ -144,7 +149,7 @@ def _max_tile_count(view, tri, width, height, bottom_up, tile):
     diff = jnp.zeros((nty + 1, ntx + 1), jnp.int32)
     diff = diff.at[ty0, tx0].add(one).at[ty0, tx1 + 1].add(-one)
     diff = diff.at[ty1 + 1, tx0].add(-one).at[ty1 + 1, tx1 + 1].add(one)
-    return jnp.max(jnp.cumsum(jnp.cumsum(diff, axis=0), axis=1))
+    return jnp.cumsum(jnp.cumsum(diff, axis=0), axis=1)[:nty, :ntx].reshape(-1)
 
 
 def tile_capacity(view: View, triangles: Triangles, width: int, height: int, *,
@@ -152,11 +157,48 @@ def tile_capacity(view: View, triangles: Triangles, width: int, height: int, *,
     """The `max_per_tile` that `rasterize` needs for these arguments: the most triangles
     whose (near-clipped) screen box meets any one tile, rounded up to a multiple of 8
     (and at least 8). Host-side: it reads the count back from the device."""
+    m = int(tile_counts(view, triangles, width, height, bottom_up=bottom_up, tile=tile)[0])
+    return max(8, -(-m // 8) * 8)
+
+
+def tile_counts(view: View, triangles: Triangles, width: int, height: int, *,
+                bottom_up: bool = False, tile: int = 16) -> np.ndarray:
+    """Candidates per tile, sorted in decreasing order (host side), for `tile_classes`."""
     tri = jnp.asarray(triangles, jnp.result_type(view.eye))
     width, height, tile = (operator.index(v) for v in (width, height, tile))
     _check_args(tri, width, height, tile)
-    m = int(jax.device_get(_max_tile_count(view, tri, width, height, bottom_up, tile)))
-    return max(8, -(-m // 8) * 8)
+    c = np.asarray(jax.device_get(_tile_counts(view, tri, width, height, bottom_up, tile)))
+    return np.sort(c)[::-1]
+
+
+def tile_classes(*counts: np.ndarray) -> tuple[tuple[int, int], ...]:
+    """Tile classes ((K, T), ...) for `rasterize(max_per_tile=...)` from one or more
+    `tile_counts` (e.g. one per frame, for one compiled raster that serves them all).
+
+    The T tiles of class K are tested against K candidates each: K halves from one class to
+    the next (multiples of 8), and a tile goes to the smallest class that holds its count,
+    taken by rank: the i-th fullest tile of any of the inputs is no fuller than the i-th of
+    their elementwise maximum. Tiles with no candidate are in no class. Work is then at
+    most 2 * sum(counts) + 8 * tiles instead of tiles * max(counts): the candidates of a
+    10,240-face mesh at 512^2 are 168 at most but 18 per tile on average."""
+    n = max(len(c) for c in counts)
+    env = np.zeros(n, np.int64)
+    for c in counts:
+        env[:len(c)] = np.maximum(env[:len(c)], c)
+    env = env[env > 0]
+    if env.size == 0:
+        return ((8, 1),)
+    k = max(8, -(-int(env[0]) // 8) * 8)
+    levels = [k]
+    while levels[-1] > 8:
+        levels.append(max(8, -(-(levels[-1] // 2) // 8) * 8))
+    out = []
+    for i, kk in enumerate(levels):
+        lower = levels[i + 1] if i + 1 < len(levels) else 0
+        t = int(np.sum((env <= kk) & (env > lower)))
+        if t:
+            out.append((kk, t))
+    return tuple(out)
 
 
 def _edge_normal(p, q, eye):
@@ -209,7 +251,7 @@ def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int):
 
 
 def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
-              max_per_tile: int, bottom_up: bool = False, tile: int = 16) -> Fragments:
+              max_per_tile, bottom_up: bool = False, tile: int = 16) -> Fragments:
     """Rasterise opaque triangles (F, 3, 3) (world units, vertices v0, v1, v2) into a
     height x width image of `Fragments`.
 
@@ -219,7 +261,15 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     are data. Assumes max_per_tile >= tile_capacity(view, triangles, width, height,
     bottom_up=bottom_up, tile=tile); an overflowing tile silently loses its
     highest-indexed candidates. Sizes need not be multiples of `tile`.
+
+    max_per_tile: an int (every tile tests that many candidates), or tile classes
+    ((K, T), ...) from `tile_classes` for the same arguments: the T fullest tiles not in an
+    earlier class test K candidates each (the same image, less work).
     """
+    classes = None
+    if isinstance(max_per_tile, (tuple, list)):
+        classes = tuple((operator.index(k), operator.index(t)) for k, t in max_per_tile)
+        max_per_tile = classes[0][0]
     dt = jnp.result_type(view.eye)
     tri = jnp.asarray(triangles, dt)
     width, height, tile, max_per_tile = (
@@ -264,12 +314,22 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
 
     tx0, tx1, ty0, ty1, live = _tile_ranges(view, tri, width, height, bottom_up, tile)
     cand = _bin(tx0, tx1, ty0, ty1, live, ntx, nty, k)  # (NT, K)
-    cand = cand.reshape(nt, k // chunk, chunk).transpose(1, 2, 0)  # (K / C, C, NT)
     inf = jnp.asarray(jnp.inf, dt)
     no_face = jnp.asarray(f_count, jnp.int32)
 
-    def step(carry, cidx):  # cidx: (C, NT) face indices
-        kc = coef[cidx][:, :, None, :]  # (C, NT, 1, 14)
+    def nearest(d, dnorm, cand):
+        """(best_z, best_f) [T, P] of T tiles' rays d (3 x [T, P]) against cand [T, K]."""
+        t, kk = cand.shape
+        ch = min(chunk, kk)
+        kk = -(-kk // ch) * ch
+        cand = jnp.pad(cand, ((0, 0), (0, kk - cand.shape[1])), constant_values=f_count)
+        cand = cand.reshape(t, kk // ch, ch).transpose(1, 2, 0)  # (K / C, C, T)
+        init = (jnp.full((t, npx), inf), jnp.full((t, npx), no_face))
+        step = functools.partial(_step, d, dnorm, ch)
+        return lax.scan(step, init, cand)[0]
+
+    def _step(d, dnorm, chunk, carry, cidx):  # cidx: (C, T) face indices
+        kc = coef[cidx][:, :, None, :]  # (C, T, 1, 14)
         # One candidate at a time, elementwise over (NT, P): XLA fuses the chunk into one
         # loop over pixels that keeps the running nearest hit in registers (a reduction
         # over a candidate axis is several times slower on CPU). Each tile's candidates
@@ -277,7 +337,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
         best_z, best_f = carry
         for j in range(chunk):
             kj = kc[j]
-            e0, e1, e2, s = dots(d, kj)  # (NT, P)
+            e0, e1, e2, s = dots(d, kj)  # (T, P)
             sg = jnp.sign(s)
             # s == 0 (edge-on, or an empty slot) gives z = inf or nan: fails the depth test
             inside = jnp.minimum(jnp.minimum(e0 * sg, e1 * sg), e2 * sg) >= -dnorm * kj[..., 13]
@@ -287,8 +347,21 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
             best_f = jnp.where(take, cidx[j][:, None], best_f)
         return (best_z, best_f), None
 
-    init = (jnp.full((nt, npx), inf), jnp.full((nt, npx), no_face))
-    (best_z, best_f), _ = lax.scan(step, init, cand)
+    if classes is None:
+        best_z, best_f = nearest(d, dnorm, cand)
+    else:
+        # fullest tiles first; class c takes the next T_c of them (tile_classes sized the
+        # classes by rank, so each tile's candidates fit its class's K)
+        order = jnp.argsort(-jnp.sum(cand < f_count, axis=1), stable=True).astype(jnp.int32)
+        best_z = jnp.full((nt, npx), inf)
+        best_f = jnp.full((nt, npx), no_face)
+        start = 0
+        for kc, tc in classes:
+            tiles = order[start:start + tc]
+            start += tc
+            bz, bf = nearest(tuple(x[tiles] for x in d), dnorm[tiles], cand[tiles, :kc])
+            best_z = best_z.at[tiles].set(bz)
+            best_f = best_f.at[tiles].set(bf)
 
     # Barycentrics of the winner only, from the same edge functions.
     e0, e1, e2, s = dots(d, coef[best_f])  # (NT, P)

@@ -20,7 +20,7 @@ from . import _fragcache
 from . import _particles as P
 from ._camera import View, make_view
 from ._mesh import SceneMesh, load_meshes
-from ._raster import rasterize, tile_capacity
+from ._raster import rasterize, tile_classes, tile_counts
 from ._raster import shadow_map as raster_shadow_map
 from ._scene import PARAM_NAMES, Scene, SceneError
 from ._shading import MeshLayer, mesh_color, mesh_layer
@@ -298,7 +298,8 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
         occ = jnp.asarray(mesh.triangles[mesh.casts_shadow])
         size = scene.light.shadow_map_size
         uniq = [0] if still else list(range(nframes))
-        cap = max(tile_capacity(lviews[f], occ, size, size, bottom_up=True) for f in uniq)
+        cap = tile_classes(*(tile_counts(lviews[f], occ, size, size, bottom_up=True)
+                             for f in uniq))
         for f in uniq:
             smaps[f] = _shadow_jit(lviews[f], occ, size, max_per_tile=cap)
         if still:
@@ -310,7 +311,7 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     if mesh is not None:
         tris = jnp.asarray(mesh.triangles)
         for v, cv in cams.items():
-            cap = tile_capacity(cv, tris, r.width, r.height)
+            cap = tile_classes(tile_counts(cv, tris, r.width, r.height))
             gbuf[v] = _raster_jit(cv, tris, width=r.width, height=r.height, max_per_tile=cap)
 
     pairs = [(f, v) for f in range(nframes) for v in views]

@@ -8,7 +8,14 @@ import pytest
 import trimesh
 
 from jsmoke._camera import look_at_basis, make_view
-from jsmoke._raster import rasterize, rasterize_jit, shadow_map, tile_capacity
+from jsmoke._raster import (
+    rasterize,
+    rasterize_jit,
+    shadow_map,
+    tile_capacity,
+    tile_classes,
+    tile_counts,
+)
 
 # Tolerances, one per buffer.
 DEPTH_RTOL = 1e-5  # analytic planes: float32 ray-plane depth
@@ -260,6 +267,33 @@ def test_tile_capacity_bounds_true_overlap(scene):
                    for y in range(0, h, t) for x in range(0, w, t))
     k = tile_capacity(view, jnp.asarray(tris), w, h, tile=t)
     assert k % 8 == 0 and true_max <= k <= -(-tris.shape[0] // 8) * 8
+
+
+@pytest.mark.parametrize("tile", [8, 16])
+def test_tile_classes_give_the_uniform_image(scene, tile):
+    """Tile classes (what prepare uses) reproduce the uniform-capacity raster bit for bit,
+    also when sized for several views at once (the envelope of their counts)."""
+    view, tris, w, h, _ = scene
+    other = make_view([-1.5, 2.0, 2.5], [0.4, 0.0, 0.0], [0, 1, 0], 50.0, w / h, 0.1, 20.0)
+    t = jnp.asarray(tris)
+    counts = [tile_counts(v, t, w, h, tile=tile) for v in (view, other)]
+    classes = tile_classes(*counts)
+    assert classes[0][0] == max(tile_capacity(v, t, w, h, tile=tile) for v in (view, other))
+    assert [k for k, _ in classes] == sorted({k for k, _ in classes}, reverse=True)
+    assert sum(n for _, n in classes) == max(int((c > 0).sum()) for c in counts)
+    for v in (view, other):
+        a = _raster(v, tris, w, h, tile=tile)
+        b = rasterize_jit(v, t, w, h, max_per_tile=classes, tile=tile)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_tile_classes_halve_and_cover():
+    """Each class's K is a multiple of 8, about half the previous one, and holds its tiles."""
+    counts = np.array([170, 90, 88, 40, 17, 9, 8, 3, 0, 0])
+    classes = tile_classes(counts)
+    assert classes == ((176, 2), (88, 1), (48, 1), (24, 1), (16, 1), (8, 2))
+    assert tile_classes(np.zeros(5, int)) == ((8, 1),)
 
 
 def test_bad_arguments():

@@ -144,3 +144,38 @@ def test_run_sums_equal_plain_scatter():
     np.add.at(b, index, val)
     np.testing.assert_allclose(np.asarray(a), b[:hw], rtol=1e-5)
     assert int(jnp.sum(idx < hw)) <= len(np.unique(index[index < hw])) + 4
+
+
+def test_gpu_lit_sum_kernel_matches_the_scatter(prepared):
+    # The Pallas kernel that a GPU runs for the cached lit sum (jsmoke._litsum_gpu), here in
+    # Pallas's interpreter: value and d/d softness against the XLA path, on the SMALL
+    # scene's real cache and on fragments built to have runs across block boundaries,
+    # one-fragment runs and a whole block of one pixel.
+    from jsmoke import _fragcache as FC
+    from jsmoke import _litsum_gpu as K
+    scene, prep = prepared
+    fr, cfg = prep.frame(0), prep.cfg
+    assert cfg.cached and fr.smoke.cache.taps is None
+    c = fr.smoke.cache
+    hw = cfg.width * cfg.height
+    rng = np.random.default_rng(2)
+    n = 3 * K.BLOCK
+    idx = np.sort(np.concatenate([np.full(K.BLOCK + 7, 3), rng.integers(0, hw, n - K.BLOCK - 107),
+                                  np.full(100, hw)])).astype(np.int32)
+    synth = FC.FragmentCache(jnp.asarray(idx),
+                             jnp.asarray(rng.uniform(0, 1, (n, 4)) * (idx < hw)[:, None],
+                                         jnp.float32),
+                             jnp.asarray(rng.normal(0, 1, (n, 4)), jnp.float32))
+    for cache in (c, synth):
+        for soft in (0.6, 0.05):
+            s = jnp.float32(soft)
+            out, dout = K.lit_sums(s, FC.SOFTNESS_FLOOR, cache.weight, cache.margin, cache.index,
+                                   hw, deriv=True, interpret=True)
+            val, dval = FC._fragment_values(cache, s)
+            want = jnp.zeros(hw).at[cache.index].add(val, mode="drop")
+            dwant = jnp.zeros(hw).at[cache.index].add(dval, mode="drop")
+            scale = float(jnp.max(jnp.abs(want)))
+            assert scale > 0
+            np.testing.assert_allclose(np.asarray(out), np.asarray(want), atol=2e-6 * scale)
+            np.testing.assert_allclose(np.asarray(dout), np.asarray(dwant),
+                                       atol=2e-6 * float(jnp.max(jnp.abs(dwant))))
