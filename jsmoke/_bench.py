@@ -133,8 +133,9 @@ def sweeps(gpu: bool, quick: bool):
                     shadow_mode="pixel", scao_mode="flat")
         # 1M particles is left out: without the fragment cache every particle's B x B patch
         # is materialised, ~5,000 fragments a particle at 512^2, beyond the card's memory
-        parts = [4096, 16384, 65536, 262144]
-        sizes = [256, 512, 1024]
+        # the base's own value of each knob is the base row: not measured twice
+        parts = [4096, 16384, 262144]
+        sizes = [256, 1024]
         maps = [256, 1024, 2048]
     else:
         base = dict(particles=16384, size=256, shadow_map=512, bound_scale=1.0,
@@ -289,14 +290,16 @@ def run_solvers(out_dir: Path, scene_path=None, overrides=(), starts: int = 3, l
 
 
 def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
-                 tile: int = 16, uniform: bool = False) -> dict:
+                 tile: int | None = None, uniform: bool = False, split: bool | None = None
+                 ) -> dict:
     """Camera G-buffer plus shadow map of a ~10,000-triangle mesh (icosphere, 10,240 faces),
-    with tile classes as `prepare` sizes them (uniform=True: every tile tests the most
-    candidates of any tile, the design before classes)."""
+    with the tile size and budget `prepare` would use (uniform=True: every tile tests the
+    most candidates of any tile and the binning sorts NT * K slots, the design before
+    budgets; split: tile classes, see `tile_budget`)."""
     import trimesh
 
     from ._camera import make_view
-    from ._raster import rasterize, tile_capacity, tile_classes, tile_counts
+    from ._raster import default_tile, rasterize, tile_budget, tile_capacity, tile_counts
     from ._raster import shadow_map as raster_shadow_map
 
     m = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
@@ -305,13 +308,14 @@ def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
                        jnp.float32)
     cam = make_view((0, 0.5, 4.5), (0, 0, 0), (0, 1, 0), 45.0, 1.0, 0.1, 20.0)
     light = make_view((3, 4, 3), (0, 0, 0), (0, 1, 0), 60.0, 1.0, 0.5, 20.0)
+    tile = default_tile() if tile is None else tile
     if uniform:
         kc = tile_capacity(cam, tris, size, size, tile=tile)
         kl = tile_capacity(light, tris, shadow_map, shadow_map, bottom_up=True, tile=tile)
     else:
-        kc = tile_classes(tile_counts(cam, tris, size, size, tile=tile))
-        kl = tile_classes(tile_counts(light, tris, shadow_map, shadow_map, bottom_up=True,
-                                      tile=tile))
+        kc = tile_budget(tile_counts(cam, tris, size, size, tile=tile), split=split)
+        kl = tile_budget(tile_counts(light, tris, shadow_map, shadow_map, bottom_up=True,
+                                     tile=tile), split=split)
 
     def both(tris):
         g = rasterize(cam, tris, size, size, max_per_tile=kc, tile=tile)
@@ -323,7 +327,9 @@ def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
     comp = time.perf_counter() - t
     ms = 1e3 * median_seconds(lambda: c(tris), repeats)
     return dict(faces=int(tris.shape[0]), size=size, shadow_map=shadow_map, tile=tile,
-                uniform=uniform, compile_s=comp, gbuffer_and_shadow_ms=ms,
+                uniform=uniform, split=None if uniform else (
+                    split if split is not None else jax.default_backend() == "cpu"),
+                compile_s=comp, gbuffer_and_shadow_ms=ms,
                 device=jax.devices()[0].device_kind)
 
 

@@ -170,8 +170,7 @@ def cmd_bench(args) -> int:
     gpu = jax.default_backend() == "gpu"
     tag = "gpu" if gpu else "cpu"
     print(f"bench on {jax.devices()[0].device_kind} ({tag}); writing {out}/")
-    rows = B.run_sweep(out, gpu=gpu, quick=args.quick, repeats=args.repeats,
-                       with_gl=not args.no_gl)
+    # the two quick measurements first, so that a sweep cut short still leaves them
     raster = B.bench_raster(size=128 if args.quick else 512, repeats=args.repeats)
     print(f"G-buffer + shadow map: {raster}")
     over = ["render.width=64", "render.height=64", "smoke.per_slot=16",
@@ -180,6 +179,8 @@ def cmd_bench(args) -> int:
           "render.splat_bound=96"] if gpu else [])
     fit = B.fit_seconds(None, over)
     print(f"fit: {fit}")
+    rows = B.run_sweep(out, gpu=gpu, quick=args.quick, repeats=args.repeats,
+                       with_gl=not args.no_gl)
     if not args.no_solvers:
         B.run_solvers(out, None, over if args.quick else ["render.width=96", "render.height=96",
                       "smoke.per_slot=24", "render.splat_bound=24"], tag=tag)

@@ -62,9 +62,11 @@ INSIDE_TOL = 2.0**-18
 # float rounding of the projection never drops a tile that the ray test would hit.
 _BBOX_MARGIN_PX = 1.0 / 64.0
 
-# Candidates tested per scan step (unrolled in its body): the scan has K / _CHUNK steps.
-# 8 runs as fast as 16 on CPU and compiles faster; 32 is slower.
-_CHUNK = 8
+# Candidates tested per scan step (unrolled in its body): the scan has K / chunk steps.
+# CPU: 8 runs as fast as 16 and compiles faster; 32 is slower. A GPU is bound by the steps
+# (a launch each, ~20 us on an H100 at 512^2), so it takes 32 at a time.
+def _chunk() -> int:
+    return 8 if jax.default_backend() == "cpu" else 32
 
 
 class Fragments(NamedTuple):
@@ -171,6 +173,37 @@ def tile_counts(view: View, triangles: Triangles, width: int, height: int, *,
     return np.sort(c)[::-1]
 
 
+class TileBudget(NamedTuple):
+    """The static work budget of `rasterize`: classes ((K, T), ...), the T fullest tiles not
+    in an earlier class test K candidates each; pairs: slots for all (tile, triangle) pairs
+    of the binning sort (>= their total)."""
+    classes: tuple
+    pairs: int
+
+
+def default_tile() -> int:
+    """Tile size `prepare` uses: 16 on a CPU; 8 on a GPU, where fewer candidates per tile
+    mean fewer scan steps (H100, 10,240 faces at 512^2: 1.3 ms against 2.1 ms, uniform K)."""
+    return 16 if jax.default_backend() == "cpu" else 8
+
+
+def tile_budget(*counts: np.ndarray, split: bool | None = None) -> TileBudget:
+    """The `TileBudget` for one or more `tile_counts` (e.g. one per frame or view, for one
+    compiled raster that serves them all). split=False: one class of every non-empty tile
+    at the largest K (fewer, larger steps: what a GPU, bound by launches, prefers; the
+    split classes ran 1.7x slower there); None: split on a CPU only."""
+    classes = tile_classes(*counts)
+    if split is None:
+        split = jax.default_backend() == "cpu"
+    if not split:
+        classes = ((classes[0][0], sum(t for _, t in classes)),)
+    n = max(len(c) for c in counts)
+    env = np.zeros(n, np.int64)
+    for c in counts:
+        env[:len(c)] = np.maximum(env[:len(c)], c)
+    return TileBudget(classes, int(-(-max(int(env.sum()), 1) // 1024) * 1024))
+
+
 def tile_classes(*counts: np.ndarray) -> tuple[tuple[int, int], ...]:
     """Tile classes ((K, T), ...) for `rasterize(max_per_tile=...)` from one or more
     `tile_counts` (e.g. one per frame, for one compiled raster that serves them all).
@@ -212,15 +245,16 @@ def _edge_normal(p, q, eye):
     return jnp.where(sw, -n, n)
 
 
-def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int):
+def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int, pairs: int | None = None):
     """(NT, k) int32 candidate lists, tile-major, each in increasing face order; F marks an
     empty slot.
 
-    Every (tile, triangle) pair of the boxes is enumerated into NT * k slots (enough when
-    no tile holds more than k), triangle-major, then sorted by (tile, face)."""
+    Every (tile, triangle) pair of the boxes is enumerated into `pairs` slots (default
+    NT * k, enough when no tile holds more than k; `TileBudget.pairs`, the total over tiles,
+    is ~10x fewer for a real mesh), triangle-major, then sorted by (tile, face)."""
     f_count = tx0.shape[0]
     nt = ntx * nty
-    n = nt * k
+    n = nt * k if pairs is None else max(int(pairs), 1)
     wx = tx1 - tx0 + 1
     n_pairs = jnp.where(live, wx * (ty1 - ty0 + 1), 0)
     ends = jnp.cumsum(n_pairs)
@@ -262,11 +296,15 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     bottom_up=bottom_up, tile=tile); an overflowing tile silently loses its
     highest-indexed candidates. Sizes need not be multiples of `tile`.
 
-    max_per_tile: an int (every tile tests that many candidates), or tile classes
-    ((K, T), ...) from `tile_classes` for the same arguments: the T fullest tiles not in an
-    earlier class test K candidates each (the same image, less work).
+    max_per_tile: an int (every tile tests that many candidates), tile classes
+    ((K, T), ...) from `tile_classes` for the same arguments (the T fullest tiles not in an
+    earlier class test K candidates each: the same image, less work), or a `TileBudget`
+    from `tile_budget` (classes, and as many binning slots as there are pairs).
     """
-    classes = None
+    classes = pairs = None
+    if isinstance(max_per_tile, TileBudget):
+        pairs = operator.index(max_per_tile.pairs)
+        max_per_tile = max_per_tile.classes
     if isinstance(max_per_tile, (tuple, list)):
         classes = tuple((operator.index(k), operator.index(t)) for k, t in max_per_tile)
         max_per_tile = classes[0][0]
@@ -282,7 +320,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     f_count = tri.shape[0]
     ntx, nty = _tile_grid(width, height, tile)
     nt, npx = ntx * nty, tile * tile
-    chunk = min(_CHUNK, max_per_tile)
+    chunk = min(_chunk(), max_per_tile)
     k = -(-max_per_tile // chunk) * chunk
 
     # Per-pixel rays, padded to whole tiles and laid out (tile, pixel in tile).
@@ -313,7 +351,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
                 for i in range(4)]
 
     tx0, tx1, ty0, ty1, live = _tile_ranges(view, tri, width, height, bottom_up, tile)
-    cand = _bin(tx0, tx1, ty0, ty1, live, ntx, nty, k)  # (NT, K)
+    cand = _bin(tx0, tx1, ty0, ty1, live, ntx, nty, k, pairs)  # (NT, K)
     inf = jnp.asarray(jnp.inf, dt)
     no_face = jnp.asarray(f_count, jnp.int32)
 

@@ -20,7 +20,7 @@ from . import _fragcache
 from . import _particles as P
 from ._camera import View, make_view
 from ._mesh import SceneMesh, load_meshes
-from ._raster import rasterize, tile_classes, tile_counts
+from ._raster import default_tile, rasterize, tile_budget, tile_counts
 from ._raster import shadow_map as raster_shadow_map
 from ._scene import PARAM_NAMES, Scene, SceneError
 from ._shading import MeshLayer, mesh_color, mesh_layer
@@ -298,10 +298,11 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
         occ = jnp.asarray(mesh.triangles[mesh.casts_shadow])
         size = scene.light.shadow_map_size
         uniq = [0] if still else list(range(nframes))
-        cap = tile_classes(*(tile_counts(lviews[f], occ, size, size, bottom_up=True)
-                             for f in uniq))
+        tile = default_tile()
+        cap = tile_budget(*(tile_counts(lviews[f], occ, size, size, bottom_up=True, tile=tile)
+                            for f in uniq))
         for f in uniq:
-            smaps[f] = _shadow_jit(lviews[f], occ, size, max_per_tile=cap)
+            smaps[f] = _shadow_jit(lviews[f], occ, size, max_per_tile=cap, tile=tile)
         if still:
             smaps = [smaps[0]] * nframes
 
@@ -311,8 +312,10 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     if mesh is not None:
         tris = jnp.asarray(mesh.triangles)
         for v, cv in cams.items():
-            cap = tile_classes(tile_counts(cv, tris, r.width, r.height))
-            gbuf[v] = _raster_jit(cv, tris, width=r.width, height=r.height, max_per_tile=cap)
+            tile = default_tile()
+            cap = tile_budget(tile_counts(cv, tris, r.width, r.height, tile=tile))
+            gbuf[v] = _raster_jit(cv, tris, width=r.width, height=r.height, max_per_tile=cap,
+                                  tile=tile)
 
     pairs = [(f, v) for f in range(nframes) for v in views]
     if smoke_states is not None:

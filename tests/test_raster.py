@@ -13,6 +13,7 @@ from jsmoke._raster import (
     rasterize_jit,
     shadow_map,
     tile_capacity,
+    tile_budget,
     tile_classes,
     tile_counts,
 )
@@ -281,11 +282,14 @@ def test_tile_classes_give_the_uniform_image(scene, tile):
     assert classes[0][0] == max(tile_capacity(v, t, w, h, tile=tile) for v in (view, other))
     assert [k for k, _ in classes] == sorted({k for k, _ in classes}, reverse=True)
     assert sum(n for _, n in classes) == max(int((c > 0).sum()) for c in counts)
+    budgets = [classes] + [tile_budget(*counts, split=sp) for sp in (True, False)]
+    assert budgets[2].pairs >= int(np.maximum(*counts).sum())
     for v in (view, other):
         a = _raster(v, tris, w, h, tile=tile)
-        b = rasterize_jit(v, t, w, h, max_per_tile=classes, tile=tile)
-        for x, y in zip(a, b):
-            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        for budget in budgets:  # classes; classes + pair slots; one class + pair slots
+            b = rasterize_jit(v, t, w, h, max_per_tile=budget, tile=tile)
+            for x, y in zip(a, b):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_tile_classes_halve_and_cover():
