@@ -9,7 +9,8 @@ pixel and, in `pixel` mode, (cov * b_i, z_i + bias - z_w) for the 4 taps; fragme
 the light's frustum (lit = 1) go into a fixed image instead. In `center` mode each particle
 keeps its 4 taps and each fragment its coverage and particle.
 
-Fragments are sorted by pixel, which the scatter-add can exploit. This trades memory (36
+Fragments are sorted by pixel, which the scatter-add can exploit (on a GPU, one kernel sums
+each pixel's run of fragments in registers: `_litsum_gpu`). This trades memory (36
 bytes a live fragment in pixel mode, 12 in center mode) for the projection and the 4
 gathers per fragment per step, which dominate on a CPU; `prepare` uses it when the
 estimate fits `render.fragment_cache_mb`.
@@ -173,9 +174,11 @@ def _scatter(val, index, width, height):
 
 
 def _kernel_applies(cache: FragmentCache) -> bool:
-    # pixel mode on a GPU: one Pallas kernel (see _litsum_gpu); center mode's gather of the
-    # particle's lit and the CPU keep the XLA path
+    # pixel mode in float32 on a GPU: one Pallas kernel (see _litsum_gpu); center mode's
+    # gather of the particle's lit, float64 (the gradient tests) and the CPU keep the XLA
+    # path
     return (cache.taps is None and jax.default_backend() == "gpu"
+            and cache.weight.dtype == jnp.float32
             and cache.index.shape[0] % _litsum_gpu.BLOCK == 0)
 
 

@@ -30,13 +30,14 @@ dropped. Each tile gets a fixed-capacity list of `max_per_tile` candidates in in
 face order (one sort of all (tile, triangle) pairs), and a `lax.scan` over chunks of that
 list tests each tile's pixels against its candidates only: memory O(pixels), work
 O(pixels * max_per_tile). Candidate counts are very uneven (a tile on a mesh's silhouette
-holds 9x the average), so `prepare` passes tile classes instead (`tile_classes`): tiles
-sorted by count, each class scanned with its own capacity, for work O(sum of counts).
+holds 9x the average), so `prepare` passes a `TileBudget` instead (`tile_budget`): the
+binning sort gets one slot per (tile, triangle) pair, and on a CPU tiles are sorted by
+count and scanned in classes of their own capacity, for work O(sum of counts).
 
-`rasterize` assumes max_per_tile >= tile_capacity(...) (or classes from `tile_classes`) for
+`rasterize` assumes max_per_tile >= tile_capacity(...) (or a budget from `tile_budget`) for
 the same arguments: a tile with more candidates than that keeps only its lowest-indexed
 ones, and the image is then wrong there without any error. Size it with `tile_capacity` or
-`tile_classes` (host side, outside jit).
+`tile_budget` (host side, outside jit).
 """
 
 from __future__ import annotations
@@ -197,11 +198,17 @@ def tile_budget(*counts: np.ndarray, split: bool | None = None) -> TileBudget:
         split = jax.default_backend() == "cpu"
     if not split:
         classes = ((classes[0][0], sum(t for _, t in classes)),)
-    n = max(len(c) for c in counts)
-    env = np.zeros(n, np.int64)
+    pairs = max(int(_envelope(counts).sum()), 1)
+    return TileBudget(classes, -(-pairs // 1024) * 1024)
+
+
+def _envelope(counts) -> np.ndarray:
+    """Elementwise maximum of sorted (decreasing) count vectors: rank by rank, no tile of
+    any input is fuller than the envelope, and no input has more pairs in all."""
+    env = np.zeros(max(len(c) for c in counts), np.int64)
     for c in counts:
         env[:len(c)] = np.maximum(env[:len(c)], c)
-    return TileBudget(classes, int(-(-max(int(env.sum()), 1) // 1024) * 1024))
+    return env
 
 
 def tile_classes(*counts: np.ndarray) -> tuple[tuple[int, int], ...]:
@@ -214,10 +221,7 @@ def tile_classes(*counts: np.ndarray) -> tuple[tuple[int, int], ...]:
     their elementwise maximum. Tiles with no candidate are in no class. Work is then at
     most 2 * sum(counts) + 8 * tiles instead of tiles * max(counts): the candidates of a
     10,240-face mesh at 512^2 are 168 at most but 18 per tile on average."""
-    n = max(len(c) for c in counts)
-    env = np.zeros(n, np.int64)
-    for c in counts:
-        env[:len(c)] = np.maximum(env[:len(c)], c)
+    env = _envelope(counts)
     env = env[env > 0]
     if env.size == 0:
         return ((8, 1),)
