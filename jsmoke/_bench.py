@@ -153,10 +153,18 @@ def sweeps(gpu: bool, quick: bool):
 
 
 def run_sweep(out_dir: Path, gpu: bool = False, quick: bool = False, repeats: int = 10,
-              with_gl: bool = True, log=print):
+              with_gl: bool = True, log=print, knobs: tuple | None = None):
+    """knobs: which sweeps to run, in that order (default all); the base row always."""
     from .gl import GLRenderer, gl_available
 
     base, plan = sweeps(gpu, quick)
+    if knobs is not None:
+        by_name = dict(plan)
+        unknown = [k for k in knobs if k not in by_name]
+        if unknown:
+            raise ValueError(f"unknown knob(s) {', '.join(unknown)} (known: "
+                             f"{', '.join(k for k, _ in plan if k != 'base')})")
+        plan = [("base", [None])] + [(k, by_name[k]) for k in knobs if k != "base"]
     gl = GLRenderer() if with_gl and gl_available()[0] else None
     rows = []
     refs: dict = {}

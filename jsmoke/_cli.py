@@ -169,6 +169,11 @@ def cmd_bench(args) -> int:
     out = Path(args.out)
     gpu = jax.default_backend() == "gpu"
     tag = "gpu" if gpu else "cpu"
+    knobs = tuple(k for k in args.knobs.split(",") if k) if args.knobs else None
+    known = [k for k, _ in B.sweeps(gpu, args.quick)[1] if k != "base"]
+    unknown = [k for k in knobs or () if k not in known]
+    if unknown:
+        raise UserError(f"--knobs: unknown {', '.join(unknown)} (known: {', '.join(known)})")
     print(f"bench on {jax.devices()[0].device_kind} ({tag}); writing {out}/")
     # the two quick measurements first, so that a sweep cut short still leaves them
     raster = B.bench_raster(size=128 if args.quick else 512, repeats=args.repeats)
@@ -180,7 +185,7 @@ def cmd_bench(args) -> int:
     fit = B.fit_seconds(None, over)
     print(f"fit: {fit}")
     rows = B.run_sweep(out, gpu=gpu, quick=args.quick, repeats=args.repeats,
-                       with_gl=not args.no_gl)
+                       with_gl=not args.no_gl, knobs=knobs)
     if not args.no_solvers:
         B.run_solvers(out, None, over if args.quick else ["render.width=96", "render.height=96",
                       "smoke.per_slot=24", "render.splat_bound=24"], tag=tag)
@@ -223,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=10)
     b.add_argument("--no-gl", action="store_true", help="skip the GL back end")
     b.add_argument("--no-solvers", action="store_true", help="skip the per-solver fit chart")
+    b.add_argument("--knobs", default=None, metavar="K1,K2",
+                   help="sweep only these knobs, in this order (particles, size, shadow_map, "
+                        "bound_scale, shadow_mode, scao_mode); the base row always")
     b.set_defaults(func=cmd_bench)
     from ._fit_cli import add_fit_parser
     add_fit_parser(sub)

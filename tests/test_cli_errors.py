@@ -130,6 +130,13 @@ def test_render_softness_zero_is_one_line(capsys, tmp_path):
     assert "params.softness: must be > 0" in line
 
 
+def test_bench_unknown_knob_is_one_line_before_any_work(capsys, tmp_path):
+    _, line = run(capsys, ["bench", "--quick", "--knobs", "size,nope", "--out",
+                           str(tmp_path / "b")], tmp_path)
+    assert "--knobs: unknown nope" in line
+    assert not (tmp_path / "b").exists()
+
+
 def test_unknown_command_is_one_line(capsys, tmp_path):
     _, line = run(capsys, ["draw"], tmp_path)
     assert "invalid choice: 'draw'" in line
