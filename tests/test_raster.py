@@ -12,8 +12,8 @@ from jsmoke._raster import (
     rasterize,
     rasterize_jit,
     shadow_map,
-    tile_capacity,
     tile_budget,
+    tile_capacity,
     tile_classes,
     tile_counts,
 )
