@@ -171,7 +171,7 @@ def cmd_bench(args) -> int:
     tag = "gpu" if gpu else "cpu"
     knobs = tuple(k for k in args.knobs.split(",") if k) if args.knobs else None
     known = [k for k, _ in B.sweeps(gpu, args.quick)[1] if k != "base"]
-    unknown = [k for k in knobs or () if k not in known]
+    unknown = [k for k in knobs or () if k not in known + ["base"]]
     if unknown:
         raise UserError(f"--knobs: unknown {', '.join(unknown)} (known: {', '.join(known)})")
     print(f"bench on {jax.devices()[0].device_kind} ({tag}); writing {out}/")
@@ -230,7 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-solvers", action="store_true", help="skip the per-solver fit chart")
     b.add_argument("--knobs", default=None, metavar="K1,K2",
                    help="sweep only these knobs, in this order (particles, size, shadow_map, "
-                        "bound_scale, shadow_mode, scao_mode); the base row always")
+                        "bound_scale, shadow_mode, scao_mode; base: none); the base row "
+                        "always")
     b.set_defaults(func=cmd_bench)
     from ._fit_cli import add_fit_parser
     add_fit_parser(sub)
