@@ -30,9 +30,10 @@ dropped. Each tile gets a fixed-capacity list of `max_per_tile` candidates in in
 face order (one sort of all (tile, triangle) pairs), and a `lax.scan` over chunks of that
 list tests each tile's pixels against its candidates only: memory O(pixels), work
 O(pixels * max_per_tile). Candidate counts are very uneven (a tile on a mesh's silhouette
-holds 9x the average), so `prepare` passes a `TileBudget` instead (`tile_budget`): the
-binning sort gets one slot per (tile, triangle) pair, and on a CPU tiles are sorted by
-count and scanned in classes of their own capacity, for work O(sum of counts).
+holds 9x the average), so on a CPU `prepare` passes a `TileBudget` instead (`tile_budget`):
+the binning sort gets one slot per (tile, triangle) pair, and tiles are sorted by count and
+scanned in classes of their own capacity, for work O(sum of counts). A GPU, bound by the
+scan's launches rather than its work, keeps the uniform scan at 32 candidates a step.
 
 `rasterize` assumes max_per_tile >= tile_capacity(...) (or a budget from `tile_budget`) for
 the same arguments: a tile with more candidates than that keeps only its lowest-indexed
@@ -177,9 +178,9 @@ def tile_counts(view: View, triangles: Triangles, width: int, height: int, *,
 class TileBudget(NamedTuple):
     """The static work budget of `rasterize`: classes ((K, T), ...), the T fullest tiles not
     in an earlier class test K candidates each; pairs: slots for all (tile, triangle) pairs
-    of the binning sort (>= their total)."""
+    of the binning sort (>= their total; None: tiles * K)."""
     classes: tuple
-    pairs: int
+    pairs: int | None
 
 
 def default_tile() -> int:
@@ -190,14 +191,18 @@ def default_tile() -> int:
 
 def tile_budget(*counts: np.ndarray, split: bool | None = None) -> TileBudget:
     """The `TileBudget` for one or more `tile_counts` (e.g. one per frame or view, for one
-    compiled raster that serves them all). split=False: one class of every non-empty tile
-    at the largest K (fewer, larger steps: what a GPU, bound by launches, prefers; the
-    split classes ran 1.7x slower there); None: split on a CPU only."""
+    compiled raster that serves them all); split=None: split on a CPU only.
+
+    split=True: tile classes and one binning slot per pair (CPU, 10,240 faces at 512^2:
+    G-buffer + shadow map 150 -> 19 ms). split=False: every tile at the largest K with
+    tiles * K slots, the plain uniform scan. A GPU is bound by the scan's steps and launches,
+    not by its work, and the uniform scan was the fastest measured there (H100, back to
+    back: 1.68 ms, against 2.01 ms for one class of the non-empty tiles with pair slots)."""
     classes = tile_classes(*counts)
     if split is None:
         split = jax.default_backend() == "cpu"
     if not split:
-        classes = ((classes[0][0], sum(t for _, t in classes)),)
+        return TileBudget(((classes[0][0], max(len(c) for c in counts)),), None)
     pairs = max(int(_envelope(counts).sum()), 1)
     return TileBudget(classes, -(-pairs // 1024) * 1024)
 
@@ -307,7 +312,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     """
     classes = pairs = None
     if isinstance(max_per_tile, TileBudget):
-        pairs = operator.index(max_per_tile.pairs)
+        pairs = None if max_per_tile.pairs is None else operator.index(max_per_tile.pairs)
         max_per_tile = max_per_tile.classes
     if isinstance(max_per_tile, (tuple, list)):
         classes = tuple((operator.index(k), operator.index(t)) for k, t in max_per_tile)
@@ -389,8 +394,8 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
             best_f = jnp.where(take, cidx[j][:, None], best_f)
         return (best_z, best_f), None
 
-    if classes is None:
-        best_z, best_f = nearest(d, dnorm, cand)
+    if classes is None or (len(classes) == 1 and classes[0][1] >= nt):
+        best_z, best_f = nearest(d, dnorm, cand)  # every tile at K: no reordering
     else:
         # fullest tiles first; class c takes the next T_c of them (tile_classes sized the
         # classes by rank, so each tile's candidates fit its class's K)
