@@ -262,9 +262,9 @@ def main():
                               bin_ms=1e3 * median_seconds(lambda: binj(*rng), a.repeats),
                               gbuffer_ms=1e3 * median_seconds(lambda: rj(tris), a.repeats))
         out["raster"] = rast
-        out["bench_raster"] = [bench_raster(repeats=a.repeats, tile=t, uniform=u, split=sp)
-                               for t in (8, 16) for u, sp in ((True, None), (False, False),
-                                                              (False, True))]
+        out["bench_raster"] = [bench_raster(repeats=a.repeats, tile=t, classes=cl, pairs=pr)
+                               for t in (8, 16) for cl in (False, True)
+                               for pr in (False, True)]
     print(json.dumps(out, indent=1))
 
 

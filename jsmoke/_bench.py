@@ -298,16 +298,15 @@ def run_solvers(out_dir: Path, scene_path=None, overrides=(), starts: int = 3, l
 
 
 def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
-                 tile: int | None = None, uniform: bool = False, split: bool | None = None
+                 tile: int | None = None, classes: bool = False, pairs: bool | None = None
                  ) -> dict:
     """Camera G-buffer plus shadow map of a ~10,000-triangle mesh (icosphere, 10,240 faces),
-    with the tile size and budget `prepare` would use (uniform=True: every tile tests the
-    most candidates of any tile and the binning sorts NT * K slots, the design before
-    budgets; split: tile classes, see `tile_budget`)."""
+    with the tile size and budget `prepare` would use by default (classes, pairs: see
+    `tile_budget`)."""
     import trimesh
 
     from ._camera import make_view
-    from ._raster import default_tile, rasterize, tile_budget, tile_capacity, tile_counts
+    from ._raster import default_tile, rasterize, tile_budget, tile_counts
     from ._raster import shadow_map as raster_shadow_map
 
     m = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
@@ -317,13 +316,10 @@ def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
     cam = make_view((0, 0.5, 4.5), (0, 0, 0), (0, 1, 0), 45.0, 1.0, 0.1, 20.0)
     light = make_view((3, 4, 3), (0, 0, 0), (0, 1, 0), 60.0, 1.0, 0.5, 20.0)
     tile = default_tile() if tile is None else tile
-    if uniform:
-        kc = tile_capacity(cam, tris, size, size, tile=tile)
-        kl = tile_capacity(light, tris, shadow_map, shadow_map, bottom_up=True, tile=tile)
-    else:
-        kc = tile_budget(tile_counts(cam, tris, size, size, tile=tile), split=split)
-        kl = tile_budget(tile_counts(light, tris, shadow_map, shadow_map, bottom_up=True,
-                                     tile=tile), split=split)
+    kc = tile_budget(tile_counts(cam, tris, size, size, tile=tile), classes=classes,
+                     pairs=pairs)
+    kl = tile_budget(tile_counts(light, tris, shadow_map, shadow_map, bottom_up=True,
+                                 tile=tile), classes=classes, pairs=pairs)
 
     def both(tris):
         g = rasterize(cam, tris, size, size, max_per_tile=kc, tile=tile)
@@ -335,10 +331,8 @@ def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
     comp = time.perf_counter() - t
     ms = 1e3 * median_seconds(lambda: c(tris), repeats)
     return dict(faces=int(tris.shape[0]), size=size, shadow_map=shadow_map, tile=tile,
-                uniform=uniform, split=None if uniform else (
-                    split if split is not None else jax.default_backend() == "cpu"),
-                compile_s=comp, gbuffer_and_shadow_ms=ms,
-                device=jax.devices()[0].device_kind)
+                classes=classes, pairs=kc.pairs is not None, compile_s=comp,
+                gbuffer_and_shadow_ms=ms, device=jax.devices()[0].device_kind)
 
 
 def fit_seconds(scene_path=None, overrides=()) -> dict:

@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _litsum_gpu
 from ._shadow import SOFTNESS_FLOOR, shadow_taps, soft_step
@@ -35,7 +36,11 @@ class FragmentCache(NamedTuple):
     index [C] int32 flat pixel, sorted. pixel mode: weight [C, 4] cov*b_i, margin [C, 4]
     z_i + bias - z_w (scene units); particle, taps, inside None. center mode: weight [C]
     cov; particle [C] int32; margin [M, 4], taps [M, 4] b_i and inside [M] bool per
-    particle (a particle outside the light's frustum is lit)."""
+    particle (a particle outside the light's frustum is lit).
+
+    Slab layout (pixel mode on a CPU, see `slab_size`): index [S] the pixel of each slab,
+    weight and margin [S, L, 4]: each pixel's fragments padded to a multiple of L (weight
+    0), so the sum over a slab is a plain reduction and the scatter gets one value a slab."""
     index: jax.Array
     weight: jax.Array
     margin: jax.Array
@@ -61,6 +66,28 @@ def budget_mb(setting) -> float:
 
 def bytes_per_fragment(mode: str) -> int:
     return 4 + (32 if mode == "pixel" else 8)
+
+
+# XLA:CPU runs a scatter as a serial loop, one element at a time, while a reduction over a
+# contiguous slab vectorises: summing each pixel's fragments in slabs of L before the
+# scatter halved the lit sum at the CPU benchmark's base setting (256^2, 16,380 particles:
+# 130 -> 64 ms, `fitting/profile_layouts.py`). The cost model: slots read + SLAB_SCATTER_COST
+# per slab scattered.
+SLAB_SIZES = (4, 8, 16, 32, 64)
+SLAB_SCATTER_COST = 4
+
+
+def slab_size(pixel_counts) -> tuple[int, int]:
+    """(L, slabs) for a list of per-pixel live-fragment counts [H*W] (one per prepared item,
+    host side): the L of SLAB_SIZES that minimises slots + SLAB_SCATTER_COST * slabs for the
+    worst item, and the slab capacity that every item fits."""
+    best = None
+    for size in SLAB_SIZES:
+        slabs = max(int(np.sum(-(-np.asarray(c) // size))) for c in pixel_counts)
+        cost = slabs * (size + SLAB_SCATTER_COST)
+        if best is None or cost < best[0]:
+            best = (cost, size, slabs)
+    return best[1], max(best[2], 1)
 
 
 def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
@@ -89,16 +116,35 @@ def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, 
 
 def count(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
           fade_distance, mode):
-    """Number of live fragments (coverage > 0) of one frame."""
-    _, cov, *_ = _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos,
-                            radius, fade, depth, fade_distance, mode)
-    return jnp.sum(cov > 0)
+    """Live fragments (coverage > 0) of one frame per pixel, [H*W] int32."""
+    idx, cov, *_ = _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos,
+                              radius, fade, depth, fade_distance, mode)
+    hw = width * height
+    return jnp.zeros(hw, jnp.int32).at[jnp.where(cov > 0, idx, hw)].add(1, mode="drop")
+
+
+def _to_slabs(index, weight, margin, hw: int, size: int, slabs: int) -> FragmentCache:
+    """The sorted flat cache in slab layout (see FragmentCache): fragment j of a pixel whose
+    run starts at `first` goes to slot j - first of the pixel's slabs."""
+    live = index < hw
+    ci = jnp.minimum(index, hw - 1)
+    cnt = jnp.zeros(hw, jnp.int32).at[index].add(1, mode="drop")
+    first = jnp.cumsum(cnt) - cnt
+    start = jnp.cumsum((cnt + size - 1) // size) - (cnt + size - 1) // size
+    rank = jnp.arange(index.shape[0], dtype=jnp.int32) - first[ci]
+    dest = jnp.where(live, start[ci] * size + rank, slabs * size)  # padding: dropped
+    put = lambda a: jnp.zeros((slabs * size,) + a.shape[1:], a.dtype).at[dest].set(
+        a, mode="drop").reshape((slabs, size) + a.shape[1:])
+    pixel = jnp.full(slabs, hw, jnp.int32).at[dest // size].set(index, mode="drop")
+    return FragmentCache(pixel, put(weight), put(margin))
 
 
 def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
-          fade_distance, mode, capacity):
+          fade_distance, mode, capacity, slab=None):
     """-> (FragmentCache with `capacity` slots, lit_outside [H, W]: the coverage of pixel-mode
-    fragments outside the light's frustum, whose lit is 1 whatever the softness)."""
+    fragments outside the light's frustum, whose lit is 1 whatever the softness).
+
+    slab: None (flat, sorted by pixel), or (L, S) for the slab layout (pixel mode only)."""
     idx, cov, w4, m4, part, outside = _fragments(
         view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
         fade_distance, mode)
@@ -114,6 +160,8 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
     if mode == "pixel":
         cache = FragmentCache(index, jnp.where(keep[:, None], w4[order], 0.0),
                               jnp.where(keep[:, None], m4[order], 0.0))
+        if slab is not None:
+            cache = _to_slabs(*cache[:3], hw, *slab)
     else:
         t = shadow_taps(light_view, shadow_map, pos)
         cache = FragmentCache(index, jnp.where(keep, cov[order], 0.0), t.depths + bias -
@@ -123,17 +171,19 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
 
 _STATIC = ("width", "height", "buckets", "mode")
 count_jit = jax.jit(count, static_argnames=_STATIC)
-build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity",))
+build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity", "slab"))
 
 
 def _fragment_values(cache: FragmentCache, softness):
-    """Per-fragment kappa f phi lit and its derivative with respect to softness, [C] each."""
+    """Per-fragment kappa f phi lit and its derivative with respect to softness, [C] each
+    ([S], per slab, in the slab layout)."""
     s = jnp.maximum(softness, SOFTNESS_FLOOR)
     sig = soft_step(cache.margin, softness)
     # d sigma(m / s) / ds = -sigma (1 - sigma) m / s^2; 0 below the floor, where s is clamped
     dsig = jnp.where(softness > SOFTNESS_FLOOR, -sig * (1.0 - sig) * cache.margin / (s * s), 0.0)
-    if cache.taps is None:          # pixel mode
-        return jnp.sum(cache.weight * sig, -1), jnp.sum(cache.weight * dsig, -1)
+    if cache.taps is None:          # pixel mode: [C], or [S] summed over each slab
+        axes = tuple(range(1, cache.weight.ndim))
+        return jnp.sum(cache.weight * sig, axes), jnp.sum(cache.weight * dsig, axes)
     lit = jnp.where(cache.inside, jnp.sum(cache.taps * sig, -1), 1.0)
     dlit = jnp.where(cache.inside, jnp.sum(cache.taps * dsig, -1), 0.0)
     return cache.weight * lit[cache.particle], cache.weight * dlit[cache.particle]
@@ -178,7 +228,7 @@ def _kernel_applies(cache: FragmentCache) -> bool:
     # gather of the particle's lit, float64 (the gradient tests) and the CPU keep the XLA
     # path
     return (cache.taps is None and jax.default_backend() == "gpu"
-            and cache.weight.dtype == jnp.float32
+            and cache.weight.ndim == 2 and cache.weight.dtype == jnp.float32
             and cache.index.shape[0] % _litsum_gpu.BLOCK == 0)
 
 

@@ -30,10 +30,10 @@ dropped. Each tile gets a fixed-capacity list of `max_per_tile` candidates in in
 face order (one sort of all (tile, triangle) pairs), and a `lax.scan` over chunks of that
 list tests each tile's pixels against its candidates only: memory O(pixels), work
 O(pixels * max_per_tile). Candidate counts are very uneven (a tile on a mesh's silhouette
-holds 9x the average), so on a CPU `prepare` passes a `TileBudget` instead (`tile_budget`):
-the binning sort gets one slot per (tile, triangle) pair, and tiles are sorted by count and
-scanned in classes of their own capacity, for work O(sum of counts). A GPU, bound by the
-scan's launches rather than its work, keeps the uniform scan at 32 candidates a step.
+holds 9x the average). A `TileBudget` (`tile_budget`) can sort tiles by count and scan them
+in classes of their own capacity, for work O(sum of counts), and give the binning sort one
+slot per (tile, triangle) pair; `prepare` uses the pair slots on a CPU and the uniform scan
+everywhere (see `tile_budget` for the measurements).
 
 `rasterize` assumes max_per_tile >= tile_capacity(...) (or a budget from `tile_budget`) for
 the same arguments: a tile with more candidates than that keeps only its lowest-indexed
@@ -185,26 +185,36 @@ class TileBudget(NamedTuple):
 
 def default_tile() -> int:
     """Tile size `prepare` uses: 16 on a CPU; 8 on a GPU, where fewer candidates per tile
-    mean fewer scan steps (H100, 10,240 faces at 512^2: 1.3 ms against 2.1 ms, uniform K)."""
+    mean fewer scan steps (H100, 10,240 faces at 512^2, both rasters, uniform K: 1.3 ms
+    against 2.1 ms)."""
     return 16 if jax.default_backend() == "cpu" else 8
 
 
-def tile_budget(*counts: np.ndarray, split: bool | None = None) -> TileBudget:
+def tile_budget(*counts: np.ndarray, classes: bool = False, pairs: bool | None = None
+                ) -> TileBudget:
     """The `TileBudget` for one or more `tile_counts` (e.g. one per frame or view, for one
-    compiled raster that serves them all); split=None: split on a CPU only.
+    compiled raster that serves them all).
 
-    split=True: tile classes and one binning slot per pair (CPU, 10,240 faces at 512^2:
-    G-buffer + shadow map 150 -> 19 ms). split=False: every tile at the largest K with
-    tiles * K slots, the plain uniform scan. A GPU is bound by the scan's steps and launches,
-    not by its work, and the uniform scan was the fastest measured there (H100, back to
-    back: 1.68 ms, against 2.01 ms for one class of the non-empty tiles with pair slots)."""
-    classes = tile_classes(*counts)
-    if split is None:
-        split = jax.default_backend() == "cpu"
-    if not split:
-        return TileBudget(((classes[0][0], max(len(c) for c in counts)),), None)
-    pairs = max(int(_envelope(counts).sum()), 1)
-    return TileBudget(classes, -(-pairs // 1024) * 1024)
+    classes=False (what `prepare` uses): every tile scans the largest K, one scan body.
+    classes=True: tile classes (`tile_classes`), work O(sum of counts) but one scan body a
+    class to compile. pairs: one binning slot per (tile, triangle) pair instead of tiles * K
+    (None: on a CPU only, where it was measured).
+
+    Measured, 10,240 faces at 512^2. CPU (2 cores), camera G-buffer: uniform 1.30 s compile
+    + 48 ms run; with pair slots 1.18 s + 41 ms; classes + pairs 3.47 s + 12 ms: a raster
+    runs once per prepare, so the classes pay only after ~60 runs. H100, G-buffer + shadow
+    map, back to back: uniform 1.68 ms; one class of the non-empty tiles with pair slots
+    2.01 ms (a GPU is bound by the scan's steps and launches, not by its work)."""
+    if pairs is None:
+        pairs = jax.default_backend() == "cpu"
+    cls = tile_classes(*counts)
+    if not classes:
+        cls = ((cls[0][0], max(len(c) for c in counts)),)
+    slots = None
+    if pairs:
+        total = max(int(_envelope(counts).sum()), 1)
+        slots = -(-total // 1024) * 1024
+    return TileBudget(cls, slots)
 
 
 def _envelope(counts) -> np.ndarray:

@@ -356,19 +356,29 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     return Prepared(scene, cfg, stacked, fidx, vidx, mesh, steps, lpos)
 
 
+def fragment_args(fr: FrameData, cfg: RenderConfig) -> tuple:
+    """The arguments of `_fragcache.count` / `build` for one prepared item."""
+    return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
+            cfg.buckets, fr.smoke.pos, fr.smoke.radius, fr.smoke.fade, fr.mesh.depth,
+            cfg.soft_fade_distance, cfg.shadow_mode)
+
+
 def _with_fragment_cache(items, cfg: RenderConfig, budget_mb):
     """Attach the fragment cache to every item when its estimate fits the budget."""
-    args = lambda fr: (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
-                       cfg.buckets, fr.smoke.pos, fr.smoke.radius, fr.smoke.fade, fr.mesh.depth,
-                       cfg.soft_fade_distance, cfg.shadow_mode)
-    counts = [int(_fragcache.count_jit(*args(fr))) for fr in items]
-    capacity = max(-(-max(counts) // 1024) * 1024, 1024)
-    mb = len(items) * capacity * _fragcache.bytes_per_fragment(cfg.shadow_mode) / 2**20
+    args = lambda fr: fragment_args(fr, cfg)
+    per_pixel = [np.asarray(_fragcache.count_jit(*args(fr))) for fr in items]
+    capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
+    slab = None
+    slots = capacity
+    if cfg.shadow_mode == "pixel" and jax.default_backend() == "cpu":
+        slab = _fragcache.slab_size(per_pixel)   # (L, S); the GPU has a kernel for flat
+        slots = slab[0] * slab[1]
+    mb = len(items) * slots * _fragcache.bytes_per_fragment(cfg.shadow_mode) / 2**20
     if mb > _fragcache.budget_mb(budget_mb):
         return items, cfg
     out = []
     for fr in items:
-        cache, lit_outside = _fragcache.build_jit(*args(fr), capacity=capacity)
+        cache, lit_outside = _fragcache.build_jit(*args(fr), capacity=capacity, slab=slab)
         out.append(fr._replace(smoke=fr.smoke._replace(cache=cache, lit_outside=lit_outside)))
     return out, replace(cfg, cached=True)
 

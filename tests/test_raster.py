@@ -282,12 +282,14 @@ def test_tile_classes_give_the_uniform_image(scene, tile):
     assert classes[0][0] == max(tile_capacity(v, t, w, h, tile=tile) for v in (view, other))
     assert [k for k, _ in classes] == sorted({k for k, _ in classes}, reverse=True)
     assert sum(n for _, n in classes) == max(int((c > 0).sum()) for c in counts)
-    budgets = [classes] + [tile_budget(*counts, split=sp) for sp in (True, False)]
+    budgets = [classes] + [tile_budget(*counts, classes=cl, pairs=pr)
+                           for cl in (True, False) for pr in (True, False)]
+    assert budgets[1] == (classes, budgets[1].pairs)
     assert budgets[1].pairs >= int(np.maximum(*counts).sum())
-    assert budgets[2] == (((classes[0][0], len(counts[0])),), None)
+    assert budgets[4] == (((classes[0][0], len(counts[0])),), None)
     for v in (view, other):
         a = _raster(v, tris, w, h, tile=tile)
-        for budget in budgets:  # classes; classes + pair slots; uniform
+        for budget in budgets:  # classes, +- pair slots; uniform, +- pair slots
             b = rasterize_jit(v, t, w, h, max_per_tile=budget, tile=tile)
             for x, y in zip(a, b):
                 np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

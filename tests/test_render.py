@@ -153,11 +153,16 @@ def test_gpu_lit_sum_kernel_matches_the_scatter(prepared):
     # one-fragment runs and a whole block of one pixel.
     from jsmoke import _fragcache as FC
     from jsmoke import _litsum_gpu as K
+    from jsmoke._render import fragment_args
     scene, prep = prepared
     fr, cfg = prep.frame(0), prep.cfg
     assert cfg.cached and fr.smoke.cache.taps is None
-    c = fr.smoke.cache
     hw = cfg.width * cfg.height
+    # the flat layout a GPU keeps (the CPU's cache is in slabs)
+    args = fragment_args(fr, cfg)
+    live = int(FC.count_jit(*args).sum())
+    c, _ = FC.build_jit(*args, capacity=-(-live // K.BLOCK) * K.BLOCK)
+    assert c.weight.ndim == 2 and c.index.shape[0] % K.BLOCK == 0
     rng = np.random.default_rng(2)
     n = 3 * K.BLOCK
     idx = np.sort(np.concatenate([np.full(K.BLOCK + 7, 3), rng.integers(0, hw, n - K.BLOCK - 107),
@@ -179,3 +184,41 @@ def test_gpu_lit_sum_kernel_matches_the_scatter(prepared):
             np.testing.assert_allclose(np.asarray(out), np.asarray(want), atol=2e-6 * scale)
             np.testing.assert_allclose(np.asarray(dout), np.asarray(dwant),
                                        atol=2e-6 * float(jnp.max(jnp.abs(dwant))))
+
+
+def test_slab_layout_equals_the_flat_cache(prepared):
+    # the CPU's slab layout (jsmoke._fragcache._to_slabs) against the flat sorted cache:
+    # the same lit sum and d/d softness, every live fragment kept
+    from jsmoke import _fragcache as FC
+    from jsmoke._render import fragment_args
+    scene, prep = prepared
+    fr, cfg = prep.frame(0), prep.cfg
+    args = fragment_args(fr, cfg)
+    per_pixel = np.asarray(FC.count_jit(*args))
+    capacity = -(-int(per_pixel.sum()) // 1024) * 1024
+    flat, lo = FC.build_jit(*args, capacity=capacity)
+    for size in (1, 4, 32):
+        slabs = int(np.sum(-(-per_pixel // size)))
+        slab, lo2 = FC.build_jit(*args, capacity=capacity, slab=(size, slabs))
+        assert slab.weight.shape == (slabs, size, 4) and slab.index.shape == (slabs,)
+        assert np.array_equal(np.asarray(lo), np.asarray(lo2))
+        np.testing.assert_allclose(float(jnp.sum(slab.weight)), float(jnp.sum(flat.weight)),
+                                   rtol=1e-5)
+        for soft in (0.6, 0.05):
+            s = jnp.float32(soft)
+            a = [np.asarray(FC._scatter(v, flat.index, cfg.width, cfg.height))
+                 for v in FC._fragment_values(flat, s)]
+            b = [np.asarray(FC._scatter(v, slab.index, cfg.width, cfg.height))
+                 for v in FC._fragment_values(slab, s)]
+            for x, y in zip(a, b):
+                np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-6 * np.abs(x).max())
+
+
+def test_slab_size_minimises_slots_and_scatters():
+    from jsmoke import _fragcache as FC
+    dense = [np.full(10, 640)]        # 640 a pixel: long slabs pay
+    assert FC.slab_size(dense) == (64, 100)
+    sparse = [np.array([1, 1, 2, 0, 3])]  # a few a pixel: short slabs, little padding
+    assert FC.slab_size(sparse) == (4, 4)
+    # several items: the capacity holds the worst of them
+    assert FC.slab_size([np.array([64, 0]), np.array([0, 128])])[1] == 2
