@@ -68,6 +68,12 @@ def bytes_per_fragment(mode: str) -> int:
     return 4 + (32 if mode == "pixel" else 8)
 
 
+def slab_bytes(size: int, slabs: int) -> int:
+    """Bytes of a slab-layout cache: 32 a slot (4 weights, 4 margins), 4 a slab (its pixel);
+    no per-fragment index, so usually less than the flat layout's 36 a fragment."""
+    return slabs * (32 * size + 4)
+
+
 # XLA:CPU runs a scatter as a serial loop, one element at a time, while a reduction over a
 # contiguous slab vectorises: summing each pixel's fragments in slabs of L before the
 # scatter halved the lit sum at the CPU benchmark's base setting (256^2, 16,380 particles:

@@ -369,11 +369,11 @@ def _with_fragment_cache(items, cfg: RenderConfig, budget_mb):
     per_pixel = [np.asarray(_fragcache.count_jit(*args(fr))) for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
     slab = None
-    slots = capacity
+    nbytes = capacity * _fragcache.bytes_per_fragment(cfg.shadow_mode)
     if cfg.shadow_mode == "pixel" and jax.default_backend() == "cpu":
         slab = _fragcache.slab_size(per_pixel)   # (L, S); the GPU has a kernel for flat
-        slots = slab[0] * slab[1]
-    mb = len(items) * slots * _fragcache.bytes_per_fragment(cfg.shadow_mode) / 2**20
+        nbytes = _fragcache.slab_bytes(*slab)
+    mb = len(items) * nbytes / 2**20
     if mb > _fragcache.budget_mb(budget_mb):
         return items, cfg
     out = []
