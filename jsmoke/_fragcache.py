@@ -9,11 +9,12 @@ pixel and, in `pixel` mode, (cov * b_i, z_i + bias - z_w) for the 4 taps; fragme
 the light's frustum (lit = 1) go into a fixed image instead. In `center` mode each particle
 keeps its 4 taps and each fragment its coverage and particle.
 
-Fragments are sorted by pixel, which the scatter-add can exploit (on a GPU, one kernel sums
-each pixel's run of fragments in registers: `_litsum_gpu`). This trades memory (36
-bytes a live fragment in pixel mode, 12 in center mode) for the projection and the 4
-gathers per fragment per step, which dominate on a CPU; `prepare` uses it when the
-estimate fits `render.fragment_cache_mb`.
+Fragments are sorted by pixel, which the sum exploits: on a GPU one kernel sums each
+pixel's run of fragments in registers (`_litsum_gpu`); on a CPU, in pixel mode, each pixel's
+fragments are padded into slabs (see `slab_size`) that a vectorised reduction sums before
+the scatter. This trades memory (36 bytes a live fragment in pixel mode, ~32 in slabs, 12
+in center mode) for the projection and the 4 gathers per fragment per step; `prepare` uses
+it when the estimate fits `render.fragment_cache_mb`.
 """
 
 from __future__ import annotations
