@@ -31,8 +31,8 @@ import numpy as np
 
 from jsmoke import _fragcache as FC
 from jsmoke._bench import median_seconds, scene_for
-from jsmoke._camera import project
-from jsmoke._render import Params, prepare
+from jsmoke._render import Params, fragment_args, prepare
+from jsmoke._shadow import texel_coords
 from jsmoke._splat import coverage, patches
 
 
@@ -62,22 +62,13 @@ def gather_record(fr, cfg, capacity):
         sl = slice(start, start + cap)
         pt = patches(fr.view, cfg.width, cfg.height, bound, sm.pos[sl], sm.radius[sl])
         c = coverage(pt, sm.fade[sl], fr.mesh.depth, cfg.soft_fade_distance)
-        nx, ny, z = project(fr.light_view, pt.world)
-        s = 0.5 * (nx + 1.0)
-        t = 0.5 * (ny + 1.0)
-        lv = fr.light_view
-        inside = (z > lv.near) & (z < lv.far) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-        s = jnp.where(inside, s, 0.5)
-        t = jnp.where(inside, t, 0.5)
-        u = s * size - 0.5
-        v = t * size - 0.5
-        i0 = jnp.floor(u)
-        j0 = jnp.floor(v)
-        base = (jnp.clip(j0.astype(jnp.int32), -1, size - 1) + 1) * (size + 2) + \
-            jnp.clip(i0.astype(jnp.int32), -1, size - 1) + 1
-        recs.append((pt.index.reshape(-1), jnp.where(inside, c, 0.0).reshape(-1),
-                     (u - i0).reshape(-1), (v - j0).reshape(-1),
-                     (z - cfg.bias).reshape(-1), base.reshape(-1)))
+        tc = texel_coords(fr.light_view, size, pt.world)
+        # the edge-padded map's index of the lower-left tap (clamping = the padding)
+        base = (jnp.clip(tc.j0, -1, size - 1) + 1) * (size + 2) + \
+            jnp.clip(tc.i0, -1, size - 1) + 1
+        recs.append((pt.index.reshape(-1), jnp.where(tc.inside, c, 0.0).reshape(-1),
+                     tc.fu.reshape(-1), tc.fv.reshape(-1),
+                     (tc.z - cfg.bias).reshape(-1), base.reshape(-1)))
         start += cap
     idx, cov, fu, fv, zb, base = (jnp.concatenate(x) for x in zip(*recs))
     hw = cfg.width * cfg.height
@@ -90,32 +81,23 @@ def gather_record(fr, cfg, capacity):
 def gather_kernel(softness, cov, fu, fv, zb, base, index, padded, hw):
     """The lit-sum kernel of _litsum_gpu reading 20 B a fragment and gathering the 4 stored
     depths from the edge-padded map (an experiment: is L2 cheaper than DRAM here?)."""
-    from jax import lax
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plgpu
+
+    from jsmoke._litsum_gpu import run_emitter
     block = 1024
     count = cov.shape[0]
     s2 = int(round(padded.shape[0] ** 0.5))
 
     def kern(s_ref, cov_ref, fu_ref, fv_ref, zb_ref, base_ref, idx_ref, map_ref, _, out_ref):
         start = pl.program_id(0) * block
-        lane = lax.broadcasted_iota(jnp.int32, (block,), 0)
         s = s_ref[0]
         sl = pl.ds(start, block)
         cv, u, v, zz, b = cov_ref[sl], fu_ref[sl], fv_ref[sl], zb_ref[sl], base_ref[sl]
-        idx = idx_ref[sl]
-        nxt = plgpu.load(idx_ref.at[pl.ds(start + 1, block)], mask=start + 1 + lane < count,
-                         other=hw)
         sig = lambda z: 1.0 / (1.0 + jnp.exp(-(z - zz) / s))
         val = cv * ((1 - u) * (1 - v) * sig(map_ref[b]) + u * (1 - v) * sig(map_ref[b + 1])
                     + (1 - u) * v * sig(map_ref[b + s2]) + u * v * sig(map_ref[b + s2 + 1]))
-        last = lane == block - 1
-        end = (idx != nxt) | last
-        plus = end & (idx < hw)
-        minus = end & jnp.logical_not(last) & (nxt < hw)
-        c = jnp.cumsum(val)
-        plgpu.atomic_add(out_ref, (jnp.where(plus, idx, hw + lane),), c, mask=plus)
-        plgpu.atomic_add(out_ref, (jnp.where(minus, nxt, hw + lane),), -c, mask=minus)
+        run_emitter(idx_ref, start, block, count, hw)(out_ref, val)
 
     call = pl.pallas_call(kern, out_shape=jax.ShapeDtypeStruct((hw,), jnp.float32),
                           grid=(count // block,), input_output_aliases={8: 0},
@@ -140,18 +122,21 @@ def main():
     jax.block_until_ready(fr)
     out["prepare_s"] = time.perf_counter() - t0
     assert cfg.cached
-    c, lo = fr.smoke.cache, fr.smoke.lit_outside
+    lib, lo = fr.smoke.cache, fr.smoke.lit_outside   # the library's layout (slabs on a CPU)
+    args = fragment_args(fr, cfg)
+    live = int(FC.count_jit(*args).sum())
+    # the flat pixel-sorted layout, which the other variants start from
+    c, _ = FC.build_jit(*args, capacity=-(-live // 1024) * 1024)
     s = Params.from_scene(scene).softness
     w, h = cfg.width, cfg.height
     hw = w * h
-    live = int(jnp.sum(c.index < hw))
     out["live_fragments"] = live
     out["capacity"] = int(c.index.shape[0])
     cnt = np.bincount(np.asarray(c.index), minlength=hw + 1)[:hw]
     out["covered_px"] = int((cnt > 0).sum())
     out["max_per_px"] = int(cnt.max())
     ref = jax.jit(lambda s, c, lo: FC.lit_sum(c, lo, s, w, h))
-    want = np.asarray(ref(s, c, lo))
+    want = np.asarray(ref(s, lib, lo))
     times = {}
     errs = {}
 
@@ -160,7 +145,7 @@ def main():
         errs[name] = float(np.abs(got - want).max() / np.abs(want).max())
         times[name] = 1e3 * median_seconds(lambda: fn(*args), a.repeats)
 
-    record("library lit_sum (the kernel on a GPU)", ref, (s, c, lo))
+    record("library lit_sum (the kernel on a GPU, slabs on a CPU)", ref, (s, lib, lo))
     xla = jax.jit(lambda s, c, lo: lo + FC._scatter(FC._fragment_values(c, s)[0], c.index, w, h))
     record("sorted+runs (XLA)", xla, (s, c, lo))
 
@@ -168,8 +153,8 @@ def main():
         return jax.jit(lambda s, *xs: jax.jvp(lambda t: f(t, *xs), (s,), (jnp.ones_like(s),)))
 
     jv = jvp_of(lambda t, c, lo: FC.lit_sum(c, lo, t, w, h))
-    record("library lit_sum jvp", lambda *xs: jv(*xs)[0], (s, c, lo))
-    dgot = np.asarray(jv(s, c, lo)[1])
+    record("library lit_sum jvp", lambda *xs: jv(*xs)[0], (s, lib, lo))
+    dgot = np.asarray(jv(s, lib, lo)[1])
     dwant = np.asarray(jax.jit(lambda s, c: FC._scatter(FC._fragment_values(c, s)[1], c.index,
                                                         w, h))(s, c))
     errs["library d/dsoftness vs XLA"] = float(np.abs(dgot - dwant).max() / np.abs(dwant).max())

@@ -35,15 +35,11 @@ from jax.experimental.pallas import triton as plgpu
 BLOCK = 1024
 
 
-def _kernel(scal_ref, w_ref, m_ref, idx_ref, *refs, hw: int, count: int, block: int,
-            deriv: bool, interpret: bool):
-    outs = refs[len(refs) // 2:]          # the inputs aliased to them come first
-    start = pl.program_id(0) * block
+def run_emitter(idx_ref, start, block: int, count: int, hw: int, interpret: bool = False):
+    """emit(ref, v): add the per-run sums of the block's values v [block] (fragments
+    start .. start + block of the pixel-sorted idx_ref [count]) into ref [hw], two atomic
+    adds per run (the telescoping of the module docstring). For use inside a kernel."""
     lane = lax.broadcasted_iota(jnp.int32, (block,), 0)
-    s = scal_ref[0]                       # softness, clamped at the floor
-    dfac = scal_ref[1]                    # 1 / s^2 above the floor, else 0
-    w = w_ref[pl.ds(start, block), :]
-    m = m_ref[pl.ds(start, block), :]
     idx = idx_ref[pl.ds(start, block)]
     nxt = plgpu.load(idx_ref.at[pl.ds(start + 1, block)], mask=start + 1 + lane < count,
                      other=hw)
@@ -64,6 +60,18 @@ def _kernel(scal_ref, w_ref, m_ref, idx_ref, *refs, hw: int, count: int, block: 
             plgpu.atomic_add(ref, (at_plus,), c, mask=plus)
             plgpu.atomic_add(ref, (at_minus,), -c, mask=minus)
 
+    return emit
+
+
+def _kernel(scal_ref, w_ref, m_ref, idx_ref, *refs, hw: int, count: int, block: int,
+            deriv: bool, interpret: bool):
+    outs = refs[len(refs) // 2:]          # the inputs aliased to them come first
+    start = pl.program_id(0) * block
+    s = scal_ref[0]                       # softness, clamped at the floor
+    dfac = scal_ref[1]                    # 1 / s^2 above the floor, else 0
+    w = w_ref[pl.ds(start, block), :]
+    m = m_ref[pl.ds(start, block), :]
+    emit = run_emitter(idx_ref, start, block, count, hw, interpret)
     sig = 1.0 / (1.0 + jnp.exp(-m / s))
     emit(outs[0], jnp.sum(w * sig, axis=1))
     if deriv:  # d sigma(m / s) / ds = -sigma (1 - sigma) m / s^2

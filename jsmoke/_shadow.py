@@ -28,26 +28,41 @@ class Taps(NamedTuple):
     inside: jax.Array
 
 
-def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
-    """Look up the 4 texels around each world point (..., 3). Texel centres at (i+0.5)/S,
-    lookups clamped to the edge; rows of the map are t (row 0 at t = 0)."""
-    size = shadow_map.shape[0]
+class TexelCoords(NamedTuple):
+    """i0, j0 [...] int32 lower-left texel (column, row; may be -1 or S-1 at the edges);
+    fu, fv [...] bilinear fractions in [0, 1); z [...] linear light depth; inside [...]
+    bool, in the light's frustum."""
+    i0: jax.Array
+    j0: jax.Array
+    fu: jax.Array
+    fv: jax.Array
+    z: jax.Array
+    inside: jax.Array
+
+
+def texel_coords(light: View, size: int, points) -> TexelCoords:
+    """Where each world point (..., 3) falls in an S x S map: texel centres at (i+0.5)/S,
+    rows of the map are t (row 0 at t = 0)."""
     nx, ny, z = project(light, points)
     s = 0.5 * (nx + 1.0)
     t = 0.5 * (ny + 1.0)
     inside = (z > light.near) & (z < light.far) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
-    # Out-of-frustum points are answered with lit = 1 below; clamp them first so that their
-    # (unused) taps stay finite and their gradients are exact zeros rather than NaN.
+    # Out-of-frustum points are answered with lit = 1 by the callers; clamp them first so
+    # that their (unused) taps stay finite and their gradients are exact zeros, not NaN.
     s = jnp.where(inside, s, 0.5)
     t = jnp.where(inside, t, 0.5)
     u = s * size - 0.5
     v = t * size - 0.5
     i0 = jnp.floor(u)
     j0 = jnp.floor(v)
-    fu = u - i0
-    fv = v - j0
-    i0 = i0.astype(jnp.int32)
-    j0 = j0.astype(jnp.int32)
+    return TexelCoords(i0.astype(jnp.int32), j0.astype(jnp.int32), u - i0, v - j0, z, inside)
+
+
+def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
+    """Look up the 4 texels around each world point (..., 3) (see `texel_coords`), lookups
+    clamped to the edge."""
+    size = shadow_map.shape[0]
+    i0, j0, fu, fv, z, inside = texel_coords(light, size, points)
     ci = lambda i: jnp.clip(i, 0, size - 1)
     ia, ib, ja, jb = ci(i0), ci(i0 + 1), ci(j0), ci(j0 + 1)
     depths = jnp.stack([shadow_map[ja, ia], shadow_map[ja, ib],
