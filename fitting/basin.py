@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 import jsmoke
-from jsmoke._fit import SOLVERS, fit, render_params
+from jsmoke._fit import SOLVERS, fit
+from jsmoke._render import render_params
 
 ROOT = Path(__file__).resolve().parent.parent
 # the test size of tests/test_fit.py (a 64-texel shadow map, a bound that holds 96 px)

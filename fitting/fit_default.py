@@ -18,7 +18,8 @@ import sys
 import numpy as np
 
 import jsmoke
-from jsmoke._fit import SOLVERS, fit, render_params
+from jsmoke._fit import SOLVERS, fit
+from jsmoke._render import render_params
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,4 @@
-"""Speed against accuracy: the benchmark behind `jsmoke bench` and fitting/bench.py.
+"""Speed against accuracy: the benchmark behind `jsmoke bench`.
 
 One-knob-at-a-time sweeps around a base setting (particle count, resolution, shadow-map
 size, splat bound, shadow mode, SCAO mode). For each setting: the JAX forward frame from a
@@ -23,10 +23,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._compare import psnr
-from ._render import Params, prepare, render, smoke_layer
-from ._scene import PARAM_NAMES, load_scene
+from ._params import PARAM_NAMES, Params, perturbed
+from ._prepare import prepare
+from ._render import render, render_params, smoke_layer
+from ._scene import load_scene
 
-FITTED = PARAM_NAMES[:5]   # density, softness, smoke_ambient, scao_ambient, scao_gain
+# The Jacobian columns timed: the parameters a fit of the default scene solves for, less
+# scao_ridge (a Levenberg-Marquardt step costs one forward-mode column per parameter).
+JACOBIAN_PARAMS = ("density", "softness", "smoke_ambient", "scao_ambient", "scao_gain")
 
 
 def median_seconds(fn, repeats: int, warmup: int = 2) -> float:
@@ -105,9 +109,10 @@ def bench_one(scene, knob: str, value, repeats: int, gl=None, reference=None) ->
     t_smoke = median_seconds(lambda: sm(p, fr), repeats)
 
     def jac(vec, fr):
-        return jax.jacfwd(lambda v: render(p._replace(**dict(zip(FITTED, v))), fr, cfg))(vec)
+        at = lambda v: p._replace(**dict(zip(JACOBIAN_PARAMS, v)))
+        return jax.jacfwd(lambda v: render(at(v), fr, cfg))(vec)
 
-    vec = jnp.stack([getattr(p, k) for k in FITTED])
+    vec = jnp.stack([getattr(p, k) for k in JACOBIAN_PARAMS])
     t = time.perf_counter()
     jac_c = jax.jit(jac).lower(vec, fr).compile()
     c_jac = time.perf_counter() - t
@@ -254,7 +259,7 @@ def run_solvers(out_dir: Path, scene_path=None, overrides=(), starts: int = 3, l
                 tag: str = "cpu"):
     """Fit time against recovered-parameter error, per solver (JAX targets, starts x1.5
     and random +-50%)."""
-    from ._fit import SOLVERS, fit, perturbed, render_params
+    from ._fit import SOLVERS, fit
 
     scene = load_scene(scene_path, list(overrides))
     prep = prepare(scene)
@@ -298,32 +303,31 @@ def run_solvers(out_dir: Path, scene_path=None, overrides=(), starts: int = 3, l
 
 
 def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
-                 tile: int | None = None, classes: bool = False, pairs: bool | None = None
-                 ) -> dict:
+                 layout=None) -> dict:
     """Camera G-buffer plus shadow map of a ~10,000-triangle mesh (icosphere, 10,240 faces),
-    with the tile size and budget `prepare` would use by default (classes, pairs: see
-    `tile_budget`)."""
+    with the execution layout `prepare` would use (default: this device's)."""
     import trimesh
 
     from ._camera import make_view
-    from ._raster import default_tile, rasterize, tile_budget, tile_counts
+    from ._frame import resolve_layout
+    from ._raster import rasterize, tile_budget, tile_counts
     from ._raster import shadow_map as raster_shadow_map
 
+    lay = resolve_layout() if layout is None else layout
     m = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
     a = np.asarray(m.vertices)[np.asarray(m.faces)]
     tris = jnp.asarray(np.concatenate([a + [-0.6, 0, 0], a * 0.6 + [0.9, 0.2, 0.3]]),
                        jnp.float32)
     cam = make_view((0, 0.5, 4.5), (0, 0, 0), (0, 1, 0), 45.0, 1.0, 0.1, 20.0)
     light = make_view((3, 4, 3), (0, 0, 0), (0, 1, 0), 60.0, 1.0, 0.5, 20.0)
-    tile = default_tile() if tile is None else tile
-    kc = tile_budget(tile_counts(cam, tris, size, size, tile=tile), classes=classes,
-                     pairs=pairs)
+    tile, chunk = lay.raster_tile, lay.raster_chunk
+    kc = tile_budget(tile_counts(cam, tris, size, size, tile=tile), pairs=lay.raster_pair_slots)
     kl = tile_budget(tile_counts(light, tris, shadow_map, shadow_map, bottom_up=True,
-                                 tile=tile), classes=classes, pairs=pairs)
+                                 tile=tile), pairs=lay.raster_pair_slots)
 
     def both(tris):
-        g = rasterize(cam, tris, size, size, max_per_tile=kc, tile=tile)
-        s = raster_shadow_map(light, tris, shadow_map, max_per_tile=kl, tile=tile)
+        g = rasterize(cam, tris, size, size, max_per_tile=kc, tile=tile, chunk=chunk)
+        s = raster_shadow_map(light, tris, shadow_map, max_per_tile=kl, tile=tile, chunk=chunk)
         return g.depth, s
 
     t = time.perf_counter()
@@ -331,13 +335,13 @@ def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
     comp = time.perf_counter() - t
     ms = 1e3 * median_seconds(lambda: c(tris), repeats)
     return dict(faces=int(tris.shape[0]), size=size, shadow_map=shadow_map, tile=tile,
-                classes=classes, pairs=kc.pairs is not None, compile_s=comp,
+                pairs=kc.pairs is not None, compile_s=comp,
                 gbuffer_and_shadow_ms=ms, device=jax.devices()[0].device_kind)
 
 
 def fit_seconds(scene_path=None, overrides=()) -> dict:
     """One LM fit of all six parameters from x1.5 on JAX targets: compile and solve seconds."""
-    from ._fit import fit, perturbed, render_params
+    from ._fit import fit
 
     scene = load_scene(scene_path, list(overrides))
     prep = prepare(scene)
@@ -348,35 +352,3 @@ def fit_seconds(scene_path=None, overrides=()) -> dict:
     res2 = fit(prep, targets, PARAM_NAMES, init, truth)   # warm: the solve alone
     return dict(steps=res.num_steps, seconds_compile=res.seconds_compile,
                 seconds_solve=res2.seconds_solve, max_relative_error=res.max_relative_error)
-
-
-def targets_report(rows, raster: dict | None, fit: dict | None, gpu: bool) -> list[str]:
-    """Each speed target of issue 6 beside the measured figure."""
-    base = next((r for r in rows if r.knob == "base"), None)
-    out = []
-    if base is None:
-        return out
-    comp = max(r.compile_forward_s for r in rows)
-    if gpu:
-        out.append(f"forward frame, {base.width}^2, {base.particles} particles: "
-                   f"{base.forward_ms:.3f} ms (target <= 1 ms)")
-        out.append(f"forward + 5 Jacobian columns: {base.forward_jac_ms:.3f} ms (target <= 3 ms)")
-        if fit:
-            out.append(f"whole LM fit after compile: {fit['seconds_solve']:.3f} s "
-                       f"(target <= 1 s)")
-        if raster:
-            out.append(f"G-buffer + shadow map, {raster['faces']} faces at {raster['size']}^2: "
-                       f"{raster['gbuffer_and_shadow_ms']:.3f} ms (target <= 1 ms)")
-        if base.gl_smoke_ms:
-            out.append(f"smoke pass JAX {base.smoke_ms:.3f} ms vs GL {base.gl_smoke_ms:.3f} ms: "
-                       f"{base.gl_smoke_ms / base.smoke_ms:.1f}x (target >= 10x)")
-    else:
-        if base.gl_frame_ms:
-            ratio = base.forward_ms / base.gl_frame_ms
-            out.append(f"{base.width}^2, {base.particles} particles: JAX frame "
-                       f"{base.forward_ms:.1f} ms vs GL {base.gl_frame_ms:.1f} ms: ratio "
-                       f"{ratio:.2f} (target <= 1.0)")
-        out.append(f"compile of the render: {comp:.1f} s max over the sweep (target <= 30 s)")
-        if fit:
-            out.append(f"compile of the fit: {fit['seconds_compile']:.1f} s (target <= 30 s)")
-    return out

@@ -11,10 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._render import Params, prepare, render_jit, smoke_layer_jit
+from ._params import Params
+from ._prepare import prepare
+from ._render import render_jit, smoke_layer_jit
 from ._shading import mesh_color
 
-# parity bars (issue 3): one per buffer kind
+# parity bars: one per buffer kind
 PARTICLE_ATOL = 1e-4          # scene units, max abs after the warm-up
 DEPTH_RTOL = 1e-3             # relative, per texel / pixel ...
 DEPTH_FRACTION = 0.99         # ... for at least this share (edges follow other raster rules)

@@ -1,4 +1,4 @@
-"""Fitting the model's parameters to target images with optimistix.
+"""Fitting the model's parameters to target images with optimistix: the solve.
 
 The unknowns are a few scalars (`Params`); everything else about a frame was computed once
 by `prepare`. The residual is `render_stack(params) - targets` over all pixels of all K
@@ -13,11 +13,9 @@ the loss after every step is recorded in the loop's carry and reported to the te
 happens. Targets, the start and the prepared frames are traced arguments: a new target, a
 new start, or another scene of the same shapes reuses the compiled executable.
 
-At the solution, the Jacobian of the residual with respect to u (jax.jacfwd; it has as many
-columns as fitted parameters) tells which parameters the images constrain: a column that is
-~0 relative to the largest, or a singular direction ~0 relative to the largest singular
-value, names a parameter (or a combination) as unidentifiable. `auto_freeze` refits with
-those frozen at their initial values, and says so.
+At the solution, `_identify` reads the Jacobian: which parameters the images constrain,
+and whether the solver stalled. `auto_freeze` refits with the unconstrained ones frozen at
+their initial values, and says so.
 """
 
 from __future__ import annotations
@@ -25,7 +23,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import equinox as eqx
 import jax
@@ -33,49 +30,35 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from . import _sharding
-from ._render import Params, Prepared, RenderConfig, render_stack
-from ._scene import PARAM_NAMES
+from . import _cache, _sharding
+from ._executables import compiled
+from ._frame import Prepared, RenderConfig
+from ._identify import SINGULAR_RTOL, identifiability, stall
+from ._params import PARAM_NAMES, Params
+from ._params import check_names as _check_names
+from ._params import check_params as _check_params
+from ._render import render_stack
+from ._report import FitResult
 
 SOLVERS = ("lm", "gn", "dogleg", "bfgs", "nelder-mead")
 _LEAST_SQUARES = ("lm", "gn", "dogleg")
-
-# Identifiability thresholds, relative to the largest column norm / singular value of the
-# scaled Jacobian (float32; its SVD resolves ratios down to ~1e-6). A column below
-# COLUMN_RTOL: the images do not depend on the parameter. A singular value below
-# SINGULAR_RTOL: a direction the solver cannot follow in float32 within its tolerances. In
-# the default scene at 256 px softness sits at ~2e-5 (its soft weight is saturated at every
-# fragment); LM stops there with softness wherever it started, the loss ~1e-11 of the start.
-# The weakest parameter the test scenes do constrain (scao_gain) is at ~2e-2.
-COLUMN_RTOL = 1e-6
-SINGULAR_RTOL = 1e-4
-# A parameter whose standard error in u = log(p / p_init) (~ its relative error, 1 sigma)
-# exceeds this, given the residual left at the solution, is not pinned by the images.
-STANDARD_ERROR_MAX = 0.1
-# A small singular direction is blamed on one parameter when that parameter carries at least
-# this share of the direction's squared weight; otherwise it is a degenerate combination.
-DOMINANT_SHARE = 0.9
-
-# A fit that "converged" where one Gauss-Newton step would still remove this share of the
-# loss stopped short of a minimum (Nelder-Mead's simplex collapses so). At the float32 floor
-# (loss ~1e-13 of the start) rounding makes the share anything up to ~0.3, so the removable
-# loss must also exceed STALL_FLOOR of the starting loss, about a 1e-4 relative error in u.
-STALL_SHARE = 0.1
-STALL_FLOOR = 1e-8
-# ... and one that "converged" where a Gauss-Newton step (over the directions the images
-# constrain, singular values >= SINGULAR_RTOL of the largest) would still move some
-# parameter by more than this in u = log(p / p_init), about its relative error, stopped
-# short too. The share test alone misses it when the start was far off: BFGS on the default
-# scene from 4x starts stops at loss ~1e-8 of the start with softness 22% off. At a
-# minimum the step is rounding noise (~1e-6 at the float32 floor, at most the solvers'
-# atol of 1e-4 after LM's last step).
-STALL_STEP = 1e-3
 
 # Python-side trace counters: each increments only while JAX traces (= compiles) the
 # function, so tests can assert that a new target does not recompile.
 TRACE_COUNT = {"solve": 0, "jacobian": 0}
 
-_RESULT_NAMES = {int(item._value): name for name, item in optx.RESULTS._name_to_item.items()}
+# The optimistix results a fit can end with, by name (optx.RESULTS's public attributes).
+_RESULT_NAMES = ("successful", "nonlinear_max_steps_reached", "nonlinear_divergence",
+                 "singular", "breakdown", "stagnation", "nonfinite", "max_steps_reached")
+
+
+def result_name(item) -> str:
+    """The name of an optimistix RESULTS item (host side)."""
+    for name in _RESULT_NAMES:
+        ref = getattr(optx.RESULTS, name, None)
+        if ref is not None and bool(np.all(np.asarray(item == ref))):
+            return name
+    return "solver_error"
 
 
 class FitError(ValueError):
@@ -92,33 +75,12 @@ def loss_of(residual) -> jax.Array:
 
 def check_names(names: tuple) -> tuple:
     """The fitted parameters' names: at least one, each known, none twice (FitError)."""
-    if not names:
-        raise FitError("no parameters to fit")
-    for n in names:
-        if n not in PARAM_NAMES:
-            raise FitError(f"unknown parameter {n!r} (known: {', '.join(PARAM_NAMES)})")
-    if len(set(names)) != len(names):
-        raise FitError(f"parameter named twice in {', '.join(names)}")
-    return names
+    return _check_names(names, error=FitError)
 
 
 def check_params(values: dict, where: str = "") -> dict[str, float]:
-    """Validate a {name: value} dict of model parameters; returns plain floats."""
-    out = {}
-    for k, v in values.items():
-        if k not in PARAM_NAMES:
-            raise FitError(f"{where}unknown parameter {k!r} (known: {', '.join(PARAM_NAMES)})")
-        try:
-            v = float(v)
-        except (TypeError, ValueError):
-            raise FitError(f"{where}parameter {k} must be a number, got {v!r}") from None
-        if not math.isfinite(v):
-            raise FitError(f"{where}parameter {k} must be finite, got {v}")
-        if v < 0 or (k == "softness" and v == 0):
-            raise FitError(f"{where}parameter {k} must be {'> 0' if k == 'softness' else '>= 0'},"
-                           f" got {v}")
-        out[k] = v
-    return out
+    """Validate a {name: value} dict of model parameters (FitError); plain floats out."""
+    return _check_params(values, where, error=FitError)
 
 
 def _to_params(u, scale, fit_index: tuple) -> Params:
@@ -234,7 +196,7 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
     res = optx.RESULTS.where((res == optx.RESULTS.successful) & ~term,
                              optx.RESULTS.nonlinear_max_steps_reached, res)
     u, _, _ = solver.postprocess(fn, u, None, args, options, eqx.combine(static, dyn), tags, res)
-    return u, k, res._value, losses, sizes, path
+    return u, k, res, losses, sizes, path
 
 
 def _jacobian(u, scale, targets, frames, *, cfg, fit_index):
@@ -254,203 +216,6 @@ def _jacobian(u, scale, targets, frames, *, cfg, fit_index):
     keep = s >= SINGULAR_RTOL * jnp.max(s)
     step = -vt.T @ jnp.where(keep, (uu.T @ r) / jnp.where(keep, s, 1.0), 0.0)
     return jnp.sqrt(jnp.sum(jnp.square(jac), 0)), s, vt, decrease, step
-
-
-_COMPILED: dict = {}
-_COMPILED_MAX = 32   # executables kept (each holds a compiled scene); oldest dropped first
-
-
-def _shape_key(tree):
-    leaves, treedef = jax.tree.flatten(tree)
-    return treedef, tuple((tuple(x.shape), str(x.dtype)) for x in leaves)
-
-
-def _compiled(kind: str, fun, args, static: dict):
-    """A compiled executable for `fun(*args, **static)`, built once per shapes and statics.
-    Returns (compiled, seconds spent compiling now: 0.0 when it came from the cache)."""
-    key = (kind, _shape_key(args), tuple(sorted(static.items())))
-    hit = _COMPILED.get(key)
-    if hit is not None:
-        return hit, 0.0
-    t0 = time.perf_counter()
-    exe = jax.jit(lambda *a: fun(*a, **static)).lower(*args).compile()
-    while len(_COMPILED) >= _COMPILED_MAX:
-        _COMPILED.pop(next(iter(_COMPILED)))
-    _COMPILED[key] = exe
-    return exe, time.perf_counter() - t0
-
-
-# --- the result ----------------------------------------------------------------------------
-
-@dataclass
-class FitResult:
-    """What a fit found and how. Parameters are dicts over all of PARAM_NAMES; `fitted` are
-    the ones solved for, `frozen` the ones held at their initial value."""
-    solver: str
-    fitted: tuple
-    frozen: tuple
-    params_init: dict
-    params_fit: dict
-    params_true: dict | None
-    converged: bool
-    result: str                # optimistix RESULTS name, or "diverged"
-    failure: str | None        # one line: how the fit failed; None when converged
-    num_steps: int
-    loss_init: float
-    loss_final: float
-    seconds_compile: float
-    seconds_solve: float
-    history: list              # loss after each step; history[0] is the start
-    step_sizes: list           # |delta u| of each step (0 for a rejected step)
-    trajectory: list           # the fitted parameters after each step; [0] is the start
-    identifiability: dict
-    auto_frozen: tuple = ()
-    max_steps: int = 0
-    num_residuals: int = 0
-    first_pass: dict | None = None
-    extra: dict = field(default_factory=dict)
-
-    @property
-    def relative_error(self) -> dict | None:
-        """|fit - true| / |true| per fitted parameter whose truth is known (absolute error
-        where true = 0)."""
-        if self.params_true is None:
-            return None
-        out = {}
-        for k in self.fitted:
-            if k not in self.params_true:
-                continue
-            t, f = self.params_true[k], self.params_fit[k]
-            out[k] = abs(f - t) / abs(t) if t != 0 else abs(f - t)
-        return out
-
-    @property
-    def max_relative_error(self) -> float | None:
-        e = self.relative_error
-        return max(e.values()) if e else None
-
-    @property
-    def rmse_final(self) -> float:
-        return math.sqrt(2.0 * self.loss_final / max(self.num_residuals, 1))
-
-    def summary(self) -> str:
-        status = "converged" if self.converged else f"FAILED: {self.failure}"
-        err = self.max_relative_error
-        e = f", max relative error {err:.2e}" if err is not None else ""
-        return (f"{self.solver}: {status} in {self.num_steps} steps; loss {self.loss_init:.4g}"
-                f" -> {self.loss_final:.4g}{e}; compile {self.seconds_compile:.2f} s, "
-                f"solve {self.seconds_solve:.2f} s")
-
-    def to_report(self) -> dict:
-        """JSON-ready dict. Parameters are {name: value} over all of PARAM_NAMES:
-        params_true (None unless known), params_init (the start), params_fit; params_fitted /
-        params_frozen name which were solved for; relative_error |fit - true| / true per
-        fitted parameter (None without truth); converged, result (optimistix RESULTS name,
-        or nonfinite / diverged / stalled), failure (one line, None when converged);
-        num_steps, max_steps; loss_init, loss_final (0.5 sum r^2 over num_residuals
-        values), rmse_final; seconds_compile (0 when the executable was cached),
-        seconds_solve; history (loss after each step, [0] the start), step_sizes (|du| per
-        step), params_history (fitted parameters after each step); identifiability (at the
-        solution: singular_values and their ratios, condition_number, column_norms and
-        relative, standard_errors in log(p), unidentifiable names with reasons, degenerate
-        combinations, gauss_newton_decrease, frozen, auto_frozen, thresholds);
-        auto_frozen, first_pass (the fit before auto-freezing, or None)."""
-        return {
-            "solver": self.solver,
-            "params_fitted": list(self.fitted),
-            "params_frozen": list(self.frozen),
-            "params_true": self.params_true,
-            "params_init": self.params_init,
-            "params_fit": self.params_fit,
-            "relative_error": self.relative_error,
-            "max_relative_error": self.max_relative_error,
-            "converged": self.converged,
-            "result": self.result,
-            "failure": self.failure,
-            "num_steps": self.num_steps,
-            "max_steps": self.max_steps,
-            "loss": "0.5 * sum of squared residuals (linear RGB) over all pixels, frames, views",
-            "num_residuals": self.num_residuals,
-            "loss_init": self.loss_init,
-            "loss_final": self.loss_final,
-            "rmse_final": self.rmse_final,
-            "seconds_compile": self.seconds_compile,
-            "seconds_solve": self.seconds_solve,
-            "history": self.history,
-            "step_sizes": self.step_sizes,
-            "params_history": self.trajectory,
-            "identifiability": self.identifiability,
-            "auto_frozen": list(self.auto_frozen),
-            "first_pass": self.first_pass,
-            **self.extra,
-        }
-
-
-# --- identifiability -----------------------------------------------------------------------
-
-def identifiability(col_norms, singular, vt, names: tuple, loss: float = 0.0,
-                    num_residuals: int = 0) -> dict:
-    """Which of `names` (the Jacobian's columns, in order) the images constrain.
-
-    Structural: a column ~0 relative to the largest (COLUMN_RTOL), or a singular direction
-    ~0 relative to the largest singular value (SINGULAR_RTOL) and carried by one parameter.
-    Practical: the standard error of u = log(p / p_init) (about the relative error of p),
-    sqrt(s^2 (J^T J)^+) with s^2 = 2 loss / (M - n), above STANDARD_ERROR_MAX: the
-    residual left at the solution moves that parameter more than the fit can pin it."""
-    col = np.asarray(col_norms, np.float64)
-    s = np.asarray(singular, np.float64)
-    vt = np.asarray(vt, np.float64)
-    n = len(names)
-    cmax = float(col.max()) if col.size else 0.0
-    smax = float(s.max()) if s.size else 0.0
-    rel_col = col / cmax if cmax > 0 else np.zeros_like(col)
-    unident: dict[str, str] = {}
-    for i, name in enumerate(names):
-        if not rel_col[i] >= COLUMN_RTOL:
-            unident[name] = (f"the images do not depend on it (Jacobian column {rel_col[i]:.1e}"
-                             " of the largest)")
-    degenerate = []
-    for j, sv in enumerate(s):
-        ratio = sv / smax if smax > 0 else 0.0
-        if ratio >= SINGULAR_RTOL:
-            continue
-        w = vt[j] ** 2
-        top = int(np.argmax(w))
-        if w[top] >= DOMINANT_SHARE:
-            others = ", ".join(f"{names[i]} {vt[j, i] / vt[j, top]:+.2g}"
-                               for i in np.argsort(-w) if i != top and w[i] > 1e-3)
-            unident.setdefault(names[top], f"a singular value {ratio:.1e} of the largest lies "
-                               "along it" + (f" (with {others})" if others else ""))
-        else:
-            involved = {names[i]: float(vt[j, i]) for i in np.argsort(-w) if w[i] > 0.01}
-            degenerate.append({"singular_value_ratio": float(ratio), "direction": involved,
-                               "freeze": names[top]})
-    dof = num_residuals - n
-    s2 = 2.0 * loss / dof if dof > 0 else 0.0
-    # (J^T J)^-1 over the directions the images constrain: a structurally flat direction
-    # (reported above) would otherwise spread its 1/sigma^2 over every parameter it touches
-    keep = s >= SINGULAR_RTOL * smax if smax > 0 else np.zeros(s.shape, bool)
-    var = np.sum((vt[keep] / s[keep, None]) ** 2, 0) if keep.any() else np.full(n, np.inf)
-    se = np.sqrt(s2 * var) if s2 > 0 else np.zeros(n)
-    for i, name in enumerate(names):
-        if se[i] > STANDARD_ERROR_MAX:
-            unident.setdefault(name, f"standard error {se[i]:.2g} in log(p) given the residual "
-                               f"(> {STANDARD_ERROR_MAX})")
-    return {
-        "names": list(names),
-        "singular_values": [float(x) for x in s],
-        "singular_value_ratios": [float(x / smax) if smax > 0 else 0.0 for x in s],
-        "condition_number": float(smax / s.min()) if s.size and s.min() > 0 else math.inf,
-        "column_norms": {k: float(c) for k, c in zip(names, col)},
-        "column_norms_relative": {k: float(c) for k, c in zip(names, rel_col)},
-        "standard_errors": {k: float(e) for k, e in zip(names, se)},
-        "unidentifiable": list(unident),
-        "reasons": unident,
-        "degenerate": degenerate,
-        "column_rtol": COLUMN_RTOL,
-        "singular_rtol": SINGULAR_RTOL,
-        "standard_error_max": STANDARD_ERROR_MAX,
-    }
 
 
 # --- the entry point -----------------------------------------------------------------------
@@ -486,6 +251,7 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     says which). devices: None for all of jax.devices(), an int n for the first n, or a list
     of jax devices; the K items are split across them (at most K of them; see _sharding).
     With one device there is no mesh: the single-device fit, unchanged."""
+    _cache.enable()
     if solver not in SOLVERS:
         raise FitError(f"unknown solver {solver!r} (known: {', '.join(SOLVERS)})")
     if int(max_steps) < 1:
@@ -513,11 +279,30 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
             res.failure = (f"{', '.join(unident)} not constrained by the images (fit them "
                            "frozen, or with auto_freeze)")
         return res
+    if not res.converged:
+        # the identifiability verdict of a pass that failed (stalled, singular, non-finite,
+        # out of steps) is not trusted: a large residual makes parameters look
+        # unconstrained, and freezing them at their starts would hide the failure
+        return res
     ident = res.identifiability
-    drop = list(ident.get("unidentifiable", ())) + [d["freeze"] for d in
-                                                    ident.get("degenerate", ())]
-    drop = tuple(n for n in names if n in drop)
+    directions = {d["freeze"]: d["direction"] for d in ident.get("degenerate", ())}
+    flagged = tuple(n for n in names if n in ident.get("unidentifiable", ()) or n in directions)
+    if not flagged:
+        return res
+    drop, kept_back = confirm_freezes(prepared, t, res, flagged, directions)
+    first = {"fitted": list(names), "num_steps": res.num_steps, "loss_final": res.loss_final,
+             "converged": res.converged, "params_fit": res.params_fit,
+             "unidentifiable": list(flagged), "frozen_confirmed": list(drop),
+             "freeze_undone": kept_back, "seconds_solve": res.seconds_solve,
+             "failure": res.failure, "identifiability": ident}
     if not drop:
+        # the images do depend on every flagged parameter: nothing may be frozen, and the
+        # flagged ones are still not pinned: say so, as without auto_freeze
+        res.converged = False
+        res.result = "unidentifiable"
+        res.failure = (f"{', '.join(flagged)} not pinned by the images, yet the images change "
+                       "with them (no freeze confirmed)")
+        res.first_pass = first
         return res
     keep = tuple(n for n in names if n not in drop)
     if not keep:
@@ -525,18 +310,77 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
         res.converged = False
         res.failure = f"no parameter is identifiable ({', '.join(drop)})"
         return res
-    first = {"fitted": list(names), "num_steps": res.num_steps, "loss_final": res.loss_final,
-             "converged": res.converged, "params_fit": res.params_fit,
-             "unidentifiable": list(drop), "seconds_solve": res.seconds_solve,
-             "failure": res.failure, "identifiability": ident}
-    res2 = _fit_once(prepared, t, keep, start, truth, solver, int(max_steps), rtol, atol,
+    # the refit starts where the first pass ended (frozen parameters at their start)
+    start2 = dict(start)
+    start2.update({n: res.params_fit[n] for n in keep})
+    res2 = _fit_once(prepared, t, keep, start2, truth, solver, int(max_steps), rtol, atol,
                      progress, sharded)
+    res2.params_init = dict(start)
     res2.auto_frozen = drop
     res2.first_pass = first
     res2.identifiability["frozen"] = list(res2.frozen)
     res2.identifiability["auto_frozen"] = list(drop)
     res2.seconds_compile += res.seconds_compile
+    unident = [n for n in keep if n in res2.identifiability.get("unidentifiable", ())]
+    if res2.converged and unident:
+        res2.converged = False
+        res2.result = "unidentifiable"
+        res2.failure = f"after freezing {', '.join(drop)}: {', '.join(unident)} not pinned"
+    worse = worse_than(res2.loss_final, res.loss_final, res.loss_init)
+    if res2.converged and worse:
+        res2.converged = False
+        res2.result = "worse"
+        res2.failure = (f"the refit ended at loss {res2.loss_final:.6g}, above the first "
+                        f"pass's {res.loss_final:.6g}")
     return res2
+
+
+# A parameter the Jacobian flags on its own is frozen only if the images agree: moving it
+# by a factor FREEZE_FACTOR from the solution changes the loss by at most FREEZE_LOSS_RTOL
+# of the final loss (plus float32 rounding, FREEZE_LOSS_ATOL of the starting loss). A
+# parameter the images do depend on is not frozen, however large its standard error.
+FREEZE_FACTOR = 2.0
+FREEZE_LOSS_RTOL = 1e-3
+FREEZE_LOSS_ATOL = 1e-7
+
+
+def _loss_at(prepared, targets, params: dict) -> float:
+    from ._render import render_params
+    r = render_params(prepared, params).astype(np.float64) - targets
+    return 0.5 * float(np.sum(r * r))
+
+
+def confirm_freezes(prepared, targets, res, flagged: tuple, directions: dict):
+    """(confirmed, undone): which flagged parameters the images let be frozen.
+
+    A parameter flagged by its Jacobian column (~0) or by its standard error (above the
+    bar, given the residual left) is moved by FREEZE_FACTOR from the solution; it is frozen
+    only when the loss does not change beyond FREEZE_LOSS_RTOL. A parameter that carries a
+    near-null singular direction of the Jacobian (below SINGULAR_RTOL of the largest, at a
+    converged solution), alone or in a degenerate combination (`directions`), is frozen:
+    moving it alone changes the images through the direction's other members, and the
+    direction is curved in u, so no single step tests it."""
+    base = _loss_at(prepared, targets, res.params_fit)
+    tol = FREEZE_LOSS_RTOL * base + FREEZE_LOSS_ATOL * res.loss_init
+    confirmed, undone = [], {}
+    reasons = res.identifiability.get("reasons", {})
+    for n in flagged:
+        if n in directions or reasons.get(n, "").startswith("a singular value"):
+            confirmed.append(n)     # structural: a near-null direction of the Jacobian
+            continue
+        p = dict(res.params_fit)
+        p[n] = p[n] * FREEZE_FACTOR
+        moved = _loss_at(prepared, targets, p)
+        if abs(moved - base) <= tol:
+            confirmed.append(n)
+        else:
+            undone[n] = f"loss {base:.6g} -> {moved:.6g} at x{FREEZE_FACTOR:g}"
+    return tuple(confirmed), undone
+
+
+def worse_than(loss: float, best: float, loss_init: float) -> bool:
+    """A loss above one already reached (beyond float32 rounding of the loss)."""
+    return loss > best + FREEZE_LOSS_RTOL * best + FREEZE_LOSS_ATOL * loss_init
 
 
 def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, atol,
@@ -556,7 +400,7 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     args = (u0, scale, tj, frames, jnp.asarray(max_steps, jnp.int32))
     static = dict(cfg=cfg, fit_index=fit_index, solver_name=solver, rtol=float(rtol),
                   atol=float(atol), capacity=capacity)
-    solve, t_compile = _compiled("solve", _solve, args, static)
+    solve, t_compile = compiled("solve", _solve, args, static)
 
     _progress_sink[0] = progress
     try:
@@ -582,7 +426,7 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         p_fit = dict(start)
         for n, ui in zip(names, u):
             p_fit[n] = float(start[n] * np.exp(ui)) if math.isfinite(ui) else float("nan")
-    result = _RESULT_NAMES.get(int(code), str(int(code)))
+    result = result_name(code)
     loss_init = float(losses[0])
     loss_final = float(losses[-1])
 
@@ -599,7 +443,7 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
                    f"{loss_init:.4g} -> {loss_final:.4g}"
                    + (f"; still moving: {', '.join(moving)}" if moving else "") + ")")
     elif result != "successful":
-        msg = optx.RESULTS._index_to_message[int(code)].splitlines()[0]
+        msg = optx.RESULTS[code].splitlines()[0]
         failure = f"solver stopped: {result}: {msg}"
     elif loss_final > loss_init:
         failure = f"diverged: loss rose from {loss_init:.4g} to {loss_final:.4g}"
@@ -608,7 +452,7 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     ident = {"error": "not computed (non-finite solution)"}
     if failure is None or result != "nonfinite":
         jac_args = (jnp.asarray(u, jnp.float32), scale, tj, frames)
-        jac, t_jac = _compiled("jacobian", _jacobian, jac_args,
+        jac, t_jac = compiled("jacobian", _jacobian, jac_args,
                                dict(cfg=cfg, fit_index=fit_index))
         t_compile += t_jac
         cols, s, vt, decrease, gn_step = jac(*jac_args)
@@ -616,18 +460,10 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         ident["gauss_newton_decrease"] = float(decrease)
         gn_step = np.abs(np.asarray(gn_step, np.float64))
         ident["gauss_newton_step"] = {n: float(v) for n, v in zip(names, gn_step)}
-        removable = float(decrease) * loss_final / loss_init if loss_init > 0 else 0.0
-        worst = int(np.argmax(gn_step)) if gn_step.size else 0
-        if failure is None and float(decrease) > STALL_SHARE and removable > STALL_FLOOR:
-            # a solver that stopped where a linear model still promises most of the loss
-            # away (Nelder-Mead's simplex collapsing, say) has not found a minimum
-            failure = (f"stalled: stopped at loss {loss_final:.4g}, of which one Gauss-Newton "
-                       f"step would remove {100 * float(decrease):.0f}%")
-            result = "stalled"
-        elif failure is None and gn_step.size and gn_step[worst] > STALL_STEP:
-            failure = (f"stalled: stopped at loss {loss_final:.4g}, where one Gauss-Newton "
-                       f"step would still move {names[worst]} by {100 * gn_step[worst]:.2g}%")
-            result = "stalled"
+        if failure is None:
+            failure = stall(float(decrease), gn_step, loss_init, loss_final, names)
+            if failure is not None:
+                result = "stalled"
     ident["frozen"] = list(frozen)
     ident["auto_frozen"] = []
 
@@ -640,18 +476,3 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         trajectory=trajectory,
         identifiability=ident, max_steps=max_steps, num_residuals=int(np.asarray(targets).size),
         extra={} if sharded is None else {"devices": sharded.num_devices})
-
-
-def render_params(prepared: Prepared, params: dict) -> np.ndarray:
-    """Render all K prepared frames at `params` (dict over PARAM_NAMES): [K, H, W, 3]."""
-    from ._render import render_stack_jit
-    p = Params.make(**check_params(params))
-    return np.asarray(render_stack_jit(p, prepared.frames, prepared.cfg))
-
-
-def perturbed(params: dict, names, factors) -> dict[str, float]:
-    """params with params[n] *= factor for each fitted n (a start for a recovery test)."""
-    out = dict(params)
-    for n, f in zip(names, factors):
-        out[n] = params[n] * float(f)
-    return out

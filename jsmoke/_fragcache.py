@@ -9,10 +9,11 @@ pixel and, in `pixel` mode, (cov * b_i, z_i + bias - z_w) for the 4 taps; fragme
 the light's frustum (lit = 1) go into a fixed image instead. In `center` mode each particle
 keeps its 4 taps and each fragment its coverage and particle.
 
-Fragments are sorted by pixel, which the sum exploits: on a GPU one kernel sums each
-pixel's run of fragments in registers (`_litsum_gpu`); on a CPU, in pixel mode, each pixel's
-fragments are padded into slabs (see `slab_size`) that a vectorised reduction sums before
-the scatter. This trades memory (36 bytes a live fragment in pixel mode, ~32 in slabs, 12
+Fragments are sorted by pixel, which the sum exploits, as the execution layout says
+(`_frame.Layout.lit_sum`): "kernel", one Pallas kernel sums each pixel's run of fragments
+in registers (`_litsum_gpu`); "slabs", each pixel's fragments are padded into slabs (see
+`slab_size`) that a vectorised reduction sums before the scatter; "scatter", one
+scatter-add a fragment. This trades memory (36 bytes a live fragment in pixel mode, ~32 in slabs, 12
 in center mode) for the projection and the 4 gathers per fragment per step; `prepare` uses
 it when the estimate fits `render.fragment_cache_mb`.
 """
@@ -39,9 +40,10 @@ class FragmentCache(NamedTuple):
     cov; particle [C] int32; margin [M, 4], taps [M, 4] b_i and inside [M] bool per
     particle (a particle outside the light's frustum is lit).
 
-    Slab layout (pixel mode on a CPU, see `slab_size`): index [S] the pixel of each slab,
-    weight and margin [S, L, 4]: each pixel's fragments padded to a multiple of L (weight
-    0), so the sum over a slab is a plain reduction and the scatter gets one value a slab."""
+    Slab layout (pixel mode with `Layout.lit_sum == "slabs"`, see `slab_size`): index [S]
+    the pixel of each slab, weight and margin [S, L, 4]: each pixel's fragments padded to a
+    multiple of L (weight 0), so the sum over a slab is a plain reduction and the scatter
+    gets one value a slab."""
     index: jax.Array
     weight: jax.Array
     margin: jax.Array
@@ -77,9 +79,8 @@ def slab_bytes(size: int, slabs: int) -> int:
 
 # XLA:CPU runs a scatter as a serial loop, one element at a time, while a reduction over a
 # contiguous slab vectorises: summing each pixel's fragments in slabs of L before the
-# scatter halved the lit sum at the CPU benchmark's base setting (256^2, 16,380 particles:
-# 130 -> 64 ms, `fitting/profile_layouts.py`). The cost model: slots read + SLAB_SCATTER_COST
-# per slab scattered.
+# scatter halves the lit sum on a CPU (docs/bench/HISTORY.md). The cost model: slots read +
+# SLAB_SCATTER_COST per slab scattered.
 SLAB_SIZES = (4, 8, 16, 32, 64)
 SLAB_SCATTER_COST = 4
 
@@ -199,7 +200,7 @@ def _fragment_values(cache: FragmentCache, softness):
 # Fragments are summed in runs of this many before they reach the image: a pixel under the
 # dense core of the smoke gets thousands of fragments, and one atomic add each serialises on
 # a GPU. Sorted by pixel, a run of CHUNK mostly covers one or two pixels, so the scatter does
-# at most one add per pixel per run. (GPU only; see _scatter.)
+# at most one add per pixel per run (`Layout.scatter_runs`).
 CHUNK = 256
 
 
@@ -220,21 +221,19 @@ def _run_sums(val, index, hw):
     return runs, jnp.where(end, i, hw).reshape(-1)
 
 
-def _scatter(val, index, width, height):
+def _scatter(val, index, width, height, layout):
     hw = width * height
-    # on a CPU the scatter is a serial loop that contention does not slow: the run sums
-    # would only add work there
-    if jax.default_backend() == "gpu" and val.shape[0] % CHUNK == 0:
+    if layout.scatter_runs and val.shape[0] % CHUNK == 0:
         val, index = _run_sums(val, index, hw)
     out = jnp.zeros(hw, val.dtype).at[index].add(val, mode="drop", indices_are_sorted=True)
     return out.reshape(height, width)
 
 
-def _kernel_applies(cache: FragmentCache) -> bool:
-    # pixel mode in float32 on a GPU: one Pallas kernel (see _litsum_gpu); center mode's
-    # gather of the particle's lit, float64 (the gradient tests) and the CPU keep the XLA
-    # path
-    return (cache.taps is None and jax.default_backend() == "gpu"
+def _kernel_applies(cache: FragmentCache, layout) -> bool:
+    # pixel mode in float32 where the layout says so: one Pallas kernel (see _litsum_gpu);
+    # center mode's gather of the particle's lit and float64 (the gradient tests) keep the
+    # XLA path
+    return (cache.taps is None and layout.lit_sum == "kernel"
             and cache.weight.ndim == 2 and cache.weight.dtype == jnp.float32
             and cache.index.shape[0] % _litsum_gpu.BLOCK == 0)
 
@@ -245,30 +244,31 @@ def _kernel_sums(cache, softness, width, height, deriv):
     return tuple(o.reshape(height, width) for o in out)
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(3, 4))
-def _lit_sum(softness, cache, lit_outside, width, height):
-    if _kernel_applies(cache):
+@partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5))
+def _lit_sum(softness, cache, lit_outside, width, height, layout):
+    if _kernel_applies(cache, layout):
         return lit_outside + _kernel_sums(cache, softness, width, height, False)[0]
     val, _ = _fragment_values(cache, softness)
-    return lit_outside + _scatter(val, cache.index, width, height)
+    return lit_outside + _scatter(val, cache.index, width, height, layout)
 
 
 @_lit_sum.defjvp
-def _lit_sum_jvp(width, height, primals, tangents):
+def _lit_sum_jvp(width, height, layout, primals, tangents):
     # Only softness reaches the lit sum (the cache and lit_outside are fixed per frame, see
     # the module docstring), so the tangent is d(lit sum)/d softness times softness's
     # tangent: one derivative image, however many tangents a jacfwd pushes through (the
     # Levenberg-Marquardt Jacobian pushes one per fitted parameter).
     softness, cache, lit_outside = primals
-    if _kernel_applies(cache):
+    if _kernel_applies(cache, layout):
         out, dout = _kernel_sums(cache, softness, width, height, True)
         return lit_outside + out, dout * tangents[0]
     val, dval = _fragment_values(cache, softness)
-    out = lit_outside + _scatter(val, cache.index, width, height)
-    return out, _scatter(dval, cache.index, width, height) * tangents[0]
+    out = lit_outside + _scatter(val, cache.index, width, height, layout)
+    return out, _scatter(dval, cache.index, width, height, layout) * tangents[0]
 
 
-def lit_sum(cache: FragmentCache, lit_outside, softness, width, height):
-    """sum over fragments of kappa f phi lit, [H, W], from the cache. Differentiable in
-    softness only (by a custom JVP; the cache's arrays are constants of the frame)."""
-    return _lit_sum(softness, cache, lit_outside, width, height)
+def lit_sum(cache: FragmentCache, lit_outside, softness, width, height, layout):
+    """sum over fragments of kappa f phi lit, [H, W], from the cache, reduced as `layout`
+    (a `_frame.Layout`) says. Differentiable in softness only (by a custom JVP; the cache's
+    arrays are constants of the frame)."""
+    return _lit_sum(softness, cache, lit_outside, width, height, layout)

@@ -46,7 +46,7 @@ def check_writable(path: str | Path, frames: int = 1, kinds=STILL + ANIMATION) -
     return p
 
 
-def _atomic(path: Path, write):
+def atomic_write(path: Path, write):
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent or ".")
     os.close(fd)
     try:
@@ -74,9 +74,9 @@ def write_frames(path: str | Path, frames, fps: float = 30.0):
     suffix = p.suffix.lower()
     try:
         if suffix == ".png":
-            _atomic(p, lambda t: iio.imwrite(t, data[0]))
+            atomic_write(p, lambda t: iio.imwrite(t, data[0]))
         elif suffix == ".gif":
-            _atomic(p, lambda t: iio.imwrite(t, data, duration=1000.0 / fps, loop=0))
+            atomic_write(p, lambda t: iio.imwrite(t, data, duration=1000.0 / fps, loop=0))
         elif suffix == ".mp4":
             # yuv420p wants even sizes; pad by edge replication rather than crop
             h, w = data.shape[1:3]
@@ -86,7 +86,7 @@ def write_frames(path: str | Path, frames, fps: float = 30.0):
 
             # imageio-ffmpeg; macro_block_size=1 keeps the frame size (even sizes suffice
             # for yuv420p, see the padding above) instead of resizing to multiples of 16
-            _atomic(p, lambda t: iio2.mimwrite(t, data, format="FFMPEG", fps=fps,
+            atomic_write(p, lambda t: iio2.mimwrite(t, data, format="FFMPEG", fps=fps,
                                                codec="libx264", macro_block_size=1))
         else:
             raise OutputError(f"{p}: unsupported output type {suffix}")
@@ -100,7 +100,7 @@ def write_raw(path: str | Path, frames):
         raise OutputError(f"{p}: --raw writes a .npy file")
     arr = np.asarray(frames, np.float32)
     try:
-        _atomic(p, lambda t: np.save(t, arr))
+        atomic_write(p, lambda t: np.save(t, arr))
     except OSError as e:
         raise OutputError(f"{p}: cannot write: {e.strerror or e}") from None
 

@@ -2,7 +2,8 @@
 drifting up under buoyancy, drag and jitter, reset on an integer step counter.
 
 The update is pure (`step`) and scanned with `lax.scan` (`simulate`). The normals that drive
-it are drawn on the host (`draw_noise`) so that the GL back end can be fed the same numbers.
+it, the slots and the phases are host inputs (`_setup`), so that the GL back end is fed the
+same numbers.
 """
 
 from __future__ import annotations
@@ -11,9 +12,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from ._scene import RenderSettings, SmokeSettings
+from ._scene import SmokeSettings
+from ._setup import life_steps, particle_slots, phases
 from ._types import Noise, PerParticle, Positions, Velocities
 
 UP = (0.0, 1.0, 0.0)
@@ -40,27 +41,11 @@ class ParticleState(NamedTuple):
     n: jax.Array
 
 
-def slot_positions(smoke: SmokeSettings) -> np.ndarray:
-    """(nx*nz, 3) emitter slots, row-major over (nx, nz), centred on smoke.center."""
-    nx, nz = smoke.grid
-    ix, iz = np.meshgrid(np.arange(nx), np.arange(nz), indexing="ij")
-    off_x = (ix.ravel() - (nx - 1) / 2.0) * smoke.spacing
-    off_z = (iz.ravel() - (nz - 1) / 2.0) * smoke.spacing
-    c = np.asarray(smoke.center, np.float64)
-    return np.stack([c[0] + off_x, np.full(off_x.shape, c[1]), c[2] + off_z], 1)
-
-
-def life_steps(smoke: SmokeSettings, dt: float) -> int:
-    return max(int(round(smoke.lifetime / dt)), 1)
-
-
 def make_consts(smoke: SmokeSettings, dt: float, dtype=jnp.float32) -> ParticleConsts:
-    m = smoke.per_slot
-    n = smoke.count
-    i = np.arange(n)
+    """The update's constants for the scene's smoke, from the shared host inputs (`_setup`)."""
     lsteps = life_steps(smoke, dt)
-    slots = np.repeat(slot_positions(smoke), m, axis=0)          # particle i -> slot i div m
-    phase = (lsteps * (i % m)) // m
+    slots = particle_slots(smoke)
+    phase = phases(smoke, dt)
     f = lambda x: jnp.asarray(x, dtype)
     return ParticleConsts(
         slots=f(slots), phase=jnp.asarray(phase, jnp.int32),
@@ -71,7 +56,7 @@ def make_consts(smoke: SmokeSettings, dt: float, dtype=jnp.float32) -> ParticleC
 
 def initial_state(c: ParticleConsts) -> ParticleState:
     """Step 0: p = slot + u * a * up with a = k_i * dt, v = u * up."""
-    up = jnp.asarray(UP, c.slots.dtype)
+    up = jnp.asarray([UP], c.slots.dtype)   # [1, 3]: broadcasts over particles explicitly
     age = c.phase.astype(c.slots.dtype) * c.dt
     pos = c.slots + (c.rise_speed * age)[:, None] * up
     vel = jnp.broadcast_to(c.rise_speed * up, pos.shape)
@@ -80,14 +65,14 @@ def initial_state(c: ParticleConsts) -> ParticleState:
 
 def step(state: ParticleState, xi: Noise, c: ParticleConsts) -> ParticleState:
     """One step of length c.dt with standard normals xi [N, 3] (MODEL.md section 2)."""
-    up = jnp.asarray(UP, state.pos.dtype)
+    up = jnp.asarray([UP], state.pos.dtype)   # [1, 3]
     dt = c.dt
     v = state.vel + (c.buoyancy * up - c.drag * (state.vel - c.rise_speed * up)) * dt \
         + c.jitter * jnp.sqrt(dt) * xi
     p = state.pos + v * dt
     n = state.n + 1
     reset = ((c.phase + n) % c.life_steps) == 0
-    spawn = c.slots + c.spawn_jitter * xi * jnp.asarray((1.0, 0.0, 1.0), xi.dtype)
+    spawn = c.slots + c.spawn_jitter * xi * jnp.asarray([(1.0, 0.0, 1.0)], xi.dtype)
     p = jnp.where(reset[:, None], spawn, p)
     v = jnp.where(reset[:, None], c.rise_speed * up, v)
     return ParticleState(p, v, n)
@@ -104,21 +89,6 @@ def radius_and_fade(a: PerParticle, smoke: SmokeSettings):
     f = jnp.clip(a / smoke.fade_in, 0.0, 1.0) * jnp.clip((smoke.lifetime - a) / smoke.fade_out,
                                                          0.0, 1.0)
     return r, f
-
-
-def frame_steps(render: RenderSettings, frames: int | None = None) -> np.ndarray:
-    """The step index n at which each frame is drawn: warmup + f * steps_per_frame."""
-    frames = render.frames if frames is None else frames
-    return render.warmup_steps + np.arange(frames) * render.steps_per_frame
-
-
-def draw_noise(smoke: SmokeSettings, render: RenderSettings,
-               frames: int | None = None) -> np.ndarray:
-    """Host-drawn standard normals for steps 1..n_last, (n_last, N, 3) float32; row n-1
-    drives step n. Seeded from render.seed, so every run and both back ends agree."""
-    n_last = int(frame_steps(render, frames)[-1])
-    rng = np.random.default_rng(render.seed)
-    return rng.standard_normal((n_last, smoke.count, 3), dtype=np.float32)
 
 
 def simulate(c: ParticleConsts, noise, warmup: int, steps_per_frame: int,

@@ -29,11 +29,9 @@ guess); triangles entirely nearer than `near`, beyond `far`, or covering no pixe
 dropped. Each tile gets a fixed-capacity list of `max_per_tile` candidates in increasing
 face order (one sort of all (tile, triangle) pairs), and a `lax.scan` over chunks of that
 list tests each tile's pixels against its candidates only: memory O(pixels), work
-O(pixels * max_per_tile). Candidate counts are very uneven (a tile on a mesh's silhouette
-holds 9x the average). A `TileBudget` (`tile_budget`) can sort tiles by count and scan them
-in classes of their own capacity, for work O(sum of counts), and give the binning sort one
-slot per (tile, triangle) pair; `prepare` uses the pair slots on a CPU and the uniform scan
-everywhere (see `tile_budget` for the measurements).
+O(pixels * max_per_tile). A `TileBudget` (`tile_budget`) can give the binning sort one slot
+per (tile, triangle) pair instead of tiles x max_per_tile (about 10x fewer for a real mesh);
+whether it does is the execution layout's choice (`_frame.Layout.raster_pair_slots`).
 
 `rasterize` assumes max_per_tile >= tile_capacity(...) (or a budget from `tile_budget`) for
 the same arguments: a tile with more candidates than that keeps only its lowest-indexed
@@ -63,13 +61,6 @@ INSIDE_TOL = 2.0**-18
 # Screen bounding boxes are widened by this many pixels before they are binned, so that the
 # float rounding of the projection never drops a tile that the ray test would hit.
 _BBOX_MARGIN_PX = 1.0 / 64.0
-
-# Candidates tested per scan step (unrolled in its body): the scan has K / chunk steps.
-# CPU: 8 runs as fast as 16 and compiles faster; 32 is slower. A GPU is bound by the steps
-# (a launch each, ~20 us on an H100 at 512^2), so it takes 32 at a time.
-def _chunk() -> int:
-    return 8 if jax.default_backend() == "cpu" else 32
-
 
 class Fragments(NamedTuple):
     """What the rasteriser saw at each pixel centre.
@@ -167,7 +158,7 @@ def tile_capacity(view: View, triangles: Triangles, width: int, height: int, *,
 
 def tile_counts(view: View, triangles: Triangles, width: int, height: int, *,
                 bottom_up: bool = False, tile: int = 16) -> np.ndarray:
-    """Candidates per tile, sorted in decreasing order (host side), for `tile_classes`."""
+    """Candidates per tile, sorted in decreasing order (host side), for `tile_budget`."""
     tri = jnp.asarray(triangles, jnp.result_type(view.eye))
     width, height, tile = (operator.index(v) for v in (width, height, tile))
     _check_args(tri, width, height, tile)
@@ -176,45 +167,24 @@ def tile_counts(view: View, triangles: Triangles, width: int, height: int, *,
 
 
 class TileBudget(NamedTuple):
-    """The static work budget of `rasterize`: classes ((K, T), ...), the T fullest tiles not
-    in an earlier class test K candidates each; pairs: slots for all (tile, triangle) pairs
-    of the binning sort (>= their total; None: tiles * K)."""
-    classes: tuple
+    """The static work budget of `rasterize`: every tile tests `capacity` candidates; pairs:
+    slots for all (tile, triangle) pairs of the binning sort (>= their total; None: tiles x
+    capacity)."""
+    capacity: int
     pairs: int | None
 
 
-def default_tile() -> int:
-    """Tile size `prepare` uses: 16 on a CPU; 8 on a GPU, where fewer candidates per tile
-    mean fewer scan steps (H100, 10,240 faces at 512^2, both rasters, uniform K: 1.3 ms
-    against 2.1 ms)."""
-    return 16 if jax.default_backend() == "cpu" else 8
-
-
-def tile_budget(*counts: np.ndarray, classes: bool = False, pairs: bool | None = None
-                ) -> TileBudget:
+def tile_budget(*counts: np.ndarray, pairs: bool = False) -> TileBudget:
     """The `TileBudget` for one or more `tile_counts` (e.g. one per frame or view, for one
-    compiled raster that serves them all).
-
-    classes=False (what `prepare` uses): every tile scans the largest K, one scan body.
-    classes=True: tile classes (`tile_classes`), work O(sum of counts) but one scan body a
-    class to compile. pairs: one binning slot per (tile, triangle) pair instead of tiles * K
-    (None: on a CPU only, where it was measured).
-
-    Measured, 10,240 faces at 512^2. CPU (2 cores), camera G-buffer: uniform 1.30 s compile
-    + 48 ms run; with pair slots 1.18 s + 41 ms; classes + pairs 3.47 s + 12 ms: a raster
-    runs once per prepare, so the classes pay only after ~60 runs. H100, G-buffer + shadow
-    map, back to back: uniform 1.68 ms; one class of the non-empty tiles with pair slots
-    2.01 ms (a GPU is bound by the scan's steps and launches, not by its work)."""
-    if pairs is None:
-        pairs = jax.default_backend() == "cpu"
-    cls = tile_classes(*counts)
-    if not classes:
-        cls = ((cls[0][0], max(len(c) for c in counts)),)
+    compiled raster that serves them all): the largest count, and with `pairs` one binning
+    slot per (tile, triangle) pair (rounded up to 1024) instead of tiles x capacity."""
+    top = max(int(c.max()) if len(c) else 0 for c in counts)
+    capacity = max(8, -(-top // 8) * 8)   # as tile_capacity: multiples of 8 share compiles
     slots = None
     if pairs:
         total = max(int(_envelope(counts).sum()), 1)
         slots = -(-total // 1024) * 1024
-    return TileBudget(cls, slots)
+    return TileBudget(capacity, slots)
 
 
 def _envelope(counts) -> np.ndarray:
@@ -224,33 +194,6 @@ def _envelope(counts) -> np.ndarray:
     for c in counts:
         env[:len(c)] = np.maximum(env[:len(c)], c)
     return env
-
-
-def tile_classes(*counts: np.ndarray) -> tuple[tuple[int, int], ...]:
-    """Tile classes ((K, T), ...) for `rasterize(max_per_tile=...)` from one or more
-    `tile_counts` (e.g. one per frame, for one compiled raster that serves them all).
-
-    The T tiles of class K are tested against K candidates each: K halves from one class to
-    the next (multiples of 8), and a tile goes to the smallest class that holds its count,
-    taken by rank: the i-th fullest tile of any of the inputs is no fuller than the i-th of
-    their elementwise maximum. Tiles with no candidate are in no class. Work is then at
-    most 2 * sum(counts) + 8 * tiles instead of tiles * max(counts): the candidates of a
-    10,240-face mesh at 512^2 are 168 at most but 18 per tile on average."""
-    env = _envelope(counts)
-    env = env[env > 0]
-    if env.size == 0:
-        return ((8, 1),)
-    k = max(8, -(-int(env[0]) // 8) * 8)
-    levels = [k]
-    while levels[-1] > 8:
-        levels.append(max(8, -(-(levels[-1] // 2) // 8) * 8))
-    out = []
-    for i, kk in enumerate(levels):
-        lower = levels[i + 1] if i + 1 < len(levels) else 0
-        t = int(np.sum((env <= kk) & (env > lower)))
-        if t:
-            out.append((kk, t))
-    return tuple(out)
 
 
 def _edge_normal(p, q, eye):
@@ -304,7 +247,8 @@ def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int, pairs: int | None
 
 
 def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
-              max_per_tile, bottom_up: bool = False, tile: int = 16) -> Fragments:
+              max_per_tile, bottom_up: bool = False, tile: int = 16,
+              chunk: int = 8) -> Fragments:
     """Rasterise opaque triangles (F, 3, 3) (world units, vertices v0, v1, v2) into a
     height x width image of `Fragments`.
 
@@ -315,18 +259,14 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     bottom_up=bottom_up, tile=tile); an overflowing tile silently loses its
     highest-indexed candidates. Sizes need not be multiples of `tile`.
 
-    max_per_tile: an int (every tile tests that many candidates), tile classes
-    ((K, T), ...) from `tile_classes` for the same arguments (the T fullest tiles not in an
-    earlier class test K candidates each: the same image, less work), or a `TileBudget`
-    from `tile_budget` (classes, and as many binning slots as there are pairs).
+    max_per_tile: an int (every tile tests that many candidates) or a `TileBudget` from
+    `tile_budget` (its capacity, and as many binning slots as there are pairs). chunk:
+    candidates tested per scan step (`_frame.Layout.raster_chunk`).
     """
-    classes = pairs = None
+    pairs = None
     if isinstance(max_per_tile, TileBudget):
         pairs = None if max_per_tile.pairs is None else operator.index(max_per_tile.pairs)
-        max_per_tile = max_per_tile.classes
-    if isinstance(max_per_tile, (tuple, list)):
-        classes = tuple((operator.index(k), operator.index(t)) for k, t in max_per_tile)
-        max_per_tile = classes[0][0]
+        max_per_tile = max_per_tile.capacity
     dt = jnp.result_type(view.eye)
     tri = jnp.asarray(triangles, dt)
     width, height, tile, max_per_tile = (
@@ -339,7 +279,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     f_count = tri.shape[0]
     ntx, nty = _tile_grid(width, height, tile)
     nt, npx = ntx * nty, tile * tile
-    chunk = min(_chunk(), max_per_tile)
+    chunk = min(operator.index(chunk), max_per_tile)
     k = -(-max_per_tile // chunk) * chunk
 
     # Per-pixel rays, padded to whole tiles and laid out (tile, pixel in tile).
@@ -404,21 +344,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
             best_f = jnp.where(take, cidx[j][:, None], best_f)
         return (best_z, best_f), None
 
-    if classes is None or (len(classes) == 1 and classes[0][1] >= nt):
-        best_z, best_f = nearest(d, dnorm, cand)  # every tile at K: no reordering
-    else:
-        # fullest tiles first; class c takes the next T_c of them (tile_classes sized the
-        # classes by rank, so each tile's candidates fit its class's K)
-        order = jnp.argsort(-jnp.sum(cand < f_count, axis=1), stable=True).astype(jnp.int32)
-        best_z = jnp.full((nt, npx), inf)
-        best_f = jnp.full((nt, npx), no_face)
-        start = 0
-        for kc, tc in classes:
-            tiles = order[start:start + tc]
-            start += tc
-            bz, bf = nearest(tuple(x[tiles] for x in d), dnorm[tiles], cand[tiles, :kc])
-            best_z = best_z.at[tiles].set(bz)
-            best_f = best_f.at[tiles].set(bf)
+    best_z, best_f = nearest(d, dnorm, cand)
 
     # Barycentrics of the winner only, from the same edge functions.
     e0, e1, e2, s = dots(d, coef[best_f])  # (NT, P)
@@ -439,13 +365,16 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
 
 
 rasterize_jit = jax.jit(
-    rasterize, static_argnames=("width", "height", "max_per_tile", "bottom_up", "tile"))
+    rasterize, static_argnames=("width", "height", "max_per_tile", "bottom_up", "tile", "chunk"))
 
 
-def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_tile: int,
-               tile: int = 16) -> ShadowMap:
+def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_tile,
+               tile: int = 16, chunk: int = 8) -> ShadowMap:
     """(S, S) linear light depth (world units along the light's axis) of the nearest
     occluder, `far` where empty; row 0 at t = 0 (GL texture order). Size `max_per_tile`
     with tile_capacity(light_view, triangles, size, size, bottom_up=True, tile=tile)."""
     return rasterize(light_view, triangles, size, size, max_per_tile=max_per_tile,
-                     bottom_up=True, tile=tile).depth
+                     bottom_up=True, tile=tile, chunk=chunk).depth
+
+
+shadow_map_jit = jax.jit(shadow_map, static_argnames=("size", "max_per_tile", "tile", "chunk"))

@@ -28,16 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-# Relative to the squared bounding-box diagonal: far below any face a modeller would keep,
-# far above float64 round-off on the cross product of two edges.
-_AREA_EPS = 1e-12
+from ._setup import area_tolerance, bbox_diagonal
+
 _SCALE_FRACTION = 0.02
-
-
-def _bbox_diagonal(vertices: np.ndarray) -> float:
-    if len(vertices) == 0:
-        return 0.0
-    return float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
 
 
 def triangle_adjacency(faces: Int[np.ndarray, "F 3"]) -> Int[np.ndarray, "F 6"]:
@@ -124,7 +117,7 @@ def face_curvature(
     a = v[corner_idx]
     b = np.roll(a, -1, axis=1)
     o = v[opposite_idx]
-    area_tol = _AREA_EPS * _bbox_diagonal(v) ** 2
+    area_tol = area_tolerance(v)
 
     n_f = np.cross(a[:, 1] - a[:, 0], a[:, 2] - a[:, 0])
     area = 0.5 * np.linalg.norm(n_f, axis=-1)
@@ -150,7 +143,7 @@ def face_curvature(
 
 def scao_scale(vertices: Float[np.ndarray, "V 3"]) -> float:
     """lambda, the length that makes x = lambda * H dimensionless: 2% of the bbox diagonal."""
-    return _SCALE_FRACTION * _bbox_diagonal(np.asarray(vertices, np.float64))
+    return _SCALE_FRACTION * bbox_diagonal(vertices)
 
 
 def vertex_curvature(

@@ -9,15 +9,19 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
-DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+from ._params import PARAM_NAMES, value_problem
+
+#: The bundled scenes and meshes: package data (`jsmoke.data`, the repository's data/), so
+#: that they are there after a non-editable install too.
+DATA_DIR = Path(str(resources.files("jsmoke.data")))
 DEFAULT_SCENE = DATA_DIR / "scenes" / "default.toml"
 
 PRIMITIVES = ("box", "sphere", "plane", "capsule", "cylinder", "torus")
-PARAM_NAMES = ("density", "softness", "smoke_ambient", "scao_ambient", "scao_gain", "scao_ridge")
 
 
 class SceneError(ValueError):
@@ -72,9 +76,6 @@ def S(*choices):
             raise SceneError(f"{w}: expected one of {', '.join(choices)}; got {v!r}")
         return v
     return parse
-
-
-REQUIRED = object()
 
 
 @dataclass(frozen=True)
@@ -178,12 +179,6 @@ class ParamSettings:
 
 
 @dataclass(frozen=True)
-class CameraEntry:
-    """An extra view for multi-view fitting ([[view]]); same keys as [camera]."""
-    camera: CameraSettings
-
-
-@dataclass(frozen=True)
 class Scene:
     path: str
     render: RenderSettings = field(default_factory=RenderSettings)
@@ -198,6 +193,10 @@ class Scene:
     @property
     def cameras(self) -> tuple:
         return (self.camera,) + self.views
+
+    def param_values(self) -> dict[str, float]:
+        """The scene's `[params]` as {name: value} over PARAM_NAMES."""
+        return {k: float(getattr(self.params, k)) for k in PARAM_NAMES}
 
 
 _KINDS: dict[type, dict[str, Any]] = {
@@ -225,11 +224,19 @@ _KINDS: dict[type, dict[str, Any]] = {
         jitter=F(nonneg=True), spawn_jitter=F(nonneg=True), radius=F(positive=True),
         growth=F(), fade_in=F(positive=True), fade_out=F(positive=True), albedo=V3(nonneg=True),
         soft_fade_distance=F(positive=True)),
-    # softness divides the soft weight's argument: 0 is rejected here, not as a ValueError
-    # (a traceback) from Params.make after the scene has loaded
-    ParamSettings: {k: F(positive=True) if k == "softness" else F(nonneg=True)
-                    for k in PARAM_NAMES},
+    # the parameters' own rule (_params.value_problem), so that a value the fit or Params
+    # would refuse is refused here, with the file and key, before anything is prepared
+    ParamSettings: {k: (lambda name: lambda v, w: _param(name, v, w))(k) for k in PARAM_NAMES},
 }
+
+
+def _param(name, v, where):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise SceneError(f"{where}: expected a number, got {_show(v)}")
+    problem = value_problem(name, v)
+    if problem is not None:
+        raise SceneError(f"{where}: {problem}")
+    return float(v)
 
 
 def _scale(v, w):
@@ -304,8 +311,7 @@ def parse_scene(data: dict, path: str | Path = "<scene>", base: Path | None = No
         for k, v in init.items():
             _check(k in PARAM_NAMES, f"{path}: init.{k}: unknown parameter "
                    f"(known: {', '.join(PARAM_NAMES)})")
-            pairs.append((k, _num(v, f"{path}: init.{k}", nonneg=k != "softness",
-                                  positive=k == "softness")))
+            pairs.append((k, _param(k, v, f"{path}: init.{k}")))
         kw["init"] = tuple(pairs)
     if "view" in data:
         views = data["view"]
@@ -397,7 +403,3 @@ def apply_override(data: dict, override: str, path="<scene>"):
     if isinstance(node, list):
         raise SceneError(f"--set {override}: address a [[table]] entry by index, e.g. mesh.0.key")
     node[keys[-1]] = value
-
-
-def scene_params(scene: Scene) -> dict[str, float]:
-    return {f.name: getattr(scene.params, f.name) for f in fields(ParamSettings)}

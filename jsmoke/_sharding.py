@@ -30,7 +30,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ._render import FrameData, Params, RenderConfig, render, render_stack
+from ._frame import FrameData, RenderConfig
+from ._params import Params
+from ._render import render, render_stack
 
 AXIS = "frames"
 

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._camera import View, focal_px, to_view_space
+from ._camera import View, focal_px, lead, to_view_space
 from ._types import DepthImage, PerParticle, Positions
 
 
@@ -104,8 +104,9 @@ def patches(view: View, width: int, height: int, bound: int, pos: Positions,
     on = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height) & visible[:, None, None]
     kap = jnp.where(on, kap, 0.0)
     index = jnp.where(on, rows * width + cols, height * width)
-    world = (view.eye + zz[..., None] * (view.forward + sx[..., None] * view.right
-                                         + sy[..., None] * view.up))
+    world = (lead(view.eye, 4) + zz[..., None] * (lead(view.forward, 4)
+                                                  + sx[..., None] * lead(view.right, 4)
+                                                  + sy[..., None] * lead(view.up, 4)))
     return Patches(index, world, kap, zs)
 
 
@@ -135,3 +136,26 @@ def accumulate(values, index, width: int, height: int):
     out = jnp.zeros((height * width,) + tail, values.dtype)
     out = out.at[index.reshape(-1)].add(flat, mode="drop")
     return out.reshape((height, width) + tail)
+
+
+def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Positions,
+              radius: PerParticle, fade: PerParticle, depth: DepthImage, fade_distance,
+              weight=None):
+    """Sum over particles and fragments of kappa*f*phi [* weight(patches, slice)] as an
+    [H, W] image, one footprint class ((B, capacity), see `_buckets`) at a time, each with
+    its own patch size B. weight(pt, sl) -> [n, B, B] for the particles `sl` of a class."""
+    total = jnp.zeros((height, width), pos.dtype)
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(view, width, height, bound, pos[sl], radius[sl])
+        cov = coverage(pt, fade[sl], depth, fade_distance)
+        if weight is not None:
+            cov = cov * weight(pt, sl)
+        total = total + accumulate(cov, pt.index, width, height)
+        start += cap
+    return total
+
+
+splat_sum_jit = jax.jit(splat_sum, static_argnames=("width", "height", "buckets"))
+footprint_px_jit = jax.jit(footprint_px, static_argnames=("height",))

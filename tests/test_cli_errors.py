@@ -1,7 +1,7 @@
-"""Bad input through the command line (issue 5): each a one-line `jsmoke: error: ...` naming
+"""Bad input through the command line: each a one-line `jsmoke: error: ...` naming
 the cause, exit code 2, no traceback, no output file left behind.
 
-In-process (`jsmoke._cli.main` with capsys): a subprocess costs ~3 s here. The render-side
+In-process (`jsmoke.cli.main` with capsys): a subprocess costs ~3 s here. The render-side
 cases of tests/test_scene_cli.py (scene not found, a bad --set on render, an unwritable
 -o folder, an unsupported output type, a still image of several frames, a too-small
 splat_bound) and of tests/test_fit.py (bad --init / --params / --report names, a .npy
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jsmoke._cli import main
+from jsmoke.cli import main
 
 SCENES = Path(__file__).resolve().parent / "scenes"
 SMOKE_ONLY = str(SCENES / "fit_smoke_only.toml")      # 48x48, no mesh: cheap to load

@@ -12,14 +12,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jsmoke._cli import main
-from jsmoke._fit import SINGULAR_RTOL, TRACE_COUNT, FitError, fit, perturbed, render_params
-from jsmoke._render import prepare
-from jsmoke._scene import PARAM_NAMES, load_scene
+from jsmoke._fit import TRACE_COUNT, FitError, fit
+from jsmoke._identify import SINGULAR_RTOL
+from jsmoke._params import PARAM_NAMES, perturbed
+from jsmoke._prepare import prepare
+from jsmoke._render import render_params
+from jsmoke._scene import load_scene
+from jsmoke.cli import main
 
 SCENES = Path(__file__).resolve().parent / "scenes"
 
-# Recovery bars (issue 4). JAX targets are the model itself: only float32 rounding is left
+# Recovery bars. JAX targets are the model itself: only float32 rounding is left
 # (the fits below reach ~1e-6), so 0.1% is the bar with room.
 JAX_RTOL = 1e-3
 # GL targets: the reference back end, with its own rasterisation and depth precision.
@@ -206,6 +209,33 @@ def test_auto_freeze_refits_with_unidentifiable_frozen(smoke_only_case):
     rep = res.to_report()
     assert rep["auto_frozen"] == list(res.auto_frozen)
     assert rep["first_pass"]["fitted"] == list(PARAM_NAMES)
+    # the refit started where the first pass ended, not at the user's start
+    assert res.trajectory[0]["density"] == pytest.approx(
+        res.first_pass["params_fit"]["density"], rel=1e-6)
+    assert res.params_init["density"] != pytest.approx(res.trajectory[0]["density"], rel=1e-3)
+
+
+def test_auto_freeze_undone_when_the_images_depend_on_the_parameter(softness_case,
+                                                                     monkeypatch):
+    # Every parameter flagged by its standard error (the bar lowered to ~0) while the images
+    # plainly depend on each: no freeze is confirmed, and the fit says the parameters are
+    # not pinned instead of freezing them and calling the rest converged.
+    from jsmoke import _identify
+    c = softness_case
+    rng = np.random.default_rng(0)
+    noisy = c.jax_targets + rng.normal(0.0, 0.01, c.jax_targets.shape).astype(np.float32)
+    monkeypatch.setattr(_identify, "STANDARD_ERROR_MAX", 1e-12)
+    res = fit_from(c, noisy, STARTS[0], auto_freeze=True)
+    assert res.auto_frozen == ()
+    assert not res.converged and res.result == "unidentifiable", res.failure
+    assert set(res.first_pass["freeze_undone"]) == set(res.fitted)
+
+
+def test_a_refit_worse_than_the_first_pass_is_not_converged():
+    from jsmoke._fit import worse_than
+    assert worse_than(5804.0, 4296.0, 1e5)
+    assert not worse_than(4296.0, 4296.0, 1e5)
+    assert not worse_than(4296.0 * (1 + 1e-5), 4296.0, 1e5)   # float32 rounding of a loss
 
 
 # --- compile once ----------------------------------------------------------------------------

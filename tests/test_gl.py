@@ -18,6 +18,7 @@ import pytest
 import trimesh
 
 from jsmoke import _particles as P
+from jsmoke import _setup as S
 from jsmoke import load_scene
 from jsmoke._compare import (
     DEPTH_FRACTION,
@@ -32,7 +33,8 @@ from jsmoke._compare import (
     within_rel,
 )
 from jsmoke._mesh import MeshPart, load_meshes
-from jsmoke._render import Params, prepare
+from jsmoke._params import Params
+from jsmoke._prepare import prepare
 from jsmoke._scao import face_curvature, scao_scale, triangle_adjacency
 from jsmoke.gl import GLRenderer, GLUnavailable, gl_available
 
@@ -63,159 +65,9 @@ SCAO_X_ATOL = 1e-4
 SMALL = ("render.width=64", "render.height=64", "smoke.per_slot=16",
          "light.shadow_map_size=64")
 
-# (a) smoke alone: no mesh, so no mesh pass and no shadow pass
-SMOKE_ONLY = """
-[render]
-width = 64
-height = 64
-splat_bound = 32
-warmup_steps = 20
-seed = 3
-
-[camera]
-eye = [0.0, 1.0, 3.0]
-target = [0.0, 0.8, 0.0]
-fov_deg = 50.0
-
-[light]
-position = [2.0, 3.0, 2.0]
-target = [0.0, 0.5, 0.0]
-
-[smoke]
-grid = [2, 2]
-spacing = 0.15
-per_slot = 32
-lifetime = 2.0
-rise_speed = 0.7
-radius = 0.1
-growth = 0.15
-"""
-
-# (b) box + sphere on a floor, the box's shadow across the smoke column; the external
-# shadow at the particle centres, SCAO interpolated from vertex averages. The floor casts
-# no shadow (it has nothing to shade but itself: acne at this map size).
-BOX_SPHERE = """
-[render]
-width = 64
-height = 64
-splat_bound = 32
-shadow_mode = "center"
-scao_mode = "smooth"
-warmup_steps = 25
-seed = 11
-
-[camera]
-eye = [1.8, 1.6, 3.2]
-target = [0.0, 0.6, 0.0]
-fov_deg = 45.0
-near = 0.1
-far = 20.0
-
-[light]
-position = [-3.0, 1.5, 1.0]
-target = [0.3, 0.5, -0.3]
-fov_deg = 70.0
-near = 0.5
-far = 15.0
-shadow_map_size = 64
-bias = 0.02
-
-[[mesh]]
-name = "floor"
-primitive = "plane"
-scale = [5.0, 1.0, 5.0]
-scao = false
-casts_shadow = false
-
-[[mesh]]
-primitive = "box"
-scale = [0.5, 0.7, 0.5]
-translate = [-0.6, 0.35, 0.1]
-albedo = [0.7, 0.4, 0.3]
-specular = 0.2
-
-[[mesh]]
-primitive = "sphere"
-scale = 0.6
-translate = [0.7, 0.3, 0.5]
-subdivisions = 2
-albedo = [0.3, 0.5, 0.8]
-specular = 0.4
-shininess = 20.0
-
-[smoke]
-grid = [2, 2]
-spacing = 0.1
-center = [0.1, 0.0, -0.3]
-per_slot = 24
-lifetime = 2.5
-radius = 0.09
-growth = 0.12
-
-[params]
-density = 0.1
-softness = 0.05
-"""
-
-# (c) the thesis's orbiting light, two frames half a second apart; a torus with the rim
-# (Fresnel) term on; seen from two cameras (K = 2 frames x 2 views, frame-major).
-ORBIT_TORUS = """
-[render]
-width = 64
-height = 64
-splat_bound = 32
-frames = 2
-steps_per_frame = 15
-warmup_steps = 10
-seed = 5
-
-[camera]
-eye = [0.0, 1.4, 2.6]
-target = [0.0, 0.3, 0.0]
-fov_deg = 45.0
-
-[light]
-target = [0.0, 0.2, 0.0]
-fov_deg = 75.0
-near = 0.5
-far = 12.0
-shadow_map_size = 64
-orbit = { center = [0.0, 0.0, 0.0], radius = 2.5, height = 2.5, angular_speed = 1.5 }
-
-[[mesh]]
-name = "floor"
-primitive = "plane"
-scale = [4.0, 1.0, 4.0]
-scao = false
-casts_shadow = false
-
-[[mesh]]
-primitive = "torus"
-scale = 1.2
-translate = [0.0, 0.25, 0.0]
-rotate_deg = [20.0, 0.0, 0.0]
-subdivisions = 1
-albedo = [0.6, 0.5, 0.4]
-specular = 0.3
-rim = [0.3, 0.35, 0.5]
-
-[[view]]
-eye = [-2.2, 1.0, 1.2]
-target = [0.0, 0.4, -0.2]
-fov_deg = 50.0
-
-[smoke]
-grid = [2, 2]
-spacing = 0.1
-center = [0.0, 0.0, -0.5]
-per_slot = 24
-lifetime = 2.0
-radius = 0.08
-growth = 0.1
-"""
-
-SCENES = {"default": None, "smoke_only": SMOKE_ONLY, "box_sphere": BOX_SPHERE,
-          "orbit_torus": ORBIT_TORUS}
+SCENE_DIR = Path(__file__).parent / "scenes"
+SCENES = {"default": None, "smoke_only": "gl_smoke_only.toml", "box_sphere": "gl_box_sphere.toml",
+          "orbit_torus": "gl_orbit_torus.toml"}
 
 
 @pytest.fixture(scope="module")
@@ -228,18 +80,14 @@ def gl():
 
 
 @pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("gl_scenes")
-    for name, text in SCENES.items():
-        if text is not None:
-            (d / f"{name}.toml").write_text(text)
-    return d
+def scene_dir():
+    return SCENE_DIR
 
 
 def _load(scene_dir, name):
     if SCENES[name] is None:
         return load_scene(None, SMALL)
-    return load_scene(scene_dir / f"{name}.toml")
+    return load_scene(scene_dir / SCENES[name])
 
 
 # --- metrics and failure output -------------------------------------------------------
@@ -379,22 +227,22 @@ def test_scao_geometry_shader_matches_host(gl):
 
 def test_transform_feedback_matches_simulate(gl, scene_dir):
     """Long enough for every particle to be reset at least once (life 60 steps)."""
-    scene = load_scene(scene_dir / "smoke_only.toml",
+    scene = load_scene(scene_dir / SCENES["smoke_only"],
                        ["render.frames=3", "render.steps_per_frame=25"])
     pos = gl.simulate(scene)
     r = scene.render
-    ref = P.simulate_jit(P.make_consts(scene.smoke, r.dt), P.draw_noise(scene.smoke, r),
+    ref = P.simulate_jit(P.make_consts(scene.smoke, r.dt), S.draw_noise(scene.smoke, r),
                          warmup=r.warmup_steps, steps_per_frame=r.steps_per_frame,
                          frames=r.frames).pos
     assert pos.shape == (3, scene.smoke.count, 3)
     assert np.abs(pos - np.asarray(ref)).max() <= PARTICLE_ATOL
     # step 0 is _particles.initial_state, bit for bit
-    start = gl.simulate(load_scene(scene_dir / "smoke_only.toml", ["render.warmup_steps=0"]))
+    start = gl.simulate(load_scene(scene_dir / SCENES["smoke_only"], ["render.warmup_steps=0"]))
     init = P.initial_state(P.make_consts(scene.smoke, r.dt)).pos
     np.testing.assert_array_equal(start[0], np.asarray(init))
 
 
-def test_shadow_map_of_a_plane_at_known_depth(gl, scene_dir):
+def test_shadow_map_of_a_plane_at_known_depth(gl, tmp_path):
     """A plane facing a light 5 units above it: linear light depth 5 in every texel, in
     GL's row order; and the inside/outside split of a small square."""
     text = """
@@ -414,7 +262,7 @@ primitive = "plane"
 scale = [40.0, 1.0, 40.0]
 subdivisions = 0
 """
-    path = scene_dir / "plane.toml"
+    path = tmp_path / "plane.toml"
     path.write_text(text)
     res = gl.render_scene(load_scene(path))
     sm = res.shadow_maps[0]
@@ -485,7 +333,7 @@ CLI_SMALL = [a for s in SMALL for a in ("--set", s)]
 
 
 def test_cli_render_backend_gl_and_compare(gl, tmp_path, capsys):
-    from jsmoke._cli import main
+    from jsmoke.cli import main
 
     raw_gl, raw_jax = tmp_path / "gl.npy", tmp_path / "jax.npy"
     assert main(["render", "--backend", "gl", "-o", str(tmp_path / "gl.png"), "--raw",

@@ -1,4 +1,4 @@
-"""Gradient checks (issue 5): every differentiable stage and the whole frame, in float64,
+"""Gradient checks: every differentiable stage and the whole frame, in float64,
 central finite differences vs jax.jacfwd (forward mode, what LM uses) vs jax.grad (reverse
 mode); a float32 check with its tolerances; points at the kinks.
 
@@ -24,9 +24,9 @@ import pytest
 
 import jsmoke
 from jsmoke._camera import make_view
-from jsmoke._render import Params, render, smoke_layer
+from jsmoke._params import PARAM_NAMES, Params
+from jsmoke._render import render, smoke_layer
 from jsmoke._scao import ambient_occlusion
-from jsmoke._scene import PARAM_NAMES
 from jsmoke._shading import mesh_color
 from jsmoke._shadow import Taps, shadow_taps, soft_lit
 from jsmoke._splat import kernel, patches, soft_particle

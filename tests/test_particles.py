@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from jsmoke import _particles as P
+from jsmoke import _setup as S
 from jsmoke._scene import RenderSettings, SmokeSettings
 
 SMOKE = SmokeSettings(grid=(2, 3), spacing=0.5, center=(1.0, 0.2, -1.0), per_slot=5,
@@ -23,7 +24,7 @@ def run(steps):
 
 
 def test_slots_row_major_and_centred():
-    s = P.slot_positions(SMOKE)
+    s = S.slot_positions(SMOKE)
     assert s.shape == (6, 3)
     np.testing.assert_allclose(s.mean(0), SMOKE.center, atol=1e-12)
     # row-major over (nx, nz): consecutive slots step along z
@@ -34,11 +35,11 @@ def test_slots_row_major_and_centred():
 def test_initial_state():
     c = P.make_consts(SMOKE, DT)
     st = P.initial_state(c)
-    L = P.life_steps(SMOKE, DT)
+    L = S.life_steps(SMOKE, DT)
     assert L == 10
     k = (L * (np.arange(SMOKE.count) % 5)) // 5
     np.testing.assert_array_equal(np.asarray(c.phase), k)
-    slots = np.repeat(P.slot_positions(SMOKE), 5, axis=0)
+    slots = np.repeat(S.slot_positions(SMOKE), 5, axis=0)
     expect = slots + np.outer(0.7 * k * DT, [0, 1, 0])
     np.testing.assert_allclose(np.asarray(st.pos), expect, atol=1e-6)
     np.testing.assert_allclose(np.asarray(st.vel), np.tile([0, 0.7, 0], (SMOKE.count, 1)))
@@ -47,7 +48,7 @@ def test_initial_state():
 def test_count_constant_and_respawn_at_slots():
     c, noise, states = run(25)
     L = int(c.life_steps)
-    slots = np.repeat(P.slot_positions(SMOKE), 5, axis=0)
+    slots = np.repeat(S.slot_positions(SMOKE), 5, axis=0)
     phase = np.asarray(c.phase)
     resets = 0
     for n in range(1, 26):
@@ -86,9 +87,9 @@ def test_update_formula_one_step():
 def test_simulate_matches_stepping_and_is_deterministic():
     render = RenderSettings(dt=DT, warmup_steps=7, frames=3, steps_per_frame=2, seed=5)
     c = P.make_consts(SMOKE, DT)
-    noise = P.draw_noise(SMOKE, render)
+    noise = S.draw_noise(SMOKE, render)
     assert noise.shape == (11, SMOKE.count, 3)
-    np.testing.assert_array_equal(noise, P.draw_noise(SMOKE, render))
+    np.testing.assert_array_equal(noise, S.draw_noise(SMOKE, render))
     out = P.simulate_jit(c, noise, warmup=7, steps_per_frame=2, frames=3)
     st = P.initial_state(c)
     got = []

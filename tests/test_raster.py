@@ -14,7 +14,6 @@ from jsmoke._raster import (
     shadow_map,
     tile_budget,
     tile_capacity,
-    tile_classes,
     tile_counts,
 )
 
@@ -270,37 +269,26 @@ def test_tile_capacity_bounds_true_overlap(scene):
     assert k % 8 == 0 and true_max <= k <= -(-tris.shape[0] // 8) * 8
 
 
-@pytest.mark.parametrize("tile", [8, 16])
-def test_tile_classes_give_the_uniform_image(scene, tile):
-    """Tile classes (what prepare uses) reproduce the uniform-capacity raster bit for bit,
-    also when sized for several views at once (the envelope of their counts)."""
+@pytest.mark.parametrize("tile, chunk", [(8, 32), (16, 8)])   # the GPU's and the CPU's layout
+def test_tile_budgets_give_the_uniform_image(scene, tile, chunk):
+    """A budget sized for several views at once (the envelope of their counts), with or
+    without pair slots, and either scan chunk reproduce the uniform-capacity raster bit for
+    bit."""
     view, tris, w, h, _ = scene
     other = make_view([-1.5, 2.0, 2.5], [0.4, 0.0, 0.0], [0, 1, 0], 50.0, w / h, 0.1, 20.0)
     t = jnp.asarray(tris)
     counts = [tile_counts(v, t, w, h, tile=tile) for v in (view, other)]
-    classes = tile_classes(*counts)
-    assert classes[0][0] == max(tile_capacity(v, t, w, h, tile=tile) for v in (view, other))
-    assert [k for k, _ in classes] == sorted({k for k, _ in classes}, reverse=True)
-    assert sum(n for _, n in classes) == max(int((c > 0).sum()) for c in counts)
-    budgets = [classes] + [tile_budget(*counts, classes=cl, pairs=pr)
-                           for cl in (True, False) for pr in (True, False)]
-    assert budgets[1] == (classes, budgets[1].pairs)
-    assert budgets[1].pairs >= int(np.maximum(*counts).sum())
-    assert budgets[4] == (((classes[0][0], len(counts[0])),), None)
+    budgets = [tile_budget(*counts, pairs=pr) for pr in (True, False)]
+    cap = max(tile_capacity(v, t, w, h, tile=tile) for v in (view, other))
+    assert budgets[0].capacity == budgets[1].capacity == cap
+    assert budgets[0].pairs >= int(np.maximum(*counts).sum())
+    assert budgets[1].pairs is None
     for v in (view, other):
         a = _raster(v, tris, w, h, tile=tile)
-        for budget in budgets:  # classes, +- pair slots; uniform, +- pair slots
-            b = rasterize_jit(v, t, w, h, max_per_tile=budget, tile=tile)
+        for budget in budgets:
+            b = rasterize_jit(v, t, w, h, max_per_tile=budget, tile=tile, chunk=chunk)
             for x, y in zip(a, b):
                 np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-
-
-def test_tile_classes_halve_and_cover():
-    """Each class's K is a multiple of 8, about half the previous one, and holds its tiles."""
-    counts = np.array([170, 90, 88, 40, 17, 9, 8, 3, 0, 0])
-    classes = tile_classes(counts)
-    assert classes == ((176, 2), (88, 1), (48, 1), (24, 1), (16, 1), (8, 2))
-    assert tile_classes(np.zeros(5, int)) == ((8, 1),)
 
 
 def test_bad_arguments():

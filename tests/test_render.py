@@ -6,7 +6,10 @@ import numpy as np
 import pytest
 
 import jsmoke
-from jsmoke._render import Params, assign_buckets, bucket_sizes, smoke_layer, splat_sum
+from jsmoke._buckets import assign_buckets, bucket_sizes
+from jsmoke._params import Params
+from jsmoke._render import smoke_layer
+from jsmoke._splat import splat_sum
 
 SMALL = ["render.width=64", "render.height=48", "smoke.per_slot=16", "light.shadow_map_size=128",
          "render.warmup_steps=20", "render.splat_bound=32"]
@@ -153,7 +156,7 @@ def test_gpu_lit_sum_kernel_matches_the_scatter(prepared):
     # one-fragment runs and a whole block of one pixel.
     from jsmoke import _fragcache as FC
     from jsmoke import _litsum_gpu as K
-    from jsmoke._render import fragment_args
+    from jsmoke._prepare import fragment_args
     scene, prep = prepared
     fr, cfg = prep.frame(0), prep.cfg
     assert cfg.cached and fr.smoke.cache.taps is None
@@ -190,7 +193,7 @@ def test_slab_layout_equals_the_flat_cache(prepared):
     # the CPU's slab layout (jsmoke._fragcache._to_slabs) against the flat sorted cache:
     # the same lit sum and d/d softness, every live fragment kept
     from jsmoke import _fragcache as FC
-    from jsmoke._render import fragment_args
+    from jsmoke._prepare import fragment_args
     scene, prep = prepared
     fr, cfg = prep.frame(0), prep.cfg
     args = fragment_args(fr, cfg)
@@ -206,9 +209,9 @@ def test_slab_layout_equals_the_flat_cache(prepared):
                                    rtol=1e-5)
         for soft in (0.6, 0.05):
             s = jnp.float32(soft)
-            a = [np.asarray(FC._scatter(v, flat.index, cfg.width, cfg.height))
+            a = [np.asarray(FC._scatter(v, flat.index, cfg.width, cfg.height, cfg.layout))
                  for v in FC._fragment_values(flat, s)]
-            b = [np.asarray(FC._scatter(v, slab.index, cfg.width, cfg.height))
+            b = [np.asarray(FC._scatter(v, slab.index, cfg.width, cfg.height, cfg.layout))
                  for v in FC._fragment_values(slab, s)]
             for x, y in zip(a, b):
                 np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-6 * np.abs(x).max())

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from jsmoke import DEFAULT_SCENE, SceneError, load_scene
-from jsmoke._cli import main
+from jsmoke.cli import main
 
 SMALL = ["render.width=40", "render.height=32", "smoke.per_slot=8", "light.shadow_map_size=64",
          "render.warmup_steps=3", "render.splat_bound=40"]
@@ -76,7 +76,7 @@ def test_overrides():
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "jsmoke._cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "jsmoke", *args], capture_output=True,
                           text=True, timeout=300)
 
 
@@ -90,7 +90,7 @@ def run_cli(*args):
     (["render", "--set", "render.splat_bound=4"], "raise splat_bound to at least"),
 ])
 def test_cli_errors_are_one_line_exit_2(tmp_path, args, needle):
-    r = subprocess.run([sys.executable, "-m", "jsmoke._cli", *args], capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "jsmoke", *args], capture_output=True,
                        text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()

@@ -44,10 +44,15 @@ SCRIPT = r"""
 import json, sys, tempfile
 from pathlib import Path
 import jax, numpy as np
-from jsmoke._cli import main
-from jsmoke._fit import fit, perturbed, render_params
-from jsmoke._render import Params, prepare, render_stack_jit
-from jsmoke._scene import PARAM_NAMES, load_scene
+from jsmoke.cli import main
+from jsmoke._fit import fit
+from jsmoke._params import perturbed
+from jsmoke._render import render_params
+from jsmoke._params import Params
+from jsmoke._prepare import prepare
+from jsmoke._render import render_stack_jit
+from jsmoke._params import PARAM_NAMES
+from jsmoke._scene import load_scene
 from jsmoke._sharding import (render_batched, render_sharded_jit, shard_frames,
                               shard_targets, sharded_residual)
 

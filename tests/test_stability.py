@@ -1,4 +1,4 @@
-"""Stability where methods fail (issue 5): hard shadows (softness -> 0), extreme parameter
+"""Stability where methods fail: hard shadows (softness -> 0), extreme parameter
 values, broken meshes, particles the camera or the light cannot see, a light inside a mesh,
 shadow acne, and LM's basin of convergence on the default scene. Each test asserts what
 happens; the comments say why and give the numbers.
@@ -14,12 +14,12 @@ import pytest
 
 import jsmoke
 from jsmoke._camera import pixel_rays
-from jsmoke._fit import TRACE_COUNT, fit, render_params
-from jsmoke._render import Params, render, smoke_layer, smoke_layer_jit, splat_sum
+from jsmoke._fit import TRACE_COUNT, fit
+from jsmoke._params import PARAM_NAMES, Params
+from jsmoke._render import render, render_params, smoke_layer, smoke_layer_jit
 from jsmoke._scao import scao_scale
-from jsmoke._scene import PARAM_NAMES
 from jsmoke._shadow import hard_lit, shadow_taps, soft_lit
-from jsmoke._splat import FootprintError, coverage, patches
+from jsmoke._splat import FootprintError, coverage, patches, splat_sum
 
 SCENE = "tests/scenes/fit_softness.toml"
 SMALL = ["render.width=32", "render.height=32", "smoke.per_slot=12", "render.splat_bound=16",
@@ -133,11 +133,12 @@ def test_fit_of_softness_started_at_the_hard_limit_reports_it(soft_case):
     # (here the stall check fires first; a converged fit with an unidentifiable parameter
     # is turned into result "unidentifiable")
     assert not res.converged and res.result in ("stalled", "unidentifiable") and res.failure
-    # `jsmoke fit` refits with the unidentifiable frozen (auto_freeze): here nothing is left
-    # to fit, and the result is a failure with the reason
+    # `jsmoke fit` (auto_freeze) does not freeze on the verdict of a pass that failed: a
+    # freeze there would hide the failure behind "converged" on what is left. The failure
+    # is reported as it is, nothing frozen.
     res = fit(prep, targets, ("softness",), init, truth, max_steps=20, auto_freeze=True)
-    assert not res.converged
-    assert res.failure == "no parameter is identifiable (softness)"
+    assert not res.converged and res.auto_frozen == () and res.first_pass is None
+    assert res.result in ("stalled", "unidentifiable") and res.failure
     # (Fitting all six from there, auto_freeze names softness and freezes it at its start:
     # test_fit.py's default-scene case, where softness is saturated everywhere, is that.)
 

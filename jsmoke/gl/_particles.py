@@ -2,18 +2,18 @@
 does: state (pos, vel) per particle in two buffers, each step a draw of N points from one
 into the other through `particle_step.vert`.
 
-Everything that is not the update itself is taken from the host exactly as the JAX path
-takes it: slots and phases (`_particles.slot_positions`, the phase rule), the noise rows
-(`_particles.draw_noise`, row n-1 uploaded for step n), and the initial state, formed in
-float32 in `_particles.initial_state`'s order.
+Everything that is not the update itself is taken from the shared host inputs exactly as
+the JAX path takes them: slots and phases (`_setup.particle_slots`, `_setup.phases`), the
+noise rows (`_setup.draw_noise`, row n-1 uploaded for step n); the initial state is formed
+in float32 in the order MODEL.md section 2 gives (p = slot + u a up, v = u up).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .. import _particles as P
 from .._scene import RenderSettings, SmokeSettings
+from .._setup import draw_noise, frame_steps, life_steps, particle_slots, phases
 from ._glutil import Pool, f32, set_uniforms
 
 _UP = np.array([0.0, 1.0, 0.0], np.float32)
@@ -22,10 +22,8 @@ _UP = np.array([0.0, 1.0, 0.0], np.float32)
 def initial_state(smoke: SmokeSettings, dt: float):
     """(slots [N, 3], phase [N] int32, pos [N, 3], vel [N, 3]) at step 0, float32:
     p = slot + u * (k_i dt) * up, v = u * up."""
-    m = smoke.per_slot
-    i = np.arange(smoke.count)
-    phase = ((P.life_steps(smoke, dt) * (i % m)) // m).astype(np.int32)
-    slots = f32(np.repeat(P.slot_positions(smoke), m, axis=0))
+    phase = phases(smoke, dt)
+    slots = f32(particle_slots(smoke))
     age = phase.astype(np.float32) * np.float32(dt)
     pos = slots + (np.float32(smoke.rise_speed) * age)[:, None] * _UP
     vel = np.broadcast_to(np.float32(smoke.rise_speed) * _UP, pos.shape)
@@ -41,11 +39,11 @@ class ParticleSim:
                  render: RenderSettings, frames: int):
         dt = render.dt
         self.n = smoke.count
-        self.life_steps = P.life_steps(smoke, dt)
+        self.life_steps = life_steps(smoke, dt)
         slots, self.phase, pos, vel = initial_state(smoke, dt)
         state = np.concatenate([pos, vel], axis=1).astype(np.float32)
-        last = int(P.frame_steps(render, frames)[-1])
-        self.noise = P.draw_noise(smoke, render, frames) if last > 0 else \
+        last = int(frame_steps(render, frames)[-1])
+        self.noise = draw_noise(smoke, render, frames) if last > 0 else \
             np.zeros((0, self.n, 3), np.float32)
         self.state = [pool(ctx.buffer(state.tobytes())), pool(ctx.buffer(reserve=state.nbytes))]
         self.xi = pool(ctx.buffer(reserve=self.n * 12))

@@ -11,8 +11,9 @@
    external shadow, SRC_ALPHA/ONE blending into the mesh colour and into a zero layer.
 
 Every input that is not geometry (frame steps, light per frame, cameras, noise, slots and
-phases) comes from the same host functions the JAX path calls, so that the two back ends
-differ only in how they rasterise and round. Images come back as float32 numpy arrays,
+phases, tolerances) comes from the host functions both back ends share (`jsmoke._setup`),
+so that the two differ only in how they rasterise and round; nothing of the JAX frame
+pipeline is imported here. Images come back as float32 numpy arrays,
 row 0 the top row; shadow maps in GL's own order, row 0 at t = 0.
 """
 
@@ -24,12 +25,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import _particles as P
 from .._camera import View
 from .._mesh import MeshPart, SceneMesh, load_meshes
-from .._render import Params, camera_view, light_position, light_view
-from .._scao import _AREA_EPS  # the host's degeneracy threshold, so both use one number
-from .._scene import PARAM_NAMES, Scene, SceneError, scene_params
+from .._params import PARAM_NAMES, Params, check_params
+from .._scene import Scene, SceneError
+from .._setup import area_tolerance, camera_view, frame_steps, light_position, light_view
 from ._buffer_texture import BufferTexture, set_sampler_unit
 from ._context import create_context
 from ._glutil import Pool, clip_matrix, f32, light_uniforms, set_uniforms, view_uniforms
@@ -75,29 +75,24 @@ class GLResult:
 
 def param_values(scene: Scene, params=None) -> dict[str, float]:
     """The fitted parameters as floats: the scene's, replaced by `params` (a jsmoke.Params
-    or a dict of some of PARAM_NAMES); validated as jsmoke.Params.make does."""
-    values = scene_params(scene)
+    or a dict of some of PARAM_NAMES); checked by the parameters' one rule."""
+    values = scene.param_values()
     if params is None:
         pass
     elif isinstance(params, Params):
         values = params.as_dict()
     elif isinstance(params, Mapping):
-        unknown = [k for k in params if k not in PARAM_NAMES]
-        if unknown:
-            raise ValueError(f"unknown parameter(s): {', '.join(map(str, unknown))} "
-                             f"(known: {', '.join(PARAM_NAMES)})")
-        values.update({k: float(v) for k, v in params.items()})
+        values.update(params)
     else:
         raise TypeError(f"params must be a jsmoke.Params or a dict, got {type(params).__name__}")
-    Params.make(**values)  # the same checks (finite, >= 0, softness > 0)
-    return {k: float(values[k]) for k in PARAM_NAMES}
+    checked = check_params(values)
+    return {k: checked[k] for k in PARAM_NAMES}
 
 
-def area_tolerance(part: MeshPart) -> float:
-    """The zero-area threshold _scao.face_curvature uses for this part's vertices."""
-    v = np.asarray(part.vertices, np.float64)
-    diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) if len(v) else 0.0
-    return _AREA_EPS * diag ** 2
+def part_area_tolerance(part: MeshPart) -> float:
+    """The zero-area threshold SCAO applies to this part's faces (the host's, so that both
+    back ends call the same faces degenerate)."""
+    return area_tolerance(part.vertices)
 
 
 class _PartDraw:
@@ -118,7 +113,7 @@ class _PartDraw:
             u_face_offset=part.start,
             # 0: scao = false (x = 0); 1: flat, the GS's own H_f; 2: smooth, the host's x
             u_scao_mode=0 if not s.scao else (1 if scao_mode == "flat" else 2),
-            u_scao_scale=part.scale, u_area_tol=area_tolerance(part),
+            u_scao_scale=part.scale, u_area_tol=part_area_tolerance(part),
             u_albedo=f32(s.albedo), u_specular=s.specular, u_shininess=s.shininess,
             u_rim=f32(s.rim if s.rim is not None else (0.0, 0.0, 0.0)))
 
@@ -238,7 +233,7 @@ class GLRenderer:
             adj = pool(ctx.buffer(np.ascontiguousarray(part.adjacency, np.int32).tobytes()))
             vao = pool(ctx.vertex_array(self._scao, [(vbo, "3f", "in_pos")], adj, 4))
             out = pool(ctx.buffer(reserve=max(len(part.faces), 1) * 4))
-            set_uniforms(self._scao, u_area_tol=area_tolerance(part))
+            set_uniforms(self._scao, u_area_tol=part_area_tolerance(part))
             vao.transform(out, mode=moderngl.TRIANGLES_ADJACENCY, vertices=part.adjacency.size)
             return np.frombuffer(out.read(), np.float32)[:len(part.faces)].copy()
         finally:
@@ -256,7 +251,7 @@ class GLRenderer:
             sim = ParticleSim(self.ctx, pool, self._step, self._splat, scene.smoke,
                               scene.render, nframes)
             out = []
-            for n in P.frame_steps(scene.render, nframes):
+            for n in frame_steps(scene.render, nframes):
                 sim.advance_to(int(n))
                 out.append(sim.positions())
             return np.stack(out)
@@ -331,7 +326,7 @@ class GLRenderer:
                 mesh = load_meshes(scene.meshes, r.scao_mode, scene.path)
 
         # the same host inputs as jsmoke.prepare: steps, light per frame, cameras
-        steps = tuple(int(n) for n in P.frame_steps(r, nframes))
+        steps = tuple(int(n) for n in frame_steps(r, nframes))
         still = scene.light.orbit is None
         lpos = [light_position(scene, n) for n in steps]
         lviews = [light_view(scene, lpos[0 if still else f]) for f in range(nframes)]

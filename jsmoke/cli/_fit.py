@@ -16,20 +16,19 @@ from pathlib import Path
 
 import numpy as np
 
-from ._cli import UserError, _add_scene_args
+from ._common import EXIT_FAILED, UserError, add_scene_args
 
-EXIT_FAILED = 1
 START_FACTOR = 1.5
 
 
-def add_fit_parser(subparsers) -> argparse.ArgumentParser:
-    from ._fit import SOLVERS
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    from .._fit import SOLVERS
     p = subparsers.add_parser(
         "fit", help="fit density, softness and the SCAO constants to target images",
         description="Fit the model's parameters to target images with optimistix. Without "
         "--target the targets are rendered at the scene's [params] (by the GL back end unless "
         "--target-backend jax) and the report compares the fit with them.")
-    _add_scene_args(p)
+    add_scene_args(p)
     p.add_argument("--target", dest="targets", action="extend", nargs="+", default=[],
                    metavar="FILE", help=".npy (H,W,3) or (F,H,W,3) float linear RGB, or PNG; "
                    "frames x views images in all, frame-major, in the order given")
@@ -58,7 +57,7 @@ def add_fit_parser(subparsers) -> argparse.ArgumentParser:
 # --- argument parsing ----------------------------------------------------------------------
 
 def parse_names(text: str | None, default: tuple) -> tuple:
-    from ._fit import FitError, check_names
+    from .._fit import FitError, check_names
     if text is None:
         return default
     try:
@@ -68,7 +67,7 @@ def parse_names(text: str | None, default: tuple) -> tuple:
 
 
 def parse_init(items: list) -> dict:
-    from ._fit import FitError, check_params
+    from .._fit import FitError, check_params
     out = {}
     for it in items:
         if "=" not in it:
@@ -111,7 +110,7 @@ def start_values(scene, names, init: dict) -> dict:
 def load_targets(paths: list, count: int | None, views: int, width: int, height: int):
     """Read and stack target files into [K, H, W, 3]; K must be a multiple of `views` and,
     when `count` is given, equal to it."""
-    from ._io import read_target
+    from .._io import read_target
     arrs = []
     for p in paths:
         a = read_target(p)
@@ -144,10 +143,10 @@ def _json_safe(x):
 
 
 def write_report(path: Path, report: dict):
-    from ._io import OutputError, _atomic
+    from .._io import OutputError, atomic_write
     text = json.dumps(_json_safe(report), indent=2, allow_nan=False)
     try:
-        _atomic(path, lambda t: Path(t).write_text(text + "\n"))
+        atomic_write(path, lambda t: Path(t).write_text(text + "\n"))
     except OSError as e:
         raise OutputError(f"{path}: cannot write: {e.strerror or e}") from None
 
@@ -167,7 +166,7 @@ def write_loss_curve(path: Path, res):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ._io import _atomic
+    from .._io import atomic_write
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
     h = np.asarray(res.history, np.float64)
     ax.semilogy(np.arange(h.size), np.maximum(h, 1e-30), marker=".")
@@ -178,13 +177,13 @@ def write_loss_curve(path: Path, res):
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     try:
-        _atomic(path, lambda t: fig.savefig(t, format="png"))
+        atomic_write(path, lambda t: fig.savefig(t, format="png"))
     finally:
         plt.close(fig)
 
 
 def _check_outputs(args):
-    from ._io import OutputError, check_writable
+    from .._io import OutputError, check_writable
     report = out = None
     if args.out:
         out = Path(args.out)
@@ -205,13 +204,13 @@ def _check_outputs(args):
 # --- the command ---------------------------------------------------------------------------
 
 def render_targets(scene, prepared, frames: int, backend: str) -> np.ndarray:
-    from ._render import Params
+    from .._params import Params
     params = Params.from_scene(scene)
     if backend == "jax":
-        from ._fit import render_params
+        from .._render import render_params
         return render_params(prepared, params.as_dict())
     try:
-        from .gl import GLRenderer
+        from ..gl import GLRenderer
     except ImportError as e:
         raise UserError(f"the GL back end cannot be loaded ({e}); use --target-backend jax "
                         "or give --target") from None
@@ -221,10 +220,12 @@ def render_targets(scene, prepared, frames: int, backend: str) -> np.ndarray:
 
 
 def cmd_fit(args) -> int:
-    from ._fit import FitError, fit, render_params
-    from ._io import write_frames
-    from ._render import prepare
-    from ._scene import PARAM_NAMES, load_scene
+    from .._fit import FitError, fit
+    from .._io import write_frames
+    from .._params import PARAM_NAMES
+    from .._prepare import prepare
+    from .._render import render_params
+    from .._scene import load_scene
 
     if args.max_steps < 1:
         raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")

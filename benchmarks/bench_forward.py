@@ -1,6 +1,6 @@
 """Time one setting of the default scene: JAX forward frame and forward + Jacobian columns.
 
-    python fitting/bench_forward.py --size 512 --particles 65536 [--repeats 20] [--set k=v]
+    python benchmarks/bench_forward.py --size 512 --particles 65536 [--repeats 20] [--set k=v]
 
 A one-setting cut of `jsmoke bench` (jsmoke/_bench.py), without GL: prints the row as JSON
 (compile time apart from steady-state medians after warm-up and block_until_ready).

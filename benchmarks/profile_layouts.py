@@ -1,6 +1,6 @@
 """Which layout of the fragment cache reads fastest: the experiment behind _fragcache's design.
 
-    python fitting/profile_layouts.py --size 512 --particles 65536
+    python benchmarks/profile_layouts.py --size 512 --particles 65536
 
 Times (medians after warm-up, block_until_ready) the softness-dependent lit sum of one frame
 in several layouts of the same fragments, checks each against the library's `lit_sum`, and
@@ -31,7 +31,8 @@ import numpy as np
 
 from jsmoke import _fragcache as FC
 from jsmoke._bench import median_seconds, scene_for
-from jsmoke._render import Params, fragment_args, prepare
+from jsmoke._params import Params
+from jsmoke._prepare import fragment_args, prepare
 from jsmoke._shadow import texel_coords
 from jsmoke._splat import coverage, patches
 
@@ -135,7 +136,8 @@ def main():
     cnt = np.bincount(np.asarray(c.index), minlength=hw + 1)[:hw]
     out["covered_px"] = int((cnt > 0).sum())
     out["max_per_px"] = int(cnt.max())
-    ref = jax.jit(lambda s, c, lo: FC.lit_sum(c, lo, s, w, h))
+    lay = cfg.layout
+    ref = jax.jit(lambda s, c, lo: FC.lit_sum(c, lo, s, w, h, lay))
     want = np.asarray(ref(s, lib, lo))
     times = {}
     errs = {}
@@ -146,17 +148,18 @@ def main():
         times[name] = 1e3 * median_seconds(lambda: fn(*args), a.repeats)
 
     record("library lit_sum (the kernel on a GPU, slabs on a CPU)", ref, (s, lib, lo))
-    xla = jax.jit(lambda s, c, lo: lo + FC._scatter(FC._fragment_values(c, s)[0], c.index, w, h))
+    xla = jax.jit(lambda s, c, lo: lo + FC._scatter(FC._fragment_values(c, s)[0], c.index, w, h,
+                                                                 lay))
     record("sorted+runs (XLA)", xla, (s, c, lo))
 
     def jvp_of(f):
         return jax.jit(lambda s, *xs: jax.jvp(lambda t: f(t, *xs), (s,), (jnp.ones_like(s),)))
 
-    jv = jvp_of(lambda t, c, lo: FC.lit_sum(c, lo, t, w, h))
+    jv = jvp_of(lambda t, c, lo: FC.lit_sum(c, lo, t, w, h, lay))
     record("library lit_sum jvp", lambda *xs: jv(*xs)[0], (s, lib, lo))
     dgot = np.asarray(jv(s, lib, lo)[1])
     dwant = np.asarray(jax.jit(lambda s, c: FC._scatter(FC._fragment_values(c, s)[1], c.index,
-                                                        w, h))(s, c))
+                                                        w, h, lay))(s, c))
     errs["library d/dsoftness vs XLA"] = float(np.abs(dgot - dwant).max() / np.abs(dwant).max())
 
     for L in (16, 32, 64):
@@ -205,7 +208,7 @@ def main():
 
             record("slab-gather 32", jax.jit(gsum), (s, *G, padded, spix, lo))
             del G
-            if jax.default_backend() == "gpu":
+            if lay.platform == "gpu":
                 assert bool(jnp.all(key == c.index))
                 gk = jax.jit(lambda *xs: (lo.reshape(-1) + gather_kernel(*xs, hw)).reshape(h, w))
                 record("kernel-gather (20 B + 4 taps from L2)", gk,
@@ -247,9 +250,12 @@ def main():
                               bin_ms=1e3 * median_seconds(lambda: binj(*rng), a.repeats),
                               gbuffer_ms=1e3 * median_seconds(lambda: rj(tris), a.repeats))
         out["raster"] = rast
-        out["bench_raster"] = [bench_raster(repeats=a.repeats, tile=t, classes=cl, pairs=pr)
-                               for t in (8, 16) for cl in (False, True)
-                               for pr in (False, True)]
+        from dataclasses import replace
+
+        out["bench_raster"] = [bench_raster(repeats=a.repeats,
+                                            layout=replace(lay, raster_tile=t,
+                                                           raster_pair_slots=pr))
+                               for t in (8, 16) for pr in (False, True)]
     print(json.dumps(out, indent=1))
 
 

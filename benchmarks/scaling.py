@@ -2,8 +2,8 @@
 devices (as many of those as jax.devices() offers), on the default scene with the thesis's
 orbiting light, K = --frames items split across the devices (jsmoke._sharding).
 
-    python fitting/scaling.py --out scaling-out                  # on a multi-GPU machine
-    python fitting/scaling.py --simulate-cpu 4 --size 48 --frames 6 --particles 256 \\
+    python benchmarks/scaling.py --out scaling-out                  # on a multi-GPU machine
+    python benchmarks/scaling.py --simulate-cpu 4 --size 48 --frames 6 --particles 256 \\
         --max-steps 10 --out /tmp/scaling                        # a check of the script
 
 Strong scaling: the same K items for every device count. Render: `render_stack` on one
@@ -56,8 +56,9 @@ def time_render(params, prep, devices, repeats):
 
 
 def time_fit(prep, targets, truth, devices, max_steps, runs):
-    from jsmoke._fit import fit, perturbed
-    from jsmoke._fit_cli import default_names
+    from jsmoke._fit import fit
+    from jsmoke._params import perturbed
+    from jsmoke.cli._fit import default_names
     names = default_names(prep.cfg)
     init = perturbed(truth, names, [1.5 if i % 2 == 0 else 0.5 for i in range(len(names))])
     compile_s, res = 0.0, None
@@ -92,8 +93,8 @@ def main(argv=None) -> int:
     import jax
 
     import jsmoke
-    from jsmoke._fit import render_params
-    from jsmoke._render import Params
+    from jsmoke._params import Params
+    from jsmoke._render import render_params
 
     devs = jax.devices()
     counts = sorted({int(c) for c in a.devices.split(",") if c.strip()})

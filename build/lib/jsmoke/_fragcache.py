@@ -1,0 +1,274 @@
+"""The smoke's fragments, cached: everything of the external shadow that the fit does not
+change, computed once per frame so that a solver step only evaluates sigmoids and one sum.
+
+For a fragment, lit = sum_i b_i sigma((z_i + bias - z_w) / softness): the bilinear weights
+b_i, the stored depths z_i and the fragment's light depth z_w do not depend on any fitted
+parameter, nor does its coverage kappa f phi. So `build` keeps, for every fragment that can
+contribute (coverage > 0; the square patches are mostly empty corners and padding), its
+pixel and, in `pixel` mode, (cov * b_i, z_i + bias - z_w) for the 4 taps; fragments outside
+the light's frustum (lit = 1) go into a fixed image instead. In `center` mode each particle
+keeps its 4 taps and each fragment its coverage and particle.
+
+Fragments are sorted by pixel, which the sum exploits, as the execution layout says
+(`_frame.Layout.lit_sum`): "kernel", one Pallas kernel sums each pixel's run of fragments
+in registers (`_litsum_gpu`); "slabs", each pixel's fragments are padded into slabs (see
+`slab_size`) that a vectorised reduction sums before the scatter; "scatter", one
+scatter-add a fragment. This trades memory (36 bytes a live fragment in pixel mode, ~32 in slabs, 12
+in center mode) for the projection and the 4 gathers per fragment per step; `prepare` uses
+it when the estimate fits `render.fragment_cache_mb`.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _litsum_gpu
+from ._shadow import SOFTNESS_FLOOR, shadow_taps, soft_step
+from ._splat import coverage, patches
+
+
+class FragmentCache(NamedTuple):
+    """C live fragments (padded to a static capacity with index = H*W, weight 0).
+
+    index [C] int32 flat pixel, sorted. pixel mode: weight [C, 4] cov*b_i, margin [C, 4]
+    z_i + bias - z_w (scene units); particle, taps, inside None. center mode: weight [C]
+    cov; particle [C] int32; margin [M, 4], taps [M, 4] b_i and inside [M] bool per
+    particle (a particle outside the light's frustum is lit).
+
+    Slab layout (pixel mode with `Layout.lit_sum == "slabs"`, see `slab_size`): index [S]
+    the pixel of each slab, weight and margin [S, L, 4]: each pixel's fragments padded to a
+    multiple of L (weight 0), so the sum over a slab is a plain reduction and the scatter
+    gets one value a slab."""
+    index: jax.Array
+    weight: jax.Array
+    margin: jax.Array
+    particle: jax.Array | None = None
+    taps: jax.Array | None = None
+    inside: jax.Array | None = None
+
+
+def budget_mb(setting) -> float:
+    """`render.fragment_cache_mb`: a number, or "auto": a quarter of the device's memory on
+    an accelerator (an H100 holds the default scene's 65k particles at 512^2 that way), 1 GiB
+    on a CPU (host memory is shared with everything else)."""
+    if setting != "auto":
+        return float(setting)
+    dev = jax.devices()[0]
+    if dev.platform != "cpu":
+        stats = dev.memory_stats() or {}
+        limit = stats.get("bytes_limit")
+        if limit:
+            return 0.25 * limit / 2**20
+    return 1024.0
+
+
+def bytes_per_fragment(mode: str) -> int:
+    return 4 + (32 if mode == "pixel" else 8)
+
+
+def slab_bytes(size: int, slabs: int) -> int:
+    """Bytes of a slab-layout cache: 32 a slot (4 weights, 4 margins), 4 a slab (its pixel);
+    no per-fragment index, so usually less than the flat layout's 36 a fragment."""
+    return slabs * (32 * size + 4)
+
+
+# XLA:CPU runs a scatter as a serial loop, one element at a time, while a reduction over a
+# contiguous slab vectorises: summing each pixel's fragments in slabs of L before the
+# scatter halves the lit sum on a CPU (docs/bench/HISTORY.md). The cost model: slots read +
+# SLAB_SCATTER_COST per slab scattered.
+SLAB_SIZES = (4, 8, 16, 32, 64)
+SLAB_SCATTER_COST = 4
+
+
+def slab_size(pixel_counts) -> tuple[int, int]:
+    """(L, slabs) for a list of per-pixel live-fragment counts [H*W] (one per prepared item,
+    host side): the L of SLAB_SIZES that minimises slots + SLAB_SCATTER_COST * slabs for the
+    worst item, and the slab capacity that every item fits."""
+    best = None
+    for size in SLAB_SIZES:
+        slabs = max(int(np.sum(-(-np.asarray(c) // size))) for c in pixel_counts)
+        cost = slabs * (size + SLAB_SCATTER_COST)
+        if best is None or cost < best[0]:
+            best = (cost, size, slabs)
+    return best[1], max(best[2], 1)
+
+
+def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
+               depth, fade_distance, mode):
+    """All patch fragments, flat: (index, cov, weight4, margin4, particle, outside)."""
+    idx, cov, w4, m4, part, outside = [], [], [], [], [], []
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(view, width, height, bound, pos[sl], radius[sl])
+        c = coverage(pt, fade[sl], depth, fade_distance)
+        idx.append(pt.index.reshape(-1))
+        cov.append(c.reshape(-1))
+        part.append(jnp.broadcast_to(jnp.arange(start, start + cap, dtype=jnp.int32)
+                                     [:, None, None], c.shape).reshape(-1))
+        if mode == "pixel":
+            t = shadow_taps(light_view, shadow_map, pt.world)
+            ins = t.inside[..., None]
+            w4.append(jnp.where(ins, c[..., None] * t.weights, 0.0).reshape(-1, 4))
+            m4.append(jnp.where(ins, t.depths + bias - t.z[..., None], 0.0).reshape(-1, 4))
+            outside.append(jnp.where(t.inside, 0.0, c).reshape(-1))
+        start += cap
+    cat = lambda xs: jnp.concatenate(xs) if xs else None
+    return cat(idx), cat(cov), cat(w4), cat(m4), cat(part), cat(outside)
+
+
+def count(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
+          fade_distance, mode):
+    """Live fragments (coverage > 0) of one frame per pixel, [H*W] int32."""
+    idx, cov, *_ = _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos,
+                              radius, fade, depth, fade_distance, mode)
+    hw = width * height
+    return jnp.zeros(hw, jnp.int32).at[jnp.where(cov > 0, idx, hw)].add(1, mode="drop")
+
+
+def _to_slabs(index, weight, margin, hw: int, size: int, slabs: int) -> FragmentCache:
+    """The sorted flat cache in slab layout (see FragmentCache): fragment j of a pixel whose
+    run starts at `first` goes to slot j - first of the pixel's slabs."""
+    live = index < hw
+    ci = jnp.minimum(index, hw - 1)
+    cnt = jnp.zeros(hw, jnp.int32).at[index].add(1, mode="drop")
+    first = jnp.cumsum(cnt) - cnt
+    start = jnp.cumsum((cnt + size - 1) // size) - (cnt + size - 1) // size
+    rank = jnp.arange(index.shape[0], dtype=jnp.int32) - first[ci]
+    dest = jnp.where(live, start[ci] * size + rank, slabs * size)  # padding: dropped
+    put = lambda a: jnp.zeros((slabs * size,) + a.shape[1:], a.dtype).at[dest].set(
+        a, mode="drop").reshape((slabs, size) + a.shape[1:])
+    pixel = jnp.full(slabs, hw, jnp.int32).at[dest // size].set(index, mode="drop")
+    return FragmentCache(pixel, put(weight), put(margin))
+
+
+def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
+          fade_distance, mode, capacity, slab=None):
+    """-> (FragmentCache with `capacity` slots, lit_outside [H, W]: the coverage of pixel-mode
+    fragments outside the light's frustum, whose lit is 1 whatever the softness).
+
+    slab: None (flat, sorted by pixel), or (L, S) for the slab layout (pixel mode only)."""
+    idx, cov, w4, m4, part, outside = _fragments(
+        view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
+        fade_distance, mode)
+    hw = width * height
+    lit_outside = jnp.zeros(hw, cov.dtype)
+    if mode == "pixel":
+        lit_outside = lit_outside.at[idx].add(outside, mode="drop")
+    live = cov > 0
+    key = jnp.where(live, idx, hw)
+    order = jnp.argsort(key, stable=True)[:capacity]
+    keep = live[order]
+    index = jnp.where(keep, idx[order], hw)
+    if mode == "pixel":
+        cache = FragmentCache(index, jnp.where(keep[:, None], w4[order], 0.0),
+                              jnp.where(keep[:, None], m4[order], 0.0))
+        if slab is not None:
+            cache = _to_slabs(*cache[:3], hw, *slab)
+    else:
+        t = shadow_taps(light_view, shadow_map, pos)
+        cache = FragmentCache(index, jnp.where(keep, cov[order], 0.0), t.depths + bias -
+                              t.z[:, None], part[order], t.weights, t.inside)
+    return cache, lit_outside.reshape(height, width)
+
+
+_STATIC = ("width", "height", "buckets", "mode")
+count_jit = jax.jit(count, static_argnames=_STATIC)
+build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity", "slab"))
+
+
+def _fragment_values(cache: FragmentCache, softness):
+    """Per-fragment kappa f phi lit and its derivative with respect to softness, [C] each
+    ([S], per slab, in the slab layout)."""
+    s = jnp.maximum(softness, SOFTNESS_FLOOR)
+    sig = soft_step(cache.margin, softness)
+    # d sigma(m / s) / ds = -sigma (1 - sigma) m / s^2; 0 below the floor, where s is clamped
+    dsig = jnp.where(softness > SOFTNESS_FLOOR, -sig * (1.0 - sig) * cache.margin / (s * s), 0.0)
+    if cache.taps is None:          # pixel mode: [C], or [S] summed over each slab
+        axes = tuple(range(1, cache.weight.ndim))
+        return jnp.sum(cache.weight * sig, axes), jnp.sum(cache.weight * dsig, axes)
+    lit = jnp.where(cache.inside, jnp.sum(cache.taps * sig, -1), 1.0)
+    dlit = jnp.where(cache.inside, jnp.sum(cache.taps * dsig, -1), 0.0)
+    return cache.weight * lit[cache.particle], cache.weight * dlit[cache.particle]
+
+
+# Fragments are summed in runs of this many before they reach the image: a pixel under the
+# dense core of the smoke gets thousands of fragments, and one atomic add each serialises on
+# a GPU. Sorted by pixel, a run of CHUNK mostly covers one or two pixels, so the scatter does
+# at most one add per pixel per run (`Layout.scatter_runs`).
+CHUNK = 256
+
+
+def _run_sums(val, index, hw):
+    """(values, indices) with the fragments of each run of equal `index` inside a chunk of
+    CHUNK summed onto the run's last fragment (others get index hw: dropped)."""
+    v = val.reshape(-1, CHUNK)
+    i = index.reshape(-1, CHUNK)
+    csum = jnp.cumsum(v, axis=1)
+    end = jnp.concatenate([i[:, 1:] != i[:, :-1], jnp.ones((i.shape[0], 1), bool)], axis=1)
+    pos = jnp.arange(CHUNK, dtype=jnp.int32)
+    last_end = jax.lax.cummax(jnp.where(end, pos, -1), axis=1)
+    prev_end = jnp.concatenate([jnp.full((i.shape[0], 1), -1, jnp.int32), last_end[:, :-1]],
+                               axis=1)
+    base = jnp.where(prev_end >= 0,
+                     jnp.take_along_axis(csum, jnp.maximum(prev_end, 0), axis=1), 0.0)
+    runs = jnp.where(end, csum - base, 0.0).reshape(-1)
+    return runs, jnp.where(end, i, hw).reshape(-1)
+
+
+def _scatter(val, index, width, height, layout):
+    hw = width * height
+    if layout.scatter_runs and val.shape[0] % CHUNK == 0:
+        val, index = _run_sums(val, index, hw)
+    out = jnp.zeros(hw, val.dtype).at[index].add(val, mode="drop", indices_are_sorted=True)
+    return out.reshape(height, width)
+
+
+def _kernel_applies(cache: FragmentCache, layout) -> bool:
+    # pixel mode in float32 where the layout says so: one Pallas kernel (see _litsum_gpu);
+    # center mode's gather of the particle's lit and float64 (the gradient tests) keep the
+    # XLA path
+    return (cache.taps is None and layout.lit_sum == "kernel"
+            and cache.weight.ndim == 2 and cache.weight.dtype == jnp.float32
+            and cache.index.shape[0] % _litsum_gpu.BLOCK == 0)
+
+
+def _kernel_sums(cache, softness, width, height, deriv):
+    out = _litsum_gpu.lit_sums(softness, SOFTNESS_FLOOR, cache.weight, cache.margin,
+                               cache.index, width * height, deriv=deriv)
+    return tuple(o.reshape(height, width) for o in out)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5))
+def _lit_sum(softness, cache, lit_outside, width, height, layout):
+    if _kernel_applies(cache, layout):
+        return lit_outside + _kernel_sums(cache, softness, width, height, False)[0]
+    val, _ = _fragment_values(cache, softness)
+    return lit_outside + _scatter(val, cache.index, width, height, layout)
+
+
+@_lit_sum.defjvp
+def _lit_sum_jvp(width, height, layout, primals, tangents):
+    # Only softness reaches the lit sum (the cache and lit_outside are fixed per frame, see
+    # the module docstring), so the tangent is d(lit sum)/d softness times softness's
+    # tangent: one derivative image, however many tangents a jacfwd pushes through (the
+    # Levenberg-Marquardt Jacobian pushes one per fitted parameter).
+    softness, cache, lit_outside = primals
+    if _kernel_applies(cache, layout):
+        out, dout = _kernel_sums(cache, softness, width, height, True)
+        return lit_outside + out, dout * tangents[0]
+    val, dval = _fragment_values(cache, softness)
+    out = lit_outside + _scatter(val, cache.index, width, height, layout)
+    return out, _scatter(dval, cache.index, width, height, layout) * tangents[0]
+
+
+def lit_sum(cache: FragmentCache, lit_outside, softness, width, height, layout):
+    """sum over fragments of kappa f phi lit, [H, W], from the cache, reduced as `layout`
+    (a `_frame.Layout`) says. Differentiable in softness only (by a custom JVP; the cache's
+    arrays are constants of the frame)."""
+    return _lit_sum(softness, cache, lit_outside, width, height, layout)

@@ -1,0 +1,156 @@
+"""What a prepared frame is: the static config (with its execution layout), the per-frame
+arrays, and the prepared scene that stacks them.
+
+The execution layout says how the frame's heavy sums run on this device (the rasteriser's
+tiling, how the cached lit sum is reduced). It is resolved once, by `resolve_layout` at
+`prepare`, and carried in the static `RenderConfig`: no stage asks which device it runs on,
+and `cfg.layout` (printed by `jsmoke render --verbose`) tells a reader which code runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, NamedTuple
+
+import jax
+import numpy as np
+
+from ._camera import View
+from ._shading import MeshLayer
+
+if TYPE_CHECKING:
+    from ._mesh import SceneMesh
+    from ._scene import Scene
+
+LIT_SUMS = ("scatter", "slabs", "kernel")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """How a frame's work is laid out (static; hashable).
+
+    platform: the JAX platform it was resolved for ("cpu", "gpu", ...).
+    raster_tile: screen tile size of the rasteriser's binning (pixels).
+    raster_chunk: candidates tested per step of the rasteriser's scan (unrolled in its body).
+    raster_pair_slots: the binning sort gets one slot per (tile, triangle) pair instead of
+      tiles x capacity.
+    lit_sum: how the cached lit sum of `pixel` shadow mode is reduced: "slabs" (each pixel's
+      fragments padded into slabs and summed by a vectorised reduction, then one scatter a
+      slab), "kernel" (one Pallas kernel over the pixel-sorted fragments, float32 only;
+      other dtypes fall back to "scatter"), "scatter" (one scatter-add a fragment).
+    scatter_runs: scatter-adds are preceded by sums over runs of one pixel (a GPU's atomics
+      serialise on a pixel with thousands of fragments; a CPU's scatter is a serial loop
+      that runs would only add work to)."""
+    platform: str
+    raster_tile: int
+    raster_chunk: int
+    raster_pair_slots: bool
+    lit_sum: str
+    scatter_runs: bool
+
+    def __post_init__(self):
+        if self.lit_sum not in LIT_SUMS:
+            raise ValueError(f"lit_sum must be one of {', '.join(LIT_SUMS)}, got {self.lit_sum!r}")
+
+    def describe(self) -> str:
+        return (f"layout on {self.platform}: raster tile {self.raster_tile}, "
+                f"{self.raster_chunk} candidates a scan step, "
+                f"{'pair' if self.raster_pair_slots else 'tile x capacity'} binning slots; "
+                f"lit sum by {self.lit_sum}"
+                + (" (run sums before scatters)" if self.scatter_runs else ""))
+
+
+def resolve_layout(platform: str | None = None) -> Layout:
+    """The layout for `platform` (default: JAX's default backend). The choices were measured
+    (docs/bench/HISTORY.md): on a CPU 16-pixel tiles, 8 candidates a step (as fast as 16,
+    faster to compile), pair slots and slabs; on a GPU, which is bound by the scan's steps
+    and launches, 8-pixel tiles, 32 candidates a step, the Pallas lit-sum kernel and run
+    sums before scatters."""
+    platform = jax.default_backend() if platform is None else platform
+    if platform == "gpu":
+        return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,
+                      lit_sum="kernel", scatter_runs=True)
+    return Layout(platform, raster_tile=16, raster_chunk=8, raster_pair_slots=True,
+                  lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """The static part of a frame: sizes, modes, scene constants and the execution layout
+    (hashable; a change recompiles, a change of Params never does)."""
+    width: int
+    height: int
+    splat_bound: int
+    shadow_mode: str
+    background: tuple
+    smoke_albedo: tuple
+    bias: float
+    soft_fade_distance: float
+    has_mesh: bool
+    has_smoke: bool
+    has_shadow: bool
+    layout: Layout
+    buckets: tuple = ()   # ((B, capacity), ...): splat patch size and particle slots per class
+    cached: bool = False  # the smoke's fragments are cached (see _fragcache)
+
+
+def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> RenderConfig:
+    """The scene's static config, before footprint classes and the cache are known."""
+    r = scene.render
+    sm = scene.smoke
+    return RenderConfig(
+        width=r.width, height=r.height, splat_bound=r.splat_bound, shadow_mode=r.shadow_mode,
+        background=tuple(r.background),
+        smoke_albedo=tuple(sm.albedo) if sm else (0.0, 0.0, 0.0), bias=scene.light.bias,
+        soft_fade_distance=sm.soft_fade_distance if sm else 1.0,
+        has_mesh=mesh is not None, has_smoke=sm is not None,
+        has_shadow=mesh is not None and bool(np.any(mesh.casts_shadow)), layout=layout)
+
+
+class SmokeFrame(NamedTuple):
+    """Particles sorted into footprint classes (`RenderConfig.buckets`): class k holds the
+    slots [sum of earlier capacities, + capacity_k), padded with invisible particles.
+
+    pos [M, 3] world; radius [M] billboard half-size (scene units); fade [M] life fade f(a);
+    order [M] int32 index of the particle in the system (-1 for padding); coverage_sum
+    [H, W] sum over fragments of kappa*f*phi (alpha / density), which the ambient part of
+    the smoke's colour needs and no parameter but density scales. cache, lit_outside: the
+    fragment cache (see `_fragcache`), when `RenderConfig.cached`."""
+    pos: jax.Array
+    radius: jax.Array
+    fade: jax.Array
+    order: jax.Array
+    coverage_sum: jax.Array
+    cache: tuple | None = None
+    lit_outside: jax.Array | None = None
+
+
+class FrameData(NamedTuple):
+    """Everything about one frame seen from one camera that the fit does not change."""
+    view: View
+    light_view: View
+    light_intensity: jax.Array        # [3] linear RGB
+    mesh: MeshLayer | None
+    shadow_map: jax.Array | None      # [S, S] linear light depth, row 0 at t = 0
+    smoke: SmokeFrame | None
+
+
+@dataclass(frozen=True, eq=False)
+class Prepared:
+    """A prepared scene: frames[k] is frame frame_index[k] seen from camera view_index[k];
+    `frames` is a FrameData whose arrays are stacked on a leading axis K."""
+    scene: Scene
+    cfg: RenderConfig
+    frames: FrameData
+    frame_index: tuple
+    view_index: tuple
+    mesh: SceneMesh | None
+    steps: tuple
+    light_positions: np.ndarray       # [F, 3]
+
+    @property
+    def count(self) -> int:
+        return len(self.frame_index)
+
+    def frame(self, k: int) -> FrameData:
+        return jax.tree.map(lambda a: a[k], self.frames)

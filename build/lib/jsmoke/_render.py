@@ -1,0 +1,73 @@
+"""What the solver calls: a prepared frame at given parameters.
+
+`render(params, frame, cfg)` = mesh (or background) + the alpha-additive smoke layer,
+jit-compiled once per scene; everything the parameters don't change came from `prepare`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _fragcache
+from ._frame import FrameData, Prepared, RenderConfig
+from ._params import Params, check_params
+from ._shading import mesh_color
+from ._shadow import shadow_taps, soft_lit
+from ._splat import splat_sum
+from ._types import Image
+
+
+def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
+    """Sum over particles and fragments of alpha * c (alpha-additive), [H, W, 3] linear RGB:
+    density * rho_s * (A_s * sum(kappa f phi) + I_L * sum(kappa f phi lit))."""
+    sm = frame.smoke
+    cov_sum = sm.coverage_sum
+    if cfg.cached:
+        lit_sum = _fragcache.lit_sum(sm.cache, sm.lit_outside, params.softness, cfg.width,
+                                     cfg.height, cfg.layout)
+    elif cfg.has_shadow:
+        taps = lambda x: shadow_taps(frame.light_view, frame.shadow_map, x)
+        if cfg.shadow_mode == "pixel":
+            weight = lambda pt, sl: soft_lit(taps(pt.world), cfg.bias, params.softness)
+        else:  # one lookup per particle, at its centre
+            lit_c = soft_lit(taps(sm.pos), cfg.bias, params.softness)
+            weight = lambda pt, sl: lit_c[sl][:, None, None]
+        lit_sum = splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
+                            sm.fade, frame.mesh.depth, cfg.soft_fade_distance, weight)
+    else:
+        lit_sum = cov_sum  # nothing casts a shadow: lit = 1 everywhere
+    albedo = jnp.asarray(cfg.smoke_albedo, cov_sum.dtype)
+    light = params.smoke_ambient * cov_sum[..., None] + frame.light_intensity * lit_sum[..., None]
+    return params.density * albedo * light
+
+
+def render(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
+    """One frame [H, W, 3], linear RGB, unclamped: C_mesh_or_background + smoke."""
+    if cfg.has_mesh:
+        img = mesh_color(frame.mesh, params.scao_ambient, params.scao_gain, params.scao_ridge)
+    else:
+        img = jnp.broadcast_to(jnp.asarray(cfg.background, jnp.float32),
+                               (cfg.height, cfg.width, 3))
+    if cfg.has_smoke:
+        img = img + smoke_layer(params, frame, cfg)
+    return img
+
+
+render_jit = jax.jit(render, static_argnames=("cfg",))
+smoke_layer_jit = jax.jit(smoke_layer, static_argnames=("cfg",))
+
+
+def render_stack(params: Params, frames: FrameData, cfg: RenderConfig):
+    """All K prepared frames [K, H, W, 3], one at a time under lax.map (bounded memory)."""
+    return jax.lax.map(lambda fr: render(params, fr, cfg), frames)
+
+
+render_stack_jit = jax.jit(render_stack, static_argnames=("cfg",))
+
+
+def render_params(prepared: Prepared, params: dict) -> np.ndarray:
+    """All K prepared frames at `params` (dict over PARAM_NAMES): [K, H, W, 3] numpy."""
+    p = Params.make(**check_params(params))
+    return np.asarray(render_stack_jit(p, prepared.frames, prepared.cfg))

@@ -1,0 +1,405 @@
+"""Scene files: TOML, read with the standard library, validated key by key.
+
+A scene is static (hashable dataclasses of Python scalars and tuples); the fitted
+parameters are a separate pytree (`jsmoke.Params`). Every problem with a file is a
+`SceneError` whose message is one line naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from ._params import PARAM_NAMES, value_problem
+
+#: The bundled scenes and meshes: package data (`jsmoke.data`, the repository's data/), so
+#: that they are there after a non-editable install too.
+DATA_DIR = Path(str(resources.files("jsmoke.data")))
+DEFAULT_SCENE = DATA_DIR / "scenes" / "default.toml"
+
+PRIMITIVES = ("box", "sphere", "plane", "capsule", "cylinder", "torus")
+
+
+class SceneError(ValueError):
+    """A scene file (or an override) that cannot be used; the message is one line."""
+
+
+# --- value kinds -----------------------------------------------------------------------
+
+def _num(v, where, *, positive=False, nonneg=False, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise SceneError(f"{where}: expected a number, got {_show(v)}")
+    if integer and not isinstance(v, int):
+        raise SceneError(f"{where}: expected an integer, got {_show(v)}")
+    if not math.isfinite(v):
+        raise SceneError(f"{where}: must be finite, got {v}")
+    if positive and not v > 0:
+        raise SceneError(f"{where}: must be > 0, got {v}")
+    if nonneg and not v >= 0:
+        raise SceneError(f"{where}: must be >= 0, got {v}")
+    return int(v) if integer else float(v)
+
+
+def _vec(v, where, n, **kw):
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        raise SceneError(f"{where}: expected a list of {n} numbers, got {_show(v)}")
+    return tuple(_num(x, where, **kw) for x in v)
+
+
+def _show(v):
+    s = repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+# Each key: (kind, default). kind is a callable (value, where) -> parsed value.
+F = lambda **kw: (lambda v, w: _num(v, w, **kw))
+Int = lambda **kw: (lambda v, w: _num(v, w, integer=True, **kw))
+V3 = lambda **kw: (lambda v, w: _vec(v, w, 3, **kw))
+I2 = lambda **kw: (lambda v, w: _vec(v, w, 2, integer=True, **kw))
+
+
+def B(v, w):
+    if not isinstance(v, bool):
+        raise SceneError(f"{w}: expected true or false, got {_show(v)}")
+    return v
+
+
+def S(*choices):
+    def parse(v, w):
+        if not isinstance(v, str):
+            raise SceneError(f"{w}: expected a string, got {_show(v)}")
+        if choices and v not in choices:
+            raise SceneError(f"{w}: expected one of {', '.join(choices)}; got {v!r}")
+        return v
+    return parse
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    width: int = 256
+    height: int = 256
+    background: tuple = (0.02, 0.02, 0.03)
+    splat_bound: int = 32
+    shadow_mode: str = "pixel"
+    scao_mode: str = "flat"
+    frames: int = 1
+    dt: float = 1.0 / 30.0
+    warmup_steps: int = 0
+    seed: int = 0
+    steps_per_frame: int = 1
+    fragment_cache_mb: float | str = "auto"
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    eye: tuple = (0.0, 1.5, 6.0)
+    target: tuple = (0.0, 1.0, 0.0)
+    up: tuple = (0.0, 1.0, 0.0)
+    fov_deg: float = 45.0
+    near: float = 0.1
+    far: float = 50.0
+
+
+@dataclass(frozen=True)
+class Orbit:
+    center: tuple = (0.0, 0.0, 0.0)
+    radius: float = 3.0
+    height: float = 3.0
+    angular_speed: float = 0.5
+
+
+@dataclass(frozen=True)
+class LightSettings:
+    position: tuple = (3.0, 4.0, 3.0)
+    target: tuple = (0.0, 0.5, 0.0)
+    up: tuple = (0.0, 1.0, 0.0)
+    intensity: tuple = (1.0, 1.0, 1.0)
+    fov_deg: float = 60.0
+    near: float = 0.5
+    far: float = 30.0
+    shadow_map_size: int = 256
+    bias: float = 0.02
+    orbit: Orbit | None = None
+
+
+@dataclass(frozen=True)
+class MeshSettings:
+    path: str | None = None          # resolved, absolute
+    primitive: str | None = None
+    scale: tuple = (1.0, 1.0, 1.0)
+    translate: tuple = (0.0, 0.0, 0.0)
+    rotate_deg: tuple = (0.0, 0.0, 0.0)
+    albedo: tuple = (0.7, 0.7, 0.7)
+    specular: float = 0.0
+    shininess: float = 32.0
+    scao: bool = True
+    rim: tuple | None = None
+    subdivisions: int = 3
+    crease_deg: float = 30.0
+    casts_shadow: bool = True
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class SmokeSettings:
+    grid: tuple = (4, 4)
+    spacing: float = 0.1
+    center: tuple = (0.0, 0.0, 0.0)
+    per_slot: int = 64
+    lifetime: float = 3.0
+    rise_speed: float = 0.6
+    buoyancy: float = 0.2
+    drag: float = 0.5
+    jitter: float = 0.25
+    spawn_jitter: float = 0.05
+    radius: float = 0.08
+    growth: float = 0.12
+    fade_in: float = 0.3
+    fade_out: float = 1.0
+    albedo: tuple = (0.8, 0.8, 0.82)
+    soft_fade_distance: float = 0.3
+
+    @property
+    def count(self) -> int:
+        return self.grid[0] * self.grid[1] * self.per_slot
+
+
+@dataclass(frozen=True)
+class ParamSettings:
+    density: float = 0.08
+    softness: float = 0.05
+    smoke_ambient: float = 0.25
+    scao_ambient: float = 0.3
+    scao_gain: float = 2.0
+    scao_ridge: float = 0.5
+
+
+@dataclass(frozen=True)
+class Scene:
+    path: str
+    render: RenderSettings = field(default_factory=RenderSettings)
+    camera: CameraSettings = field(default_factory=CameraSettings)
+    light: LightSettings = field(default_factory=LightSettings)
+    meshes: tuple = ()
+    smoke: SmokeSettings | None = field(default_factory=SmokeSettings)
+    params: ParamSettings = field(default_factory=ParamSettings)
+    init: tuple = ()                  # (name, value) pairs: a fit's start, if the scene gives one
+    views: tuple = ()                 # extra CameraSettings for multi-view
+
+    @property
+    def cameras(self) -> tuple:
+        return (self.camera,) + self.views
+
+    def param_values(self) -> dict[str, float]:
+        """The scene's `[params]` as {name: value} over PARAM_NAMES."""
+        return {k: float(getattr(self.params, k)) for k in PARAM_NAMES}
+
+
+_KINDS: dict[type, dict[str, Any]] = {
+    RenderSettings: dict(
+        width=Int(positive=True), height=Int(positive=True), background=V3(nonneg=True),
+        splat_bound=Int(positive=True), shadow_mode=S("pixel", "center"),
+        scao_mode=S("flat", "smooth"), frames=Int(positive=True), dt=F(positive=True),
+        warmup_steps=Int(nonneg=True), seed=Int(nonneg=True), steps_per_frame=Int(positive=True),
+        fragment_cache_mb=lambda v, w: v if v == "auto" else _num(v, w, nonneg=True)),
+    CameraSettings: dict(eye=V3(), target=V3(), up=V3(), fov_deg=F(positive=True),
+                         near=F(positive=True), far=F(positive=True)),
+    Orbit: dict(center=V3(), radius=F(nonneg=True), height=F(), angular_speed=F()),
+    LightSettings: dict(
+        position=V3(), target=V3(), up=V3(), intensity=V3(nonneg=True), fov_deg=F(positive=True),
+        near=F(positive=True), far=F(positive=True), shadow_map_size=Int(positive=True),
+        bias=F(nonneg=True), orbit=None),
+    MeshSettings: dict(
+        path=S(), primitive=S(*PRIMITIVES), scale=None, translate=V3(), rotate_deg=V3(),
+        albedo=V3(nonneg=True), specular=F(nonneg=True), shininess=F(positive=True), scao=B,
+        rim=V3(nonneg=True), subdivisions=Int(nonneg=True), crease_deg=F(nonneg=True),
+        casts_shadow=B, name=S()),
+    SmokeSettings: dict(
+        grid=I2(positive=True), spacing=F(nonneg=True), center=V3(), per_slot=Int(positive=True),
+        lifetime=F(positive=True), rise_speed=F(), buoyancy=F(), drag=F(nonneg=True),
+        jitter=F(nonneg=True), spawn_jitter=F(nonneg=True), radius=F(positive=True),
+        growth=F(), fade_in=F(positive=True), fade_out=F(positive=True), albedo=V3(nonneg=True),
+        soft_fade_distance=F(positive=True)),
+    # the parameters' own rule (_params.value_problem), so that a value the fit or Params
+    # would refuse is refused here, with the file and key, before anything is prepared
+    ParamSettings: {k: (lambda name: lambda v, w: _param(name, v, w))(k) for k in PARAM_NAMES},
+}
+
+
+def _param(name, v, where):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise SceneError(f"{where}: expected a number, got {_show(v)}")
+    problem = value_problem(name, v)
+    if problem is not None:
+        raise SceneError(f"{where}: {problem}")
+    return float(v)
+
+
+def _scale(v, w):
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        s = _num(v, w, positive=True)
+        return (s, s, s)
+    return _vec(v, w, 3, positive=True)
+
+
+def _section(cls, table, where):
+    if not isinstance(table, dict):
+        raise SceneError(f"{where}: expected a table, got {_show(table)}")
+    kinds = _KINDS[cls]
+    out = {}
+    for key, value in table.items():
+        w = f"{where}.{key}"
+        if key not in kinds:
+            raise SceneError(f"{w}: unknown key (known: {', '.join(kinds)})")
+        if cls is LightSettings and key == "orbit":
+            out[key] = _section(Orbit, value, w)
+        elif cls is MeshSettings and key == "scale":
+            out[key] = _scale(value, w)
+        else:
+            out[key] = kinds[key](value, w)
+    return cls(**out)
+
+
+def _check(cond, msg):
+    if not cond:
+        raise SceneError(msg)
+
+
+def parse_scene(data: dict, path: str | Path = "<scene>", base: Path | None = None) -> Scene:
+    """Validate a parsed TOML document into a Scene. `base` resolves mesh paths."""
+    path = str(path)
+    base = Path(base) if base is not None else Path(path).resolve().parent
+    known = ("render", "camera", "light", "mesh", "smoke", "params", "init", "view")
+    for key in data:
+        if key not in known:
+            raise SceneError(f"{path}: [{key}]: unknown section (known: {', '.join(known)})")
+    kw: dict[str, Any] = {}
+    for key, cls in (("render", RenderSettings), ("camera", CameraSettings),
+                     ("light", LightSettings), ("params", ParamSettings)):
+        if key in data:
+            kw[key] = _section(cls, data[key], f"{path}: {key}")
+    if "smoke" in data:
+        s = data["smoke"]
+        if s is False:
+            kw["smoke"] = None
+        else:
+            kw["smoke"] = _section(SmokeSettings, s, f"{path}: smoke")
+    meshes = data.get("mesh", [])
+    _check(isinstance(meshes, list), f"{path}: mesh: expected [[mesh]] tables")
+    ms = []
+    for i, m in enumerate(meshes):
+        w = f"{path}: mesh[{i}]"
+        ms_i = _section(MeshSettings, m, w)
+        _check((ms_i.path is None) != (ms_i.primitive is None),
+               f"{w}: give exactly one of path or primitive")
+        if ms_i.path is not None:
+            p = (base / ms_i.path).resolve()
+            _check(p.is_file(), f"{w}.path: mesh file not found: {p}")
+            ms_i = replace(ms_i, path=str(p))
+        if not ms_i.name:
+            ms_i = replace(ms_i, name=ms_i.primitive or Path(ms_i.path).stem)
+        ms.append(ms_i)
+    kw["meshes"] = tuple(ms)
+    if "init" in data:
+        init = data["init"]
+        _check(isinstance(init, dict), f"{path}: init: expected a table")
+        pairs = []
+        for k, v in init.items():
+            _check(k in PARAM_NAMES, f"{path}: init.{k}: unknown parameter "
+                   f"(known: {', '.join(PARAM_NAMES)})")
+            pairs.append((k, _param(k, v, f"{path}: init.{k}")))
+        kw["init"] = tuple(pairs)
+    if "view" in data:
+        views = data["view"]
+        _check(isinstance(views, list), f"{path}: view: expected [[view]] tables")
+        kw["views"] = tuple(_section(CameraSettings, v, f"{path}: view[{i}]")
+                            for i, v in enumerate(views))
+    scene = Scene(path=path, **kw)
+    _validate(scene)
+    return scene
+
+
+def _validate(scene: Scene):
+    p = scene.path
+    for i, cam in enumerate(scene.cameras):
+        w = f"{p}: camera" if i == 0 else f"{p}: view[{i - 1}]"
+        _check(cam.far > cam.near, f"{w}.far: must exceed near ({cam.near})")
+        _check(cam.fov_deg < 179.0, f"{w}.fov_deg: must be < 179")
+        _check(_norm(_sub(cam.target, cam.eye)) > 0, f"{w}.target: equals eye")
+        _check(_norm(_cross(_sub(cam.target, cam.eye), cam.up)) > 1e-9,
+               f"{w}.up: parallel to the viewing direction")
+    li = scene.light
+    _check(li.far > li.near, f"{p}: light.far: must exceed near ({li.near})")
+    _check(li.fov_deg < 179.0, f"{p}: light.fov_deg: must be < 179")
+    r = scene.render
+    _check(r.width * r.height <= 8192 * 8192, f"{p}: render.width: image too large")
+    if scene.smoke is not None:
+        lt = scene.smoke.lifetime / r.dt
+        _check(round(lt) >= 1, f"{p}: smoke.lifetime: shorter than one step of dt={r.dt}")
+    _check(scene.smoke is not None or scene.meshes, f"{p}: scene has neither smoke nor mesh")
+
+
+def _sub(a, b):
+    return tuple(x - y for x, y in zip(a, b))
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _norm(a):
+    return math.sqrt(sum(x * x for x in a))
+
+
+def load_scene(path: str | Path | None = None, overrides: list[str] | tuple = ()) -> Scene:
+    """Read a TOML scene (the bundled default when `path` is None) and apply `--set`
+    style overrides `section.key=value` (value in TOML syntax, e.g. `render.width=128`,
+    `light.intensity=[1,1,1]`, `render.shadow_mode="center"`; a bare word is a string)."""
+    path = Path(path) if path is not None else DEFAULT_SCENE
+    if not path.is_file():
+        raise SceneError(f"{path}: scene file not found")
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path}: malformed TOML: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneError(f"{path}: cannot read: {e}") from None
+    for ov in overrides:
+        apply_override(data, ov, path)
+    return parse_scene(data, path)
+
+
+def apply_override(data: dict, override: str, path="<scene>"):
+    """Apply one `section.key=value` override to a parsed TOML dict, in place."""
+    if "=" not in override:
+        raise SceneError(f"--set {override}: expected section.key=value")
+    lhs, rhs = override.split("=", 1)
+    keys = lhs.strip().split(".")
+    if len(keys) < 2 or not all(keys):
+        raise SceneError(f"--set {override}: expected section.key=value")
+    try:
+        value = tomllib.loads(f"v = {rhs.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = rhs.strip()  # a bare word, e.g. shadow_mode=center
+    if isinstance(value, float) and not math.isfinite(value):
+        raise SceneError(f"--set {override}: value must be finite")
+    node = data
+    for k in keys[:-1]:
+        # `mesh.0.albedo` addresses the first [[mesh]]
+        if isinstance(node, list):
+            try:
+                node = node[int(k)]
+            except (ValueError, IndexError):
+                raise SceneError(f"--set {override}: no entry {k!r} in {path}") from None
+        else:
+            node = node.setdefault(k, {})
+        if not isinstance(node, (dict, list)):
+            raise SceneError(f"--set {override}: {k} is not a table")
+    if isinstance(node, list):
+        raise SceneError(f"--set {override}: address a [[table]] entry by index, e.g. mesh.0.key")
+    node[keys[-1]] = value

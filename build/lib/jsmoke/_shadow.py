@@ -1,0 +1,98 @@
+"""Shadow-map lookups: the 4-tap bilinear footprint, and the two tests built on it.
+
+- `soft_lit`: the external shadow on smoke (thesis 5.2-5.3), a smooth weight between the
+  fragment's linear light depth and the map's; sigma((z_i + bias - z) / softness).
+- `pcf`: the mesh's own shadow, 2x2 bilinear percentage-closer filtering of the hard test.
+
+Both are computed by hand from a linear-depth map (what a `sampler2DShadow` returns is
+implementation-defined), exactly as the GL back end's shaders do.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._camera import View, project
+from ._types import ShadowMap
+
+
+class Taps(NamedTuple):
+    """weights [..., 4] bilinear weights b_i; depths [..., 4] stored depths z_i; z [...]
+    linear light depth of the query point; inside [...] bool, in the light's frustum."""
+    weights: jax.Array
+    depths: jax.Array
+    z: jax.Array
+    inside: jax.Array
+
+
+class TexelCoords(NamedTuple):
+    """i0, j0 [...] int32 lower-left texel (column, row; may be -1 or S-1 at the edges);
+    fu, fv [...] bilinear fractions in [0, 1); z [...] linear light depth; inside [...]
+    bool, in the light's frustum."""
+    i0: jax.Array
+    j0: jax.Array
+    fu: jax.Array
+    fv: jax.Array
+    z: jax.Array
+    inside: jax.Array
+
+
+def texel_coords(light: View, size: int, points) -> TexelCoords:
+    """Where each world point (..., 3) falls in an S x S map: texel centres at (i+0.5)/S,
+    rows of the map are t (row 0 at t = 0)."""
+    nx, ny, z = project(light, points)
+    s = 0.5 * (nx + 1.0)
+    t = 0.5 * (ny + 1.0)
+    inside = (z > light.near) & (z < light.far) & (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
+    # Out-of-frustum points are answered with lit = 1 by the callers; clamp them first so
+    # that their (unused) taps stay finite and their gradients are exact zeros, not NaN.
+    s = jnp.where(inside, s, 0.5)
+    t = jnp.where(inside, t, 0.5)
+    u = s * size - 0.5
+    v = t * size - 0.5
+    i0 = jnp.floor(u)
+    j0 = jnp.floor(v)
+    return TexelCoords(i0.astype(jnp.int32), j0.astype(jnp.int32), u - i0, v - j0, z, inside)
+
+
+def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
+    """Look up the 4 texels around each world point (..., 3) (see `texel_coords`), lookups
+    clamped to the edge."""
+    size = shadow_map.shape[0]
+    i0, j0, fu, fv, z, inside = texel_coords(light, size, points)
+    ci = lambda i: jnp.clip(i, 0, size - 1)
+    ia, ib, ja, jb = ci(i0), ci(i0 + 1), ci(j0), ci(j0 + 1)
+    depths = jnp.stack([shadow_map[ja, ia], shadow_map[ja, ib],
+                        shadow_map[jb, ia], shadow_map[jb, ib]], -1)
+    weights = jnp.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], -1)
+    return Taps(weights, depths, z, inside)
+
+
+# Softness is clamped at this floor (scene units) inside the sigmoid. Below it the weight is
+# the hard test to float precision anyway (a depth margin is 0 or at least ~1e-7 of a scene
+# unit in float32), but d/d softness carries 1/softness^2, which overflows float32 below
+# ~5e-20 and turned the zero gradient of a saturated sigmoid into 0 * inf = NaN.
+SOFTNESS_FLOOR = 1e-12
+
+
+def soft_step(margin, softness):
+    """sigma(margin / softness), margin = z_i + bias - z (scene units); finite value and
+    gradient for every softness > 0 (see SOFTNESS_FLOOR)."""
+    return jax.nn.sigmoid(margin / jnp.maximum(softness, SOFTNESS_FLOOR))
+
+
+def soft_lit(taps: Taps, bias, softness):
+    """lit = sum_i b_i sigma((z_i + bias - z) / softness); 1 outside the frustum.
+
+    0.5 exactly where z = z_i + bias on every tap; the hard test as softness -> 0."""
+    lit = jnp.sum(taps.weights * soft_step(taps.depths + bias - taps.z[..., None], softness), -1)
+    return jnp.where(taps.inside, lit, 1.0)
+
+
+def hard_lit(taps: Taps, bias):
+    """The hard test z <= z_i + bias, bilinearly filtered (2x2 PCF); 1 outside."""
+    hit = (taps.z[..., None] <= taps.depths + bias).astype(taps.weights.dtype)
+    return jnp.where(taps.inside, jnp.sum(taps.weights * hit, -1), 1.0)

@@ -1,0 +1,160 @@
+"""Billboard splatting with soft particles and alpha-additive blending (thesis 4.2, 5.1).
+
+Each particle is a camera-facing square billboard; its footprint on screen is an
+axis-aligned square of side 2 r f / z pixels. It is drawn by scatter-adding a fixed B x B
+patch of pixels (B = `splat_bound`) around its projected centre: cost N B^2, never a dense
+pixels x particles product. Blending is SRC_ALPHA, ONE: a sum, so order does not matter.
+
+For a pixel, `q` is the billboard coordinate where the pixel-centre ray meets the
+billboard's plane (what GL's perspective-correct interpolation gives).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._camera import View, focal_px, to_view_space
+from ._types import DepthImage, PerParticle, Positions
+
+
+class FootprintError(ValueError):
+    """A particle's footprint does not fit the splat bound; the message says what to raise."""
+
+
+class Patches(NamedTuple):
+    """index [N, B, B] flat pixel index row*W + col, H*W where off-screen or culled;
+    world [N, B, B, 3] the fragment's world point w on the billboard; kernel [N, B, B] the
+    sprite kernel kappa(q) (0 outside the unit disc and for culled particles); depth [N]
+    view depth of each particle's plane (= the fragment view depth z_f)."""
+    index: jax.Array
+    world: jax.Array
+    kernel: jax.Array
+    depth: PerParticle
+
+
+def kernel(q2):
+    """kappa(q) = max(0, 1 - |q|^2)^2, from |q|^2; integral over the plane pi/3."""
+    return jnp.square(jnp.maximum(1.0 - q2, 0.0))
+
+
+KERNEL_INTEGRAL = np.pi / 3.0
+
+
+def footprint_px(view: View, height: int, pos: Positions, radius: PerParticle):
+    """Footprint diameter in pixels, 2 r f / z, per particle; 0 for particles outside
+    (near, far), which are not drawn."""
+    _, _, z = to_view_space(view, pos)
+    visible = (z > view.near) & (z < view.far)
+    zs = jnp.where(visible, z, 1.0)
+    return jnp.where(visible, 2.0 * radius * focal_px(view, height) / zs, 0.0)
+
+
+def required_bound(max_footprint: float) -> int:
+    """Smallest splat_bound B that holds a footprint of this diameter: the patch starts at
+    round(centre - B/2), so B must exceed the diameter by 2 pixels."""
+    return int(np.ceil(max_footprint - 1e-6)) + 2
+
+
+def check_footprint(view: View, height: int, bound: int, pos, radius, where: str = "",
+                    footprints=None):
+    """Raise FootprintError when some particle's footprint would not fit the B x B patch.
+    `footprints` (from `footprint_px`) may be passed when already computed."""
+    if footprints is None:
+        footprints = footprint_px(view, height, pos, radius)
+    fp = np.asarray(jax.device_get(footprints))
+    worst = float(fp.max()) if fp.size else 0.0
+    if worst > bound - 2:
+        n = int(np.sum(fp > bound - 2))
+        raise FootprintError(
+            f"{where}{n} particle(s) have a footprint of up to {worst:.1f} px, larger than "
+            f"[render] splat_bound = {bound} allows; raise splat_bound to at least "
+            f"{required_bound(worst)} (or shrink the particles / move the camera back)")
+
+
+def patches(view: View, width: int, height: int, bound: int, pos: Positions,
+            radius: PerParticle) -> Patches:
+    """The B x B pixel patch of every billboard. Assumes `check_footprint` passed."""
+    dtype = pos.dtype
+    xv, yv, z = to_view_space(view, pos)
+    visible = (z > view.near) & (z < view.far)
+    zs = jnp.where(visible, z, 1.0)
+    tx = view.tan_half_fov * view.aspect
+    ty = view.tan_half_fov
+    # continuous pixel coordinates of the centre: x to the right, y down, pixel (i, j)
+    # centred at (i + 0.5, j + 0.5)
+    cx = (xv / (zs * tx) + 1.0) * 0.5 * width
+    cy = (1.0 - yv / (zs * ty)) * 0.5 * height
+    col0 = jnp.floor(cx - bound / 2.0 + 0.5).astype(jnp.int32)
+    row0 = jnp.floor(cy - bound / 2.0 + 0.5).astype(jnp.int32)
+    k = jnp.arange(bound, dtype=jnp.int32)
+    cols = col0[:, None, None] + k[None, None, :]                     # [N, 1, B]
+    rows = row0[:, None, None] + k[None, :, None]                     # [N, B, 1]
+    # the pixel-centre ray eye + z d (dot(d, forward) = 1) meets the billboard's plane,
+    # which faces the camera, at view depth z: lateral offsets scale linearly with z
+    sx = ((cols.astype(dtype) + 0.5) / width * 2.0 - 1.0) * tx
+    sy = (1.0 - (rows.astype(dtype) + 0.5) / height * 2.0) * ty
+    zz = zs[:, None, None]
+    qx = (zz * sx - xv[:, None, None]) / radius[:, None, None]
+    qy = (zz * sy - yv[:, None, None]) / radius[:, None, None]
+    kap = kernel(qx * qx + qy * qy)
+    on = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height) & visible[:, None, None]
+    kap = jnp.where(on, kap, 0.0)
+    index = jnp.where(on, rows * width + cols, height * width)
+    world = (view.eye + zz[..., None] * (view.forward + sx[..., None] * view.right
+                                         + sy[..., None] * view.up))
+    return Patches(index, world, kap, zs)
+
+
+def soft_particle(scene_depth_at, frag_depth, fade_distance, p: float = 2.0):
+    """Lorach's contrast curve C((z_s - z_f) / delta, p): 0 where the fragment is behind the
+    opaque scene, rising smoothly to 1 over `fade_distance` in front of it."""
+    x = jnp.clip((scene_depth_at - frag_depth) / fade_distance, 0.0, 1.0)
+    lo = 0.5 * jnp.power(2.0 * x, p)
+    hi = 1.0 - 0.5 * jnp.power(2.0 * (1.0 - x), p)
+    return jnp.where(x <= 0.5, lo, hi)
+
+
+def coverage(pt: Patches, fade: PerParticle, scene_depth: DepthImage, fade_distance):
+    """alpha / density = kappa(q) f(a) phi per patch pixel [N, B, B]: everything of the
+    particle's alpha that does not depend on the fitted parameters."""
+    flat = scene_depth.reshape(-1)
+    zs = flat[jnp.minimum(pt.index, flat.shape[0] - 1)]
+    phi = soft_particle(zs, pt.depth[:, None, None], fade_distance)
+    return pt.kernel * fade[:, None, None] * phi
+
+
+def accumulate(values, index, width: int, height: int):
+    """Alpha-additive blend: scatter-add per-fragment values [N, B, B, C] (or [N, B, B])
+    into an [H, W, C] (or [H, W]) image; index H*W is dropped."""
+    tail = values.shape[3:]
+    flat = values.reshape((-1,) + tail)
+    out = jnp.zeros((height * width,) + tail, values.dtype)
+    out = out.at[index.reshape(-1)].add(flat, mode="drop")
+    return out.reshape((height, width) + tail)
+
+
+def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Positions,
+              radius: PerParticle, fade: PerParticle, depth: DepthImage, fade_distance,
+              weight=None):
+    """Sum over particles and fragments of kappa*f*phi [* weight(patches, slice)] as an
+    [H, W] image, one footprint class ((B, capacity), see `_buckets`) at a time, each with
+    its own patch size B. weight(pt, sl) -> [n, B, B] for the particles `sl` of a class."""
+    total = jnp.zeros((height, width), pos.dtype)
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(view, width, height, bound, pos[sl], radius[sl])
+        cov = coverage(pt, fade[sl], depth, fade_distance)
+        if weight is not None:
+            cov = cov * weight(pt, sl)
+        total = total + accumulate(cov, pt.index, width, height)
+        start += cap
+    return total
+
+
+splat_sum_jit = jax.jit(splat_sum, static_argnames=("width", "height", "buckets"))
+footprint_px_jit = jax.jit(footprint_px, static_argnames=("height",))

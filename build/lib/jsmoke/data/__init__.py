@@ -1,0 +1,1 @@
+"""The bundled scenes (scenes/*.toml) and meshes (meshes/), installed as `jsmoke.data`."""

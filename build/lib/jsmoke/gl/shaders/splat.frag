@@ -1,0 +1,43 @@
+#version 330 core
+// A billboard fragment (MODEL.md 4): sprite kernel, soft-particle fade against the opaque
+// view depth, life fade, external shadow; blended SRC_ALPHA, ONE into two float targets:
+// attachment 0 starts as the mesh colour (the final frame), attachment 1 at zero (the smoke
+// layer alone).
+
+#include "shadow_taps.glsl"
+
+in vec2 g_q;
+in vec3 g_world;
+flat in float g_depth;
+flat in float g_fade;
+flat in float g_lit;
+
+uniform sampler2D u_scene_depth;   // R32F opaque view depth, `far` where empty
+uniform float u_fade_distance;     // delta
+uniform float u_density;
+uniform float u_smoke_ambient;     // A_s
+uniform vec3 u_smoke_albedo;       // rho_s
+uniform vec3 u_light_intensity;    // I_L
+uniform int u_lit_mode;            // 0: lit = 1; 1: pixel (here, at w); 2: center (from the VS)
+uniform float u_bias;
+uniform float u_softness;
+
+layout(location = 0) out vec4 o_final;
+layout(location = 1) out vec4 o_smoke;
+
+void main() {
+    float q2 = g_q.x * g_q.x + g_q.y * g_q.y;
+    float k = max(1.0 - q2, 0.0);
+    float kappa = k * k;
+    // the opaque scene's depth at this pixel: same window coordinates, same texel
+    float z_s = texelFetch(u_scene_depth, ivec2(gl_FragCoord.xy), 0).r;
+    float x = clamp((z_s - g_depth) / u_fade_distance, 0.0, 1.0);
+    float lo = 2.0 * x;
+    float hi = 2.0 * (1.0 - x);
+    float phi = x <= 0.5 ? 0.5 * (lo * lo) : 1.0 - 0.5 * (hi * hi);   // Lorach's C(x, 2)
+    float alpha = u_density * kappa * g_fade * phi;
+    float lit = u_lit_mode == 1 ? soft_lit(shadow_taps(g_world), u_bias, u_softness) : g_lit;
+    vec3 c = u_smoke_albedo * (u_smoke_ambient + u_light_intensity * lit);
+    o_final = vec4(c, alpha);
+    o_smoke = vec4(c, alpha);
+}

@@ -1,0 +1,35 @@
+"""Compiled executables of the fit, kept per shapes and statics.
+
+`jax.jit` keeps its own cache, but does not say whether a call compiled or how long that
+took; a fit reports its compile time apart from its solve time, so it compiles explicitly
+(`lower(...).compile()`) and keeps the executables here.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+
+COMPILED: dict = {}
+COMPILED_MAX = 32   # executables kept (each holds a compiled scene); oldest dropped first
+
+
+def _shape_key(tree):
+    leaves, treedef = jax.tree.flatten(tree)
+    return treedef, tuple((tuple(x.shape), str(x.dtype)) for x in leaves)
+
+
+def compiled(kind: str, fun, args, static: dict):
+    """A compiled executable for `fun(*args, **static)`, built once per shapes and statics.
+    Returns (compiled, seconds spent compiling now: 0.0 when it came from the cache)."""
+    key = (kind, _shape_key(args), tuple(sorted(static.items())))
+    hit = COMPILED.get(key)
+    if hit is not None:
+        return hit, 0.0
+    t0 = time.perf_counter()
+    exe = jax.jit(lambda *a: fun(*a, **static)).lower(*args).compile()
+    while len(COMPILED) >= COMPILED_MAX:
+        COMPILED.pop(next(iter(COMPILED)))
+    COMPILED[key] = exe
+    return exe, time.perf_counter() - t0

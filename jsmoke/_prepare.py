@@ -1,0 +1,211 @@
+"""`prepare`: everything about a scene's frames that the fitted parameters do not change,
+computed once, as a list of stages.
+
+scene -> host inputs (`_setup`) -> particles, shadow maps, G-buffers, mesh layer, footprint
+classes, smoke coverage, fragment cache -> `Prepared` (stacked `FrameData`). A new pass is
+a new stage module and one line here (see docs/ARCHITECTURE.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _cache, _fragcache
+from . import _particles as particles
+from ._buckets import assign_buckets, bucketed
+from ._frame import (
+    FrameData,
+    Layout,
+    Prepared,
+    RenderConfig,
+    SmokeFrame,
+    render_config,
+    resolve_layout,
+)
+from ._mesh import SceneMesh, load_meshes
+from ._raster import rasterize_jit, shadow_map_jit, tile_budget, tile_counts
+from ._scene import Scene, SceneError
+from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
+from ._shading import mesh_layer
+from ._splat import check_footprint, footprint_px_jit, splat_sum_jit
+
+_mesh_layer_jit = jax.jit(mesh_layer, static_argnames=("width", "height"))
+
+
+@partial(jax.jit, static_argnums=2)
+def _radius_fade(states, consts, smoke):
+    """Billboard half-size and life fade [F, N] of the stacked states, from their ages."""
+    ages = jax.vmap(particles.age, in_axes=(0, None))(states, consts)
+    return particles.radius_and_fade(ages, smoke)
+
+
+# --- the stages ------------------------------------------------------------------------------
+
+def simulate_smoke(scene: Scene, nframes: int):
+    """Particle positions [F, N, 3], radii [F, N] and fades [F, N] at each frame's step (one
+    simulation for all frames), or None without smoke."""
+    if scene.smoke is None:
+        return None
+    sm, r = scene.smoke, scene.render
+    consts = particles.make_consts(sm, r.dt)
+    noise = draw_noise(sm, r, nframes) if frame_steps(r, nframes)[-1] > 0 else \
+        np.zeros((0, sm.count, 3), np.float32)
+    st = particles.simulate_jit(consts, noise, warmup=r.warmup_steps,
+                                steps_per_frame=r.steps_per_frame, frames=nframes)
+    radius, fade = _radius_fade(st, consts, sm)
+    return st.pos, radius, fade
+
+
+def shadow_maps(scene: Scene, mesh: SceneMesh, light_views: list, cfg: RenderConfig) -> list:
+    """One [S, S] linear-depth shadow map per frame (computed once when the light is still),
+    or Nones when nothing casts a shadow (the pass is not built)."""
+    n = len(light_views)
+    if not cfg.has_shadow:
+        return [None] * n
+    lay = cfg.layout
+    occ = jnp.asarray(mesh.triangles[mesh.casts_shadow])
+    size = scene.light.shadow_map_size
+    uniq = [0] if scene.light.orbit is None else list(range(n))
+    budget = tile_budget(*(tile_counts(light_views[f], occ, size, size, bottom_up=True,
+                                       tile=lay.raster_tile) for f in uniq),
+                         pairs=lay.raster_pair_slots)
+    maps = {f: shadow_map_jit(light_views[f], occ, size, max_per_tile=budget,
+                              tile=lay.raster_tile, chunk=lay.raster_chunk) for f in uniq}
+    return [maps[f if f in maps else 0] for f in range(n)]
+
+
+def gbuffers(mesh: SceneMesh | None, cams: dict, cfg: RenderConfig) -> dict:
+    """The camera G-buffer (`_raster.Fragments`) of each view, {} without a mesh."""
+    if mesh is None:
+        return {}
+    lay = cfg.layout
+    tris = jnp.asarray(mesh.triangles)
+    out = {}
+    for v, cv in cams.items():
+        budget = tile_budget(tile_counts(cv, tris, cfg.width, cfg.height, tile=lay.raster_tile),
+                             pairs=lay.raster_pair_slots)
+        out[v] = rasterize_jit(cv, tris, width=cfg.width, height=cfg.height,
+                               max_per_tile=budget, tile=lay.raster_tile, chunk=lay.raster_chunk)
+    return out
+
+
+def footprint_classes(scene: Scene, smoke, cams: dict, pairs: list):
+    """(buckets, classes [K, N]) for the K (frame, view) items; raises FootprintError when a
+    particle's footprint exceeds the splat bound."""
+    r = scene.render
+    fps = []
+    for f, v in pairs:
+        fp = footprint_px_jit(cams[v], r.height, smoke[0][f], smoke[1][f])
+        check_footprint(cams[v], r.height, r.splat_bound, None, None, footprints=fp,
+                        where=f"{scene.path}: frame {f}, camera {v}: ")
+        fps.append(np.asarray(fp))
+    return assign_buckets(np.stack(fps), r.splat_bound)
+
+
+def _mesh_arrays(mesh: SceneMesh) -> dict:
+    return {k: jnp.asarray(getattr(mesh, k)) for k in
+            ("triangles", "normals", "albedo", "specular", "shininess", "rim", "scao_x")}
+
+
+def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_views, maps,
+                pairs) -> list[FrameData]:
+    """One FrameData per (frame, view): the mesh layer and the smoke's coverage."""
+    r = scene.render
+    marr = _mesh_arrays(mesh) if mesh is not None else None
+    intensity = jnp.asarray(scene.light.intensity, jnp.float32)
+    items = []
+    for k, (f, v) in enumerate(pairs):
+        cv = cams[v]
+        layer = None
+        if mesh is not None:
+            layer = _mesh_layer_jit(cv, r.width, r.height, gbuf[v], marr,
+                                    jnp.asarray(light_pos[f], jnp.float32), intensity,
+                                    light_views[f], maps[f], cfg.bias, cfg.background)
+        sm = None
+        if smoke is not None:
+            pos, rad, fade, order = bucketed(*(a[f] for a in smoke), classes[k], cfg.buckets,
+                                             cv.eye)
+            depth = layer.depth if layer is not None else \
+                jnp.full((r.height, r.width), cv.far, jnp.float32)
+            cov = splat_sum_jit(cv, r.width, r.height, cfg.buckets, pos, rad, fade, depth,
+                                cfg.soft_fade_distance)
+            sm = SmokeFrame(pos, rad, fade, order, cov)
+        items.append(FrameData(cv, light_views[f], intensity, layer, maps[f], sm))
+    return items
+
+
+def fragment_args(fr: FrameData, cfg: RenderConfig) -> tuple:
+    """The arguments of `_fragcache.count` / `build` for one prepared item."""
+    return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
+            cfg.buckets, fr.smoke.pos, fr.smoke.radius, fr.smoke.fade, fr.mesh.depth,
+            cfg.soft_fade_distance, cfg.shadow_mode)
+
+
+def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
+    """Attach the fragment cache to every item when its estimate fits the budget (MB, or
+    "auto"); returns (items, cfg) with cfg.cached telling which happened."""
+    if not (cfg.has_shadow and cfg.has_smoke):
+        return items, cfg
+    args = lambda fr: fragment_args(fr, cfg)
+    per_pixel = [np.asarray(_fragcache.count_jit(*args(fr))) for fr in items]
+    capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
+    slab = None
+    nbytes = capacity * _fragcache.bytes_per_fragment(cfg.shadow_mode)
+    if cfg.shadow_mode == "pixel" and cfg.layout.lit_sum == "slabs":
+        slab = _fragcache.slab_size(per_pixel)   # (L, S)
+        nbytes = _fragcache.slab_bytes(*slab)
+    if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
+        return items, cfg
+    out = []
+    for fr in items:
+        cache, lit_outside = _fragcache.build_jit(*args(fr), capacity=capacity, slab=slab)
+        out.append(fr._replace(smoke=fr.smoke._replace(cache=cache, lit_outside=lit_outside)))
+    return out, replace(cfg, cached=True)
+
+
+# --- the entry point ---------------------------------------------------------------------------
+
+def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
+            mesh: SceneMesh | None = None, layout: Layout | None = None) -> Prepared:
+    """Compute, once, everything that the fitted parameters do not change.
+
+    frames: number of frames (default scene.render.frames); views: camera indices (default
+    all cameras of the scene); mesh: the scene's meshes if already loaded; layout: the
+    execution layout (default `resolve_layout()` for JAX's default backend). Raises
+    SceneError / FootprintError on unusable input."""
+    _cache.enable()
+    r = scene.render
+    nframes = r.frames if frames is None else int(frames)
+    if nframes < 1:
+        raise SceneError(f"{scene.path}: frames must be >= 1")
+    views = tuple(range(len(scene.cameras))) if views is None else tuple(views)
+    if mesh is None:
+        mesh = load_meshes(scene.meshes, r.scao_mode, scene.path)
+    cfg = render_config(scene, mesh, resolve_layout() if layout is None else layout)
+    steps = tuple(int(n) for n in frame_steps(r, nframes))
+    pairs = [(f, v) for f in range(nframes) for v in views]
+
+    light_pos = np.stack([light_position(scene, n) for n in steps])
+    still = scene.light.orbit is None
+    light_views = [light_view(scene, light_pos[0 if still else f]) for f in range(nframes)]
+    cams = {v: camera_view(scene, v) for v in views}
+
+    smoke = simulate_smoke(scene, nframes)
+    maps = shadow_maps(scene, mesh, light_views, cfg)
+    gbuf = gbuffers(mesh, cams, cfg)
+    classes = None
+    if smoke is not None:
+        buckets, classes = footprint_classes(scene, smoke, cams, pairs)
+        cfg = replace(cfg, buckets=buckets)
+    items = frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_views,
+                        maps, pairs)
+    items, cfg = with_fragment_cache(items, cfg, r.fragment_cache_mb)
+
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+    return Prepared(scene, cfg, stacked, tuple(f for f, _ in pairs), tuple(v for _, v in pairs),
+                    mesh, steps, light_pos)

@@ -1,0 +1,60 @@
+"""`jsmoke bench`: speed against accuracy on this machine (sweeps, CSV, charts)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ._common import UserError
+
+
+def add_parser(sub):
+    b = sub.add_parser("bench", help="speed against accuracy: sweeps, charts, a summary")
+    b.add_argument("--out", default="bench-out", help="folder for CSV, charts and summary")
+    b.add_argument("--quick", action="store_true", help="tiny settings (a smoke test)")
+    b.add_argument("--repeats", type=int, default=10)
+    b.add_argument("--no-gl", action="store_true", help="skip the GL back end")
+    b.add_argument("--no-solvers", action="store_true", help="skip the per-solver fit chart")
+    b.add_argument("--knobs", default=None, metavar="K1,K2",
+                   help="sweep only these knobs, in this order (particles, size, shadow_map, "
+                        "bound_scale, shadow_mode, scao_mode; base: none); the base row "
+                        "always")
+    b.set_defaults(func=cmd_bench)
+    return b
+
+
+def cmd_bench(args) -> int:
+    from dataclasses import asdict
+
+    import jax
+
+    from .. import _bench as B
+
+    out = Path(args.out)
+    gpu = jax.default_backend() == "gpu"
+    tag = "gpu" if gpu else "cpu"
+    knobs = tuple(k for k in args.knobs.split(",") if k) if args.knobs else None
+    known = [k for k, _ in B.sweeps(gpu, args.quick)[1] if k != "base"]
+    unknown = [k for k in knobs or () if k not in known + ["base"]]
+    if unknown:
+        raise UserError(f"--knobs: unknown {', '.join(unknown)} (known: {', '.join(known)})")
+    print(f"bench on {jax.devices()[0].device_kind} ({tag}); writing {out}/")
+    # the two quick measurements first, so that a sweep cut short still leaves them
+    raster = B.bench_raster(size=128 if args.quick else 512, repeats=args.repeats)
+    print(f"G-buffer + shadow map: {raster}")
+    over = ["render.width=64", "render.height=64", "smoke.per_slot=16",
+            "render.splat_bound=24"] if args.quick else \
+        (["render.width=512", "render.height=512", "smoke.per_slot=7282",
+          "render.splat_bound=96"] if gpu else [])
+    fit = B.fit_seconds(None, over)
+    print(f"fit: {fit}")
+    rows = B.run_sweep(out, gpu=gpu, quick=args.quick, repeats=args.repeats,
+                       with_gl=not args.no_gl, knobs=knobs)
+    if not args.no_solvers:
+        B.run_solvers(out, None, over if args.quick else ["render.width=96", "render.height=96",
+                      "smoke.per_slot=24", "render.splat_bound=24"], tag=tag)
+    base = next(asdict(r) for r in rows if r.knob == "base")
+    (out / f"summary_{tag}.json").write_text(json.dumps(
+        dict(device=rows[0].device, raster=raster, fit=fit, base=base), indent=2))
+    print(f"wrote {out}/bench_{tag}.csv, bench_{tag}.png and summary_{tag}.json")
+    return 0

@@ -1,0 +1,113 @@
+"""`jsmoke render`: frames of a scene, by the JAX path or the GL reference."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._common import add_scene_args, load
+
+
+def add_parser(sub):
+    r = sub.add_parser("render", help="render frames of a scene")
+    add_scene_args(r)
+    r.add_argument("-o", "--output", default=None,
+                   help="output .png (one frame) or .gif/.mp4 (animation)")
+    r.add_argument("--raw", default=None, metavar="OUT.npy",
+                   help="also write the float linear-RGB frame(s), (H,W,3) or (F,H,W,3)")
+    r.add_argument("--backend", choices=("jax", "gl"), default="jax")
+    r.add_argument("-v", "--verbose", action="store_true",
+                   help="print the execution layout the JAX path resolved for this device")
+    r.set_defaults(func=cmd_render)
+    return r
+
+
+def cmd_render(args) -> int:
+    from tqdm import tqdm
+
+    from .._io import check_writable, write_frames, write_raw
+    from .._params import Params
+
+    scene, frames = load(args)
+    out = Path(args.output) if args.output else Path("jsmoke.png" if frames == 1 else "jsmoke.gif")
+    check_writable(out, frames)
+    if args.raw:
+        check_writable(args.raw, frames, kinds=(".npy",))
+    params = Params.from_scene(scene)
+    imgs, stats = render_frames(scene, params, frames, args.backend, progress=tqdm)
+    if args.verbose and "layout" in stats:
+        print(stats["layout"])
+    write_frames(out, imgs, fps=1.0 / (scene.render.dt * scene.render.steps_per_frame))
+    if args.raw:
+        write_raw(args.raw, imgs[0] if frames == 1 else imgs)
+    r = scene.render
+    print(f"{args.backend}: {frames} frame(s) at {r.width}x{r.height}, "
+          f"{scene.smoke.count if scene.smoke else 0} particles; prepare {stats['prepare']:.2f} s, "
+          f"compile {stats['compile']:.2f} s, per frame {1e3 * stats['per_frame']:.1f} ms "
+          f"(median of {stats['timed']}"
+          + (f" batches on {stats['devices']} devices" if stats.get("devices", 1) > 1 else "")
+          + f"); wrote {out}" + (f" and {args.raw}" if args.raw else ""))
+    return 0
+
+
+def render_frames(scene, params, frames: int, backend: str = "jax", progress=None):
+    """Render `frames` frames of camera 0; returns ([F, H, W, 3] float32, timing dict).
+    With several JAX devices the frames are split across them and rendered in batches of
+    one frame per device; per_frame is then a batch's time / its frames (see _sharding)."""
+    if backend == "gl":
+        from ..gl import GLRenderer
+        t0 = time.perf_counter()
+        with GLRenderer() as gl:
+            t1 = time.perf_counter()
+            # the first draw makes llvmpipe (or the driver) compile the shaders: time the
+            # second run, whole (upload, particle steps, passes, readback) over its frames
+            gl.render_scene(scene, params, frames=frames, views=(0,))
+            t2 = time.perf_counter()
+            res = gl.render_scene(scene, params, frames=frames, views=(0,))
+            t3 = time.perf_counter()
+        return res.frames, {"prepare": t1 - t0, "compile": (t2 - t1) - (t3 - t2),
+                            "per_frame": (t3 - t2) / frames, "timed": frames}
+    import jax
+
+    from .._prepare import prepare
+    from .._render import render_jit
+    from .._sharding import frame_devices, render_batched
+
+    t0 = time.perf_counter()
+    prep = prepare(scene, frames=frames, views=(0,))
+    jax.block_until_ready(prep.frames)
+    t1 = time.perf_counter()
+    layout = prep.cfg.layout.describe()
+    devices = frame_devices(None, frames)
+    if len(devices) > 1:
+        imgs, t_compile, times = render_batched(params, prep.frames, prep.cfg, devices, progress)
+        return imgs, {"prepare": t1 - t0, "compile": t_compile,
+                      "per_frame": float(np.median(times)), "timed": len(times),
+                      "devices": len(devices), "layout": layout}
+    first = prep.frame(0)
+    img = render_jit(params, first, prep.cfg)
+    img.block_until_ready()
+    t2 = time.perf_counter()
+    out = []
+    times = []
+    it = range(frames)
+    if progress is not None and frames > 1:
+        it = progress(it, desc="render", unit="frame")
+    for k in it:
+        fr = prep.frame(k)
+        ta = time.perf_counter()
+        im = render_jit(params, fr, prep.cfg)
+        im.block_until_ready()
+        times.append(time.perf_counter() - ta)
+        out.append(np.asarray(im))
+    if frames == 1:  # a few more runs, so that the figure is a steady-state median
+        times = []
+        for _ in range(5):
+            ta = time.perf_counter()
+            render_jit(params, first, prep.cfg).block_until_ready()
+            times.append(time.perf_counter() - ta)
+    return np.stack(out), {"prepare": t1 - t0, "compile": t2 - t1,
+                           "per_frame": float(np.median(times)), "timed": len(times),
+                           "layout": layout}
