@@ -2,9 +2,11 @@
 values worked out by hand, round trips through real files, the target rules (encoding,
 alpha, clipped pixels) and their one-line errors."""
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from jsmoke import _io
 from jsmoke._color import (
     ColorSettings,
     aces,
@@ -15,6 +17,14 @@ from jsmoke._color import (
     srgb_to_linear,
     to_8bit,
 )
+from jsmoke._io import OutputError, save_image, write_frames
+
+
+def one_line_error(exc_info, path):
+    msg = str(exc_info.value)
+    assert "\n" not in msg and str(path) in msg, msg
+    return msg
+
 
 # --- curves --------------------------------------------------------------------------------
 
@@ -79,3 +89,55 @@ def test_color_settings_validation(kwargs, needle):
     with pytest.raises(ValueError) as e:
         ColorSettings(**kwargs)
     assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+# --- writing -------------------------------------------------------------------------------
+
+def test_write_frames_without_color_is_byte_identical_to_linear_8bit(tmp_path):
+    """color=None must keep what jsmoke wrote before: round(255 * sat(C)), no encoding."""
+    rng = np.random.default_rng(3)
+    img = rng.uniform(-0.2, 1.3, (9, 14, 3)).astype(np.float32)
+    write_frames(tmp_path / "new.png", img)
+    before = np.round(255.0 * np.clip(img.astype(np.float64), 0.0, 1.0)).astype(np.uint8)
+    iio.imwrite(tmp_path / "before.png", before)
+    assert (tmp_path / "new.png").read_bytes() == (tmp_path / "before.png").read_bytes()
+    # linear encoding with the clip tone map is the same thing, spelled as settings
+    write_frames(tmp_path / "lin.png", img, color=ColorSettings(encoding="linear"))
+    assert (tmp_path / "lin.png").read_bytes() == (tmp_path / "before.png").read_bytes()
+
+
+def test_write_frames_srgb_code_values(tmp_path):
+    # linear 0.5 -> 0.735357 -> 188; 0.2 -> 0.484529 -> 124; 0 -> 0; 2 (clip) -> 255
+    img = np.float32([[[0.5, 0.2, 0.0], [2.0, 0.5, 0.2]]])
+    write_frames(tmp_path / "a.png", img, color=ColorSettings())
+    np.testing.assert_array_equal(iio.imread(tmp_path / "a.png"),
+                                  [[[188, 124, 0], [255, 188, 124]]])
+
+
+def test_write_frames_refuses_what_it_cannot_write(tmp_path):
+    img = np.zeros((4, 5, 3), np.float32)
+    for frames, name, needle in [
+        (np.zeros((4, 5, 4)), "a.png", "must be (H, W, 3) or (F, H, W, 3)"),
+        (np.zeros((2, 4, 5, 3)), "a.png", "2 frames need an animation"),
+        (img, "a.bmp", "unsupported output type .bmp"),
+    ]:
+        with pytest.raises(OutputError) as e:
+            write_frames(tmp_path / name, frames)
+        assert needle in one_line_error(e, tmp_path / name)
+    with pytest.raises(OutputError, match="an image must be"):
+        save_image(tmp_path / "b.png", img[None])
+    with pytest.raises(OutputError, match="unsupported image type .gif"):
+        save_image(tmp_path / "b.gif", img)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_atomic_write_alias_and_no_partial_file(tmp_path):
+    assert _io._atomic is _io.atomic_write
+
+    def half_written(tmp):
+        open(tmp, "w").write("partial")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        _io.atomic_write(tmp_path / "a.png", half_written)
+    assert list(tmp_path.iterdir()) == []
