@@ -90,10 +90,21 @@ def _to_params(u, scale, fit_index: tuple) -> Params:
     return Params(*(p[i] for i in range(len(PARAM_NAMES))))
 
 
-def _residual(u, scale, targets, frames, cfg: RenderConfig, fit_index: tuple):
+def _residual(u, scale, targets, frames, cfg: RenderConfig, fit_index: tuple,
+              clip: bool = False):
+    """sqrt(w) * (render - target), flattened. targets: (images [K, H, W, 3], sqrt of the
+    per-pixel weights [K, H, W] or None); clip: the model is clipped to [0, 1] first, as an
+    8-bit target was when it was written."""
+    t, sw = targets
     if isinstance(frames, _sharding.ShardedFrames):  # several devices: see _sharding
-        return _sharding.sharded_residual(_to_params(u, scale, fit_index), targets, frames, cfg)
-    return (render_stack(_to_params(u, scale, fit_index), frames, cfg) - targets).reshape(-1)
+        return _sharding.sharded_residual(_to_params(u, scale, fit_index), t, frames, cfg)
+    img = render_stack(_to_params(u, scale, fit_index), frames, cfg)
+    if clip:
+        img = jnp.clip(img, 0.0, 1.0)
+    r = img - t
+    if sw is not None:
+        r = sw[..., None] * r
+    return r.reshape(-1)
 
 
 # --- the compiled solve --------------------------------------------------------------------
@@ -134,7 +145,7 @@ def _state_loss(state, lsq: bool):
 
 
 def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name, rtol, atol,
-           capacity):
+           capacity, clip):
     """The whole solve, traced once: returns (u, num_steps, result index, losses [C+1],
     step sizes [C+1], u after each step [C+1, n]); entry 0 is the start, NaN past num_steps.
     max_steps is traced (<= capacity, the static length of the history)."""
@@ -144,7 +155,7 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
     args = (scale, targets, frames)
 
     def residual(u, a):
-        return _residual(u, *a, cfg, fit_index)
+        return _residual(u, *a, cfg, fit_index, clip)
 
     if lsq:
         fn = lambda u, a: (residual(u, a), None)
@@ -199,14 +210,14 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
     return u, k, res, losses, sizes, path
 
 
-def _jacobian(u, scale, targets, frames, *, cfg, fit_index):
+def _jacobian(u, scale, targets, frames, *, cfg, fit_index, clip):
     """Scaled Jacobian dr/du at u: column norms, singular values and right singular vectors,
     the share of the loss that one Gauss-Newton step would remove, and that step [n] over
     the constrained directions (singular values >= SINGULAR_RTOL of the largest)."""
     TRACE_COUNT["jacobian"] += 1
 
     def f(v):
-        r = _residual(v, scale, targets, frames, cfg, fit_index)
+        r = _residual(v, scale, targets, frames, cfg, fit_index, clip)
         return r, r
 
     jac, r = jax.jacfwd(f, has_aux=True)(u)
@@ -234,11 +245,27 @@ def _check_targets(prepared: Prepared, targets) -> np.ndarray:
     return t
 
 
+def _check_weights(prepared: Prepared, weights) -> np.ndarray:
+    w = np.asarray(weights, np.float32)
+    cfg = prepared.cfg
+    want = (prepared.count, cfg.height, cfg.width)
+    if w.ndim == 2 and prepared.count == 1:
+        w = w[None]
+    if w.shape != want:
+        raise FitError(f"weights: expected shape {want}, got {tuple(w.shape)}")
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise FitError("weights must be finite and >= 0")
+    if not np.any(w > 0):
+        raise FitError("weights: every pixel has weight 0")
+    return w
+
+
 def fit(prepared: Prepared, targets, names: tuple | list | None = None,
         init: dict | None = None, truth: dict | None = None, *, solver: str = "lm",
         max_steps: int = 50, rtol: float = 1e-5, atol: float = 1e-4,
         progress: Callable[[int, float, float], None] | None = None,
-        auto_freeze: bool = False, devices=None) -> FitResult:
+        auto_freeze: bool = False, devices=None, weights=None,
+        clip_model: bool = False) -> FitResult:
     """Fit the parameters `names` of a prepared scene to `targets` [K, H, W, 3] linear RGB
     (K = prepared.count, frames x views in prepared order).
 
@@ -250,7 +277,11 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     with the parameters found unidentifiable frozen at their initial values (the report
     says which). devices: None for all of jax.devices(), an int n for the first n, or a list
     of jax devices; the K items are split across them (at most K of them; see _sharding).
-    With one device there is no mesh: the single-device fit, unchanged."""
+    With one device there is no mesh: the single-device fit, unchanged. weights: per-pixel
+    weights [K, H, W] (>= 0) on the squared residual, e.g. a target's alpha with its clipped
+    pixels at 0 (`jsmoke._io.residual_weights`); clip_model: compare the model clipped to
+    [0, 1], as an 8-bit target was clipped when it was written (`jsmoke._io.model_clip`).
+    Both need a single device."""
     _cache.enable()
     if solver not in SOLVERS:
         raise FitError(f"unknown solver {solver!r} (known: {', '.join(SOLVERS)})")
@@ -265,9 +296,13 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
             raise FitError(f"init: cannot fit {n} from 0 (it is solved for as a factor of its "
                            "start); give a positive start")
     t = _check_targets(prepared, targets)
+    w = None if weights is None else _check_weights(prepared, weights)
 
     devs = _sharding.frame_devices(devices, prepared.count)
+    if len(devs) > 1 and (w is not None or clip_model):
+        raise FitError("weights and clip_model need a single device (devices=1)")
     sharded = _sharding.shard_frames(prepared.frames, devs) if len(devs) > 1 else None
+    t = (t, w, bool(clip_model))
     res = _fit_once(prepared, t, names, start, truth, solver, int(max_steps), rtol, atol,
                     progress, sharded)
     if not auto_freeze:
@@ -345,8 +380,15 @@ FREEZE_LOSS_ATOL = 1e-7
 
 
 def _loss_at(prepared, targets, params: dict) -> float:
+    """The fit's loss at `params`, on the host: targets as `_fit_once` takes them."""
     from ._render import render_params
-    r = render_params(prepared, params).astype(np.float64) - targets
+    t, weights, clip = targets
+    img = render_params(prepared, params).astype(np.float64)
+    if clip:
+        img = np.clip(img, 0.0, 1.0)
+    r = img - t
+    if weights is not None:
+        r = r * np.sqrt(weights)[..., None]
     return 0.5 * float(np.sum(r * r))
 
 
@@ -390,16 +432,19 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     frozen = tuple(n for n in PARAM_NAMES if n not in names)
     scale = jnp.asarray([start[k] for k in PARAM_NAMES], jnp.float32)
     u0 = jnp.zeros((len(names),), jnp.float32)
-    tj = jnp.asarray(targets)
+    images, weights, clip = targets
+    tj = (jnp.asarray(images), None if weights is None else jnp.sqrt(jnp.asarray(weights)))
     frames = prepared.frames
     if sharded is not None:
-        tj, frames = _sharding.shard_targets(targets, sharded), sharded
+        tj, frames = (_sharding.shard_targets(images, sharded), None), sharded
         scale, u0 = _sharding.replicate((scale, u0), sharded)
+    # residuals that count: 3 a pixel of non-zero weight
+    num_residuals = int(images.size if weights is None else 3 * np.count_nonzero(weights))
     # the history's length is static: round it up so that most max_steps share one compile
     capacity = max(64, 1 << (max_steps - 1).bit_length())
     args = (u0, scale, tj, frames, jnp.asarray(max_steps, jnp.int32))
     static = dict(cfg=cfg, fit_index=fit_index, solver_name=solver, rtol=float(rtol),
-                  atol=float(atol), capacity=capacity)
+                  atol=float(atol), capacity=capacity, clip=clip)
     solve, t_compile = compiled("solve", _solve, args, static)
 
     _progress_sink[0] = progress
@@ -453,10 +498,10 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     if failure is None or result != "nonfinite":
         jac_args = (jnp.asarray(u, jnp.float32), scale, tj, frames)
         jac, t_jac = compiled("jacobian", _jacobian, jac_args,
-                               dict(cfg=cfg, fit_index=fit_index))
+                               dict(cfg=cfg, fit_index=fit_index, clip=clip))
         t_compile += t_jac
         cols, s, vt, decrease, gn_step = jac(*jac_args)
-        ident = identifiability(cols, s, vt, names, loss_final, int(np.asarray(targets).size))
+        ident = identifiability(cols, s, vt, names, loss_final, num_residuals)
         ident["gauss_newton_decrease"] = float(decrease)
         gn_step = np.abs(np.asarray(gn_step, np.float64))
         ident["gauss_newton_step"] = {n: float(v) for n, v in zip(names, gn_step)}
@@ -474,5 +519,5 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         seconds_compile=t_compile, seconds_solve=t_solve,
         history=[float(x) for x in losses], step_sizes=[float(x) for x in sizes],
         trajectory=trajectory,
-        identifiability=ident, max_steps=max_steps, num_residuals=int(np.asarray(targets).size),
+        identifiability=ident, max_steps=max_steps, num_residuals=num_residuals,
         extra={} if sharded is None else {"devices": sharded.num_devices})
