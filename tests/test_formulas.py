@@ -368,7 +368,7 @@ def test_shadow_taps_indices_and_weights_off_centre(x64):
     Depths read at (row, column) = (4, 1), (4, 2), (5, 1), (5, 2) of the distinct map:
     3.152, 3.252, 3.165, 3.265."""
     taps = shadow_taps(_light_view(), jnp.asarray(DISTINCT),
-                               jnp.asarray(_at(0.3, 0.62, 4.2)))
+                       jnp.asarray(_at(0.3, 0.62, 4.2)))
     close64(taps.weights, [0.054, 0.486, 0.046, 0.414])
     close64(taps.depths, [3.152, 3.252, 3.165, 3.265])
     cols, rows, w, _ = ref.bilinear_taps(0.3, 0.62, S)
@@ -411,11 +411,11 @@ def test_soft_step_margins_both_signs(x64):
     np.testing.assert_allclose(want[:2], [0.6713475, 0.3944675], atol=1e-7)
 
 
-def _taps_map():
+def _taps_map(margins=(0.05, -0.03, 0.11, -0.08)):
     """The distinct map with the 2x2 block around (s, t) = (0.3, 0.62) replaced by depths
-    chosen so that z_i + bias - z = +0.05, -0.03, +0.11, -0.08 for z = 4.2, bias = 0.02."""
+    chosen so that z_i + bias - z = margins for z = 4.2, bias = 0.02."""
     m = DISTINCT.copy()
-    m[4, 1], m[4, 2], m[5, 1], m[5, 2] = (4.2 - 0.02 + d for d in (0.05, -0.03, 0.11, -0.08))
+    m[4, 1], m[4, 2], m[5, 1], m[5, 2] = (4.2 - 0.02 + d for d in margins)
     return m
 
 
@@ -423,7 +423,7 @@ def test_soft_lit_unequal_weights_and_margins(x64):
     """MODEL.md §4 lit(w) = Σ b_i σ((z_i + bias - z_w)/softness) with b = (0.054, 0.486,
     0.046, 0.414) and margins (+0.05, -0.03, +0.11, -0.08), softness 0.07."""
     taps = shadow_taps(_light_view(), jnp.asarray(_taps_map()),
-                               jnp.asarray(_at(0.3, 0.62, 4.2)))
+                       jnp.asarray(_at(0.3, 0.62, 4.2)))
     sig = [1 / (1 + math.exp(-d / 0.07)) for d in (0.05, -0.03, 0.11, -0.08)]
     want = sum(b * s for b, s in zip((0.054, 0.486, 0.046, 0.414), sig))
     close64(_shadow.soft_lit(taps, 0.02, 0.07), want)
@@ -434,11 +434,15 @@ def test_soft_lit_unequal_weights_and_margins(x64):
 
 def test_hard_lit_pcf_unequal_weights(x64):
     """MODEL.md §3 mesh shadow factor s: 2x2 PCF of the hard test z <= z_i + bias. Margins
-    (+0.05, -0.03, +0.11, -0.08) pass, fail, pass, fail: s = 0.054 + 0.046 = 0.1 (transposed
-    weights would give 0.054 + 0.486 = 0.54)."""
-    taps = shadow_taps(_light_view(), jnp.asarray(_taps_map()),
-                               jnp.asarray(_at(0.3, 0.62, 4.2)))
+    z_i + bias - z = (+0.01, -0.03, +0.11, -0.08) pass, fail, pass, fail: s = 0.054 + 0.046
+    = 0.1 (transposed weights would give 0.054 + 0.486 = 0.54; the test without the bias,
+    where the first tap fails, 0.046)."""
+    margins = (0.01, -0.03, 0.11, -0.08)
+    depth_map = _taps_map(margins)
+    taps = shadow_taps(_light_view(), jnp.asarray(depth_map), jnp.asarray(_at(0.3, 0.62, 4.2)))
     close64(_shadow.hard_lit(taps, 0.02), 0.1)
+    cols, rows, w, _ = ref.bilinear_taps(0.3, 0.62, S)
+    close64(_shadow.hard_lit(taps, 0.02), ref.hard_lit(depth_map[rows, cols], w, 4.2, 0.02))
 
 
 def test_shadow_lookup_float32():
@@ -446,7 +450,7 @@ def test_shadow_lookup_float32():
     L = LIGHT
     lv = make_view(L["eye"], L["target"], L["up"], L["fov_deg"], 1.0, L["near"], L["far"])
     taps = shadow_taps(lv, jnp.asarray(_taps_map(), jnp.float32),
-                               jnp.asarray(_at(0.3, 0.62, 4.2), jnp.float32))
+                       jnp.asarray(_at(0.3, 0.62, 4.2), jnp.float32))
     # fu, fv come from s * 8 - 0.5 in float32: an error of a few 1e-7 * 8
     close32(taps.weights, [0.054, 0.486, 0.046, 0.414], atol=1e-5)
     close32(_shadow.hard_lit(taps, 0.02), 0.1, atol=1e-5)
