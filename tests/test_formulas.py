@@ -10,6 +10,7 @@ map depths that differ texel by texel, margins of both signs. A test at a symmet
 
 from __future__ import annotations
 
+import importlib
 import math
 from pathlib import Path
 
@@ -19,21 +20,33 @@ import numpy as np
 import pytest
 import reference_formulas as ref
 
+import jsmoke
 from jsmoke import _particles as P
 from jsmoke import _scao, _shadow, _splat
 from jsmoke._camera import make_view
+from jsmoke._io import to_8bit
 from jsmoke._mesh import corner_normals
 from jsmoke._raster import Fragments
-from jsmoke._render import Params, prepare, render_jit
-from jsmoke._scene import SmokeSettings, load_scene
+from jsmoke._scene import RenderSettings, SmokeSettings
 from jsmoke._shading import mesh_color as _mesh_color
 from jsmoke._shading import mesh_layer as _mesh_layer
 
-# Host-side helpers may move to jsmoke._setup (a refactor in progress); either home will do.
-try:
-    from jsmoke._setup import life_steps, slot_positions
-except ImportError:
-    from jsmoke._particles import life_steps, slot_positions
+
+def _host(name):
+    """A host-side helper from jsmoke._setup, where a refactor in progress may move it, or
+    from its present home; looked up name by name, so that a partial move works too."""
+    for module in ("jsmoke._setup", "jsmoke._particles", "jsmoke._render"):
+        try:
+            m = importlib.import_module(module)
+        except ImportError:
+            continue
+        if hasattr(m, name):
+            return getattr(m, name)
+    raise ImportError(f"no jsmoke module has {name}")
+
+
+frame_steps, life_steps, slot_positions, light_position = (
+    _host(n) for n in ("frame_steps", "life_steps", "slot_positions", "light_position"))
 
 SCENES = Path(__file__).resolve().parent / "scenes"
 
@@ -705,10 +718,10 @@ def test_alpha_additive_frame_of_four_particles():
     radius 0.3 + 0.25 a, its fade f(0.05) = 0.05/0.3 = 1/6 and f(0.55) = 0.45/0.6 = 0.75.
     Every pixel's value is summed here over the 4 billboards by the reference's own ray /
     billboard-plane intersection."""
-    scene = load_scene(SCENES / "formulas_composite.toml")
-    prep = prepare(scene)
-    params = Params.from_scene(scene)
-    img = np.asarray(render_jit(params, prep.frame(0), prep.cfg), np.float64)
+    scene = jsmoke.load_scene(SCENES / "formulas_composite.toml")
+    prep = jsmoke.prepare(scene)
+    params = jsmoke.Params.from_scene(scene)
+    img = np.asarray(jsmoke.render_jit(params, prep.frame(0), prep.cfg), np.float64)
 
     sm, r, cam = scene.smoke, scene.render, scene.camera
     L = ref.life_steps(sm.lifetime, r.dt)
@@ -742,3 +755,30 @@ def test_alpha_additive_frame_of_four_particles():
     assert overlap >= 10          # pixels where two or more billboards add up
     assert (want > np.asarray(r.background) + 0.01).any(axis=-1).sum() > 50
     close32(img, want, atol=2e-6)
+
+
+def test_eight_bit_encoding():
+    """MODEL.md §4 an 8-bit file holds round(255 sat(C)): C = -0.2 -> 0; 0.002 -> round(0.51)
+    = 1; 0.61 -> round(155.55) = 156; 0.2 -> 51; 1.3 -> 255 (no ties: the rounding rule of
+    halves is not the point here)."""
+    got = to_8bit(np.array([[[-0.2, 0.002, 0.61], [0.2, 1.3, 1.0]]], np.float32))
+    np.testing.assert_array_equal(got, [[[0, 1, 156], [51, 255, 255]]])
+    assert got.dtype == np.uint8
+
+
+# --- MODEL.md §1 orbiting light, §7.4 frames and steps ---------------------------------
+
+def test_orbiting_light_and_frame_steps():
+    """MODEL.md §1 p_L(t) = c + r (cos wt, 0, sin wt) + h up with t = n dt (§7.4), and frame
+    f drawn after step warmup + f * steps_per_frame. c = (0.3, 0.1, -0.2), r = 2.5, h = 1.7,
+    w = 0.8, dt = 0.05, n = 7: wt = 0.28, cos = 0.9610554383107709, sin = 0.27635564856411376,
+    p_L = (0.3 + 2.4026385957769274, 1.8, -0.2 + 0.6908891214102844).
+    warmup 3, 4 steps a frame, 3 frames: steps 3, 7, 11."""
+    scene = jsmoke.load_scene(None, [
+        "light.orbit={center=[0.3, 0.1, -0.2], radius=2.5, height=1.7, angular_speed=0.8}",
+        "render.dt=0.05", "render.warmup_steps=3", "render.steps_per_frame=4",
+        "render.frames=3"])
+    np.testing.assert_allclose(light_position(scene, 7),
+                               [2.702638595776927, 1.8, 0.49088912141028435], rtol=1e-12)
+    np.testing.assert_array_equal(frame_steps(scene.render), [3, 7, 11])
+    np.testing.assert_array_equal(frame_steps(RenderSettings(warmup_steps=5, frames=2)), [5, 6])

@@ -15,6 +15,7 @@ tests skip with the reason, except under CI=true, where a missing context fails 
 
 from __future__ import annotations
 
+import importlib
 import os
 
 import numpy as np
@@ -24,11 +25,21 @@ import reference_formulas as ref
 from jsmoke import load_scene
 from jsmoke.gl import GLRenderer, gl_available
 
-# Host-side helpers may move to jsmoke._setup (a refactor in progress); either home will do.
-try:
-    from jsmoke._setup import draw_noise, frame_steps
-except ImportError:
-    from jsmoke._particles import draw_noise, frame_steps
+
+def _host(name):
+    """A host-side helper from jsmoke._setup, where a refactor in progress may move it, or
+    from its present home; looked up name by name, so that a partial move works too."""
+    for module in ("jsmoke._setup", "jsmoke._particles"):
+        try:
+            m = importlib.import_module(module)
+        except ImportError:
+            continue
+        if hasattr(m, name):
+            return getattr(m, name)
+    raise ImportError(f"no jsmoke module has {name}")
+
+
+draw_noise, frame_steps = _host("draw_noise"), _host("frame_steps")
 
 GL_OK, GL_WHY = gl_available()
 IN_CI = os.environ.get("CI", "").lower() == "true"
