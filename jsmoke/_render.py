@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _fragcache
+from ._camera import lead
 from ._frame import FrameData, Prepared, RenderConfig
 from ._params import Params, check_params
 from ._shading import mesh_color
@@ -39,8 +40,9 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     else:
         lit_sum = cov_sum  # nothing casts a shadow: lit = 1 everywhere
     albedo = jnp.asarray(cfg.smoke_albedo, cov_sum.dtype)
-    light = params.smoke_ambient * cov_sum[..., None] + frame.light_intensity * lit_sum[..., None]
-    return params.density * albedo * light
+    light = params.smoke_ambient * cov_sum[..., None] \
+        + lead(frame.light_intensity, 3) * lit_sum[..., None]
+    return params.density * lead(albedo, 3) * light
 
 
 def render(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:

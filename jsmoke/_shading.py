@@ -63,7 +63,8 @@ def mesh_layer(view: View, width: int, height: int, frags, mesh, light_pos, ligh
     rho = mesh["albedo"][f]
     spec = mesh["specular"][f] * jnp.power(ndh, mesh["shininess"][f])
     rim = mesh["rim"][f] * jnp.power(jnp.clip(0.7 - jnp.sum(n * V, -1), 0.0, 1.0), 4)[..., None]
-    direct = (rho * ndl[..., None] + spec[..., None]) * (lead(light_intensity, 3) * s[..., None]) + rim
+    li = lead(light_intensity, 3)                                     # [1, 1, 3]
+    direct = (rho * ndl[..., None] + spec[..., None]) * (li * s[..., None]) + rim
     m = hit[..., None]
     bg = jnp.broadcast_to(jnp.asarray(background, x.dtype), direct.shape)
     return MeshLayer(

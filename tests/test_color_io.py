@@ -164,7 +164,8 @@ def test_write_frames_refuses_what_it_cannot_write(tmp_path):
 
 def test_atomic_write_leaves_no_partial_file(tmp_path):
     def half_written(tmp):
-        open(tmp, "w").write("partial")
+        with open(tmp, "w") as f:
+            f.write("partial")
         raise RuntimeError("disk full")
 
     with pytest.raises(RuntimeError):

@@ -260,7 +260,7 @@ def test_soft_lit_gradient_through_the_light_projection(x64):
     w = weights((3,), 5)
 
     def f(x):
-        p = light.eye + (1.0 + x[1]) * (pts - light.eye)
+        p = light.eye[None, :] + (1.0 + x[1]) * (pts - light.eye[None, :])
         return jnp.sum(w * soft_lit(shadow_taps(light, smap, p), BIAS, x[0]))
 
     check_gradient(f, [0.05, 0.01], ["softness", "ray scale"])

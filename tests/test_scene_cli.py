@@ -110,7 +110,9 @@ def test_cli_render_png_and_raw(tmp_path):
     img = iio.imread(out)
     arr = np.load(raw)
     assert img.shape == (32, 40, 3) and arr.shape == (32, 40, 3) and arr.dtype == np.float32
-    np.testing.assert_array_equal(img, np.round(255 * np.clip(arr, 0, 1)).astype(np.uint8))
+    # the PNG holds the raw frame sRGB-encoded (the scene's exposure 0, tone map clip)
+    from jsmoke._color import ColorSettings, to_8bit
+    np.testing.assert_array_equal(img, to_8bit(arr, ColorSettings()))
 
 
 def test_cli_render_animation_with_orbit(tmp_path):
@@ -128,6 +130,10 @@ def test_cli_render_animation_with_orbit(tmp_path):
     assert iio.imread(out).shape[0] == 3
 
 
+# imageio-ffmpeg leaves its ffmpeg subprocess's pipes to the garbage collector, which
+# reports them as unclosed files (its code, not ours)
+@pytest.mark.filterwarnings("ignore::ResourceWarning",
+                            "ignore::pytest.PytestUnraisableExceptionWarning")
 def test_write_frames_mp4_keeps_size(tmp_path):
     import imageio.v3 as iio
 

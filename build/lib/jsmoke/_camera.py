@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from ._types import Scalar, Vec3
 
@@ -31,6 +32,14 @@ class View(NamedTuple):
     aspect: Scalar
     near: Scalar
     far: Scalar
+
+
+def lead(v, ndim: int):
+    """`v` with leading axes of size 1 added up to rank `ndim` (unchanged if already that
+    rank): NumPy's rank promotion written out (the same `lax.broadcast_to_rank` that JAX's
+    implicit promotion applies, so results are identical), for code that must run under
+    jax_numpy_rank_promotion="raise". E.g. lead(view.eye, points.ndim) for [..., 3] points."""
+    return lax.broadcast_to_rank(v, ndim)
 
 
 def look_at_basis(eye, target, up) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -90,7 +99,7 @@ def pixel_rays(view: View, width: int, height: int):
     i = 1.0 - (jnp.arange(height, dtype=view.eye.dtype) + 0.5) / height * 2.0
     sx = j[None, :, None] * (view.tan_half_fov * view.aspect)
     sy = i[:, None, None] * view.tan_half_fov
-    return view.forward + sx * view.right + sy * view.up
+    return lead(view.forward, 3) + sx * lead(view.right, 3) + sy * lead(view.up, 3)
 
 
 def texel_rays(view: View, size: int):
@@ -100,12 +109,12 @@ def texel_rays(view: View, size: int):
     c = (jnp.arange(size, dtype=view.eye.dtype) + 0.5) / size * 2.0 - 1.0
     sx = c[None, :, None] * (view.tan_half_fov * view.aspect)
     sy = c[:, None, None] * view.tan_half_fov
-    return view.forward + sx * view.right + sy * view.up
+    return lead(view.forward, 3) + sx * lead(view.right, 3) + sy * lead(view.up, 3)
 
 
 def to_view_space(view: View, points):
     """World points (..., 3) -> (x, y, z): z the view depth, x and y in units of z."""
-    d = points - view.eye
+    d = points - lead(view.eye, np.ndim(points))
     return d @ view.right, d @ view.up, d @ view.forward
 
 

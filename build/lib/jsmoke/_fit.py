@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from . import _sharding
+from . import _cache, _sharding
 from ._executables import compiled
 from ._frame import Prepared, RenderConfig
 from ._identify import SINGULAR_RTOL, identifiability, stall
@@ -90,10 +90,21 @@ def _to_params(u, scale, fit_index: tuple) -> Params:
     return Params(*(p[i] for i in range(len(PARAM_NAMES))))
 
 
-def _residual(u, scale, targets, frames, cfg: RenderConfig, fit_index: tuple):
+def _residual(u, scale, targets, frames, cfg: RenderConfig, fit_index: tuple,
+              clip: bool = False):
+    """sqrt(w) * (render - target), flattened. targets: (images [K, H, W, 3], sqrt of the
+    per-pixel weights [K, H, W] or None); clip: the model is clipped to [0, 1] first, as an
+    8-bit target was when it was written."""
+    t, sw = targets
     if isinstance(frames, _sharding.ShardedFrames):  # several devices: see _sharding
-        return _sharding.sharded_residual(_to_params(u, scale, fit_index), targets, frames, cfg)
-    return (render_stack(_to_params(u, scale, fit_index), frames, cfg) - targets).reshape(-1)
+        return _sharding.sharded_residual(_to_params(u, scale, fit_index), t, frames, cfg)
+    img = render_stack(_to_params(u, scale, fit_index), frames, cfg)
+    if clip:
+        img = jnp.clip(img, 0.0, 1.0)
+    r = img - t
+    if sw is not None:
+        r = sw[..., None] * r
+    return r.reshape(-1)
 
 
 # --- the compiled solve --------------------------------------------------------------------
@@ -134,7 +145,7 @@ def _state_loss(state, lsq: bool):
 
 
 def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name, rtol, atol,
-           capacity):
+           capacity, clip):
     """The whole solve, traced once: returns (u, num_steps, result index, losses [C+1],
     step sizes [C+1], u after each step [C+1, n]); entry 0 is the start, NaN past num_steps.
     max_steps is traced (<= capacity, the static length of the history)."""
@@ -144,7 +155,7 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
     args = (scale, targets, frames)
 
     def residual(u, a):
-        return _residual(u, *a, cfg, fit_index)
+        return _residual(u, *a, cfg, fit_index, clip)
 
     if lsq:
         fn = lambda u, a: (residual(u, a), None)
@@ -199,14 +210,14 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
     return u, k, res, losses, sizes, path
 
 
-def _jacobian(u, scale, targets, frames, *, cfg, fit_index):
+def _jacobian(u, scale, targets, frames, *, cfg, fit_index, clip):
     """Scaled Jacobian dr/du at u: column norms, singular values and right singular vectors,
     the share of the loss that one Gauss-Newton step would remove, and that step [n] over
     the constrained directions (singular values >= SINGULAR_RTOL of the largest)."""
     TRACE_COUNT["jacobian"] += 1
 
     def f(v):
-        r = _residual(v, scale, targets, frames, cfg, fit_index)
+        r = _residual(v, scale, targets, frames, cfg, fit_index, clip)
         return r, r
 
     jac, r = jax.jacfwd(f, has_aux=True)(u)
@@ -234,11 +245,27 @@ def _check_targets(prepared: Prepared, targets) -> np.ndarray:
     return t
 
 
+def _check_weights(prepared: Prepared, weights) -> np.ndarray:
+    w = np.asarray(weights, np.float32)
+    cfg = prepared.cfg
+    want = (prepared.count, cfg.height, cfg.width)
+    if w.ndim == 2 and prepared.count == 1:
+        w = w[None]
+    if w.shape != want:
+        raise FitError(f"weights: expected shape {want}, got {tuple(w.shape)}")
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise FitError("weights must be finite and >= 0")
+    if not np.any(w > 0):
+        raise FitError("weights: every pixel has weight 0")
+    return w
+
+
 def fit(prepared: Prepared, targets, names: tuple | list | None = None,
         init: dict | None = None, truth: dict | None = None, *, solver: str = "lm",
         max_steps: int = 50, rtol: float = 1e-5, atol: float = 1e-4,
         progress: Callable[[int, float, float], None] | None = None,
-        auto_freeze: bool = False, devices=None) -> FitResult:
+        auto_freeze: bool = False, devices=None, weights=None,
+        clip_model: bool = False) -> FitResult:
     """Fit the parameters `names` of a prepared scene to `targets` [K, H, W, 3] linear RGB
     (K = prepared.count, frames x views in prepared order).
 
@@ -250,7 +277,12 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     with the parameters found unidentifiable frozen at their initial values (the report
     says which). devices: None for all of jax.devices(), an int n for the first n, or a list
     of jax devices; the K items are split across them (at most K of them; see _sharding).
-    With one device there is no mesh: the single-device fit, unchanged."""
+    With one device there is no mesh: the single-device fit, unchanged. weights: per-pixel
+    weights [K, H, W] (>= 0) on the squared residual, e.g. a target's alpha with its clipped
+    pixels at 0 (`jsmoke._io.residual_weights`); clip_model: compare the model clipped to
+    [0, 1], as an 8-bit target was clipped when it was written (`jsmoke._io.model_clip`).
+    Both need a single device."""
+    _cache.enable()
     if solver not in SOLVERS:
         raise FitError(f"unknown solver {solver!r} (known: {', '.join(SOLVERS)})")
     if int(max_steps) < 1:
@@ -264,9 +296,13 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
             raise FitError(f"init: cannot fit {n} from 0 (it is solved for as a factor of its "
                            "start); give a positive start")
     t = _check_targets(prepared, targets)
+    w = None if weights is None else _check_weights(prepared, weights)
 
     devs = _sharding.frame_devices(devices, prepared.count)
+    if len(devs) > 1 and (w is not None or clip_model):
+        raise FitError("weights and clip_model need a single device (devices=1)")
     sharded = _sharding.shard_frames(prepared.frames, devs) if len(devs) > 1 else None
+    t = (t, w, bool(clip_model))
     res = _fit_once(prepared, t, names, start, truth, solver, int(max_steps), rtol, atol,
                     progress, sharded)
     if not auto_freeze:
@@ -278,11 +314,30 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
             res.failure = (f"{', '.join(unident)} not constrained by the images (fit them "
                            "frozen, or with auto_freeze)")
         return res
+    if not res.converged:
+        # the identifiability verdict of a pass that failed (stalled, singular, non-finite,
+        # out of steps) is not trusted: a large residual makes parameters look
+        # unconstrained, and freezing them at their starts would hide the failure
+        return res
     ident = res.identifiability
-    drop = list(ident.get("unidentifiable", ())) + [d["freeze"] for d in
-                                                    ident.get("degenerate", ())]
-    drop = tuple(n for n in names if n in drop)
+    directions = {d["freeze"]: d["direction"] for d in ident.get("degenerate", ())}
+    flagged = tuple(n for n in names if n in ident.get("unidentifiable", ()) or n in directions)
+    if not flagged:
+        return res
+    drop, kept_back = confirm_freezes(prepared, t, res, flagged, directions)
+    first = {"fitted": list(names), "num_steps": res.num_steps, "loss_final": res.loss_final,
+             "converged": res.converged, "params_fit": res.params_fit,
+             "unidentifiable": list(flagged), "frozen_confirmed": list(drop),
+             "freeze_undone": kept_back, "seconds_solve": res.seconds_solve,
+             "failure": res.failure, "identifiability": ident}
     if not drop:
+        # the images do depend on every flagged parameter: nothing may be frozen, and the
+        # flagged ones are still not pinned: say so, as without auto_freeze
+        res.converged = False
+        res.result = "unidentifiable"
+        res.failure = (f"{', '.join(flagged)} not pinned by the images, yet the images change "
+                       "with them (no freeze confirmed)")
+        res.first_pass = first
         return res
     keep = tuple(n for n in names if n not in drop)
     if not keep:
@@ -290,18 +345,84 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
         res.converged = False
         res.failure = f"no parameter is identifiable ({', '.join(drop)})"
         return res
-    first = {"fitted": list(names), "num_steps": res.num_steps, "loss_final": res.loss_final,
-             "converged": res.converged, "params_fit": res.params_fit,
-             "unidentifiable": list(drop), "seconds_solve": res.seconds_solve,
-             "failure": res.failure, "identifiability": ident}
-    res2 = _fit_once(prepared, t, keep, start, truth, solver, int(max_steps), rtol, atol,
+    # the refit starts where the first pass ended (frozen parameters at their start)
+    start2 = dict(start)
+    start2.update({n: res.params_fit[n] for n in keep})
+    res2 = _fit_once(prepared, t, keep, start2, truth, solver, int(max_steps), rtol, atol,
                      progress, sharded)
+    res2.params_init = dict(start)
     res2.auto_frozen = drop
     res2.first_pass = first
     res2.identifiability["frozen"] = list(res2.frozen)
     res2.identifiability["auto_frozen"] = list(drop)
     res2.seconds_compile += res.seconds_compile
+    unident = [n for n in keep if n in res2.identifiability.get("unidentifiable", ())]
+    if res2.converged and unident:
+        res2.converged = False
+        res2.result = "unidentifiable"
+        res2.failure = f"after freezing {', '.join(drop)}: {', '.join(unident)} not pinned"
+    worse = worse_than(res2.loss_final, res.loss_final, res.loss_init)
+    if res2.converged and worse:
+        res2.converged = False
+        res2.result = "worse"
+        res2.failure = (f"the refit ended at loss {res2.loss_final:.6g}, above the first "
+                        f"pass's {res.loss_final:.6g}")
     return res2
+
+
+# A parameter the Jacobian flags on its own is frozen only if the images agree: moving it
+# by a factor FREEZE_FACTOR from the solution changes the loss by at most FREEZE_LOSS_RTOL
+# of the final loss (plus float32 rounding, FREEZE_LOSS_ATOL of the starting loss). A
+# parameter the images do depend on is not frozen, however large its standard error.
+FREEZE_FACTOR = 2.0
+FREEZE_LOSS_RTOL = 1e-3
+FREEZE_LOSS_ATOL = 1e-7
+
+
+def _loss_at(prepared, targets, params: dict) -> float:
+    """The fit's loss at `params`, on the host: targets as `_fit_once` takes them."""
+    from ._render import render_params
+    t, weights, clip = targets
+    img = render_params(prepared, params).astype(np.float64)
+    if clip:
+        img = np.clip(img, 0.0, 1.0)
+    r = img - t
+    if weights is not None:
+        r = r * np.sqrt(weights)[..., None]
+    return 0.5 * float(np.sum(r * r))
+
+
+def confirm_freezes(prepared, targets, res, flagged: tuple, directions: dict):
+    """(confirmed, undone): which flagged parameters the images let be frozen.
+
+    A parameter flagged by its Jacobian column (~0) or by its standard error (above the
+    bar, given the residual left) is moved by FREEZE_FACTOR from the solution; it is frozen
+    only when the loss does not change beyond FREEZE_LOSS_RTOL. A parameter that carries a
+    near-null singular direction of the Jacobian (below SINGULAR_RTOL of the largest, at a
+    converged solution), alone or in a degenerate combination (`directions`), is frozen:
+    moving it alone changes the images through the direction's other members, and the
+    direction is curved in u, so no single step tests it."""
+    base = _loss_at(prepared, targets, res.params_fit)
+    tol = FREEZE_LOSS_RTOL * base + FREEZE_LOSS_ATOL * res.loss_init
+    confirmed, undone = [], {}
+    reasons = res.identifiability.get("reasons", {})
+    for n in flagged:
+        if n in directions or reasons.get(n, "").startswith("a singular value"):
+            confirmed.append(n)     # structural: a near-null direction of the Jacobian
+            continue
+        p = dict(res.params_fit)
+        p[n] = p[n] * FREEZE_FACTOR
+        moved = _loss_at(prepared, targets, p)
+        if abs(moved - base) <= tol:
+            confirmed.append(n)
+        else:
+            undone[n] = f"loss {base:.6g} -> {moved:.6g} at x{FREEZE_FACTOR:g}"
+    return tuple(confirmed), undone
+
+
+def worse_than(loss: float, best: float, loss_init: float) -> bool:
+    """A loss above one already reached (beyond float32 rounding of the loss)."""
+    return loss > best + FREEZE_LOSS_RTOL * best + FREEZE_LOSS_ATOL * loss_init
 
 
 def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, atol,
@@ -311,16 +432,19 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     frozen = tuple(n for n in PARAM_NAMES if n not in names)
     scale = jnp.asarray([start[k] for k in PARAM_NAMES], jnp.float32)
     u0 = jnp.zeros((len(names),), jnp.float32)
-    tj = jnp.asarray(targets)
+    images, weights, clip = targets
+    tj = (jnp.asarray(images), None if weights is None else jnp.sqrt(jnp.asarray(weights)))
     frames = prepared.frames
     if sharded is not None:
-        tj, frames = _sharding.shard_targets(targets, sharded), sharded
+        tj, frames = (_sharding.shard_targets(images, sharded), None), sharded
         scale, u0 = _sharding.replicate((scale, u0), sharded)
+    # residuals that count: 3 a pixel of non-zero weight
+    num_residuals = int(images.size if weights is None else 3 * np.count_nonzero(weights))
     # the history's length is static: round it up so that most max_steps share one compile
     capacity = max(64, 1 << (max_steps - 1).bit_length())
     args = (u0, scale, tj, frames, jnp.asarray(max_steps, jnp.int32))
     static = dict(cfg=cfg, fit_index=fit_index, solver_name=solver, rtol=float(rtol),
-                  atol=float(atol), capacity=capacity)
+                  atol=float(atol), capacity=capacity, clip=clip)
     solve, t_compile = compiled("solve", _solve, args, static)
 
     _progress_sink[0] = progress
@@ -374,10 +498,10 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     if failure is None or result != "nonfinite":
         jac_args = (jnp.asarray(u, jnp.float32), scale, tj, frames)
         jac, t_jac = compiled("jacobian", _jacobian, jac_args,
-                               dict(cfg=cfg, fit_index=fit_index))
+                               dict(cfg=cfg, fit_index=fit_index, clip=clip))
         t_compile += t_jac
         cols, s, vt, decrease, gn_step = jac(*jac_args)
-        ident = identifiability(cols, s, vt, names, loss_final, int(np.asarray(targets).size))
+        ident = identifiability(cols, s, vt, names, loss_final, num_residuals)
         ident["gauss_newton_decrease"] = float(decrease)
         gn_step = np.abs(np.asarray(gn_step, np.float64))
         ident["gauss_newton_step"] = {n: float(v) for n, v in zip(names, gn_step)}
@@ -395,5 +519,5 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         seconds_compile=t_compile, seconds_solve=t_solve,
         history=[float(x) for x in losses], step_sizes=[float(x) for x in sizes],
         trajectory=trajectory,
-        identifiability=ident, max_steps=max_steps, num_residuals=int(np.asarray(targets).size),
+        identifiability=ident, max_steps=max_steps, num_residuals=num_residuals,
         extra={} if sharded is None else {"devices": sharded.num_devices})

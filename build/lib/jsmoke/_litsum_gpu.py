@@ -1,9 +1,9 @@
 """The cached lit sum as one GPU kernel (Pallas, Triton back end).
 
 XLA runs `_fragcache`'s lit sum as several passes over the ~1e8 fragments of a dense frame
-(the 4 sigmoids, run sums inside chunks, a scatter): 7.2 ms on an H100 for the benchmark's
-4.06 GB cache, against 1.35 ms to read it once. This kernel reads each fragment once and
-writes only per-run partial sums:
+(the 4 sigmoids, run sums inside chunks, a scatter), several times the time it takes to
+read the cache once (docs/bench/HISTORY.md has the figures). This kernel reads each
+fragment once and writes only per-run partial sums:
 
   for a block of BLOCK fragments (sorted by pixel, so a pixel's fragments are consecutive):
     val_j  = sum_i w_ij sigma(m_ij / s)                    (and d val_j / d s, for a JVP)

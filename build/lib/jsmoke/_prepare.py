@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _fragcache
+from . import _cache, _fragcache
 from . import _particles as particles
 from ._buckets import assign_buckets, bucketed
 from ._frame import (
@@ -178,6 +178,7 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     all cameras of the scene); mesh: the scene's meshes if already loaded; layout: the
     execution layout (default `resolve_layout()` for JAX's default backend). Raises
     SceneError / FootprintError on unusable input."""
+    _cache.enable()
     r = scene.render
     nframes = r.frames if frames is None else int(frames)
     if nframes < 1:

@@ -92,6 +92,8 @@ class RenderSettings:
     seed: int = 0
     steps_per_frame: int = 1
     fragment_cache_mb: float | str = "auto"
+    exposure: float = 0.0        # stops: written images are scaled by 2**exposure
+    tonemap: str = "clip"        # clip | reinhard | aces, for written 8-bit images only
 
 
 @dataclass(frozen=True)
@@ -194,6 +196,12 @@ class Scene:
     def cameras(self) -> tuple:
         return (self.camera,) + self.views
 
+    def color(self):
+        """How written 8-bit images encode the frame (`_color.ColorSettings`): the render's
+        exposure and tone map, sRGB-encoded. Raw (.npy) and EXR output stay linear."""
+        from ._color import ColorSettings
+        return ColorSettings(exposure=self.render.exposure, tonemap=self.render.tonemap)
+
     def param_values(self) -> dict[str, float]:
         """The scene's `[params]` as {name: value} over PARAM_NAMES."""
         return {k: float(getattr(self.params, k)) for k in PARAM_NAMES}
@@ -205,7 +213,8 @@ _KINDS: dict[type, dict[str, Any]] = {
         splat_bound=Int(positive=True), shadow_mode=S("pixel", "center"),
         scao_mode=S("flat", "smooth"), frames=Int(positive=True), dt=F(positive=True),
         warmup_steps=Int(nonneg=True), seed=Int(nonneg=True), steps_per_frame=Int(positive=True),
-        fragment_cache_mb=lambda v, w: v if v == "auto" else _num(v, w, nonneg=True)),
+        fragment_cache_mb=lambda v, w: v if v == "auto" else _num(v, w, nonneg=True),
+        exposure=F(), tonemap=S("clip", "reinhard", "aces")),
     CameraSettings: dict(eye=V3(), target=V3(), up=V3(), fov_deg=F(positive=True),
                          near=F(positive=True), far=F(positive=True)),
     Orbit: dict(center=V3(), radius=F(nonneg=True), height=F(), angular_speed=F()),

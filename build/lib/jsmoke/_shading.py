@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ._camera import View, pixel_rays
+from ._camera import View, lead, pixel_rays
 from ._scao import ambient_occlusion
 from ._shadow import hard_lit, shadow_taps
 from ._types import DepthImage, Image
@@ -51,7 +51,7 @@ def mesh_layer(view: View, width: int, height: int, frags, mesh, light_pos, ligh
     b = frags.bary[..., :, None]                                      # [H, W, 3, 1]
     x = jnp.sum(mesh["triangles"][f] * b, -2)                         # world point
     n = safe_normalize(jnp.sum(mesh["normals"][f] * b, -2))
-    L = safe_normalize(light_pos - x)
+    L = safe_normalize(lead(light_pos, x.ndim) - x)
     V = safe_normalize(-pixel_rays(view, width, height))
     Hh = safe_normalize(L + V)
     if shadow_map is None:
@@ -63,7 +63,8 @@ def mesh_layer(view: View, width: int, height: int, frags, mesh, light_pos, ligh
     rho = mesh["albedo"][f]
     spec = mesh["specular"][f] * jnp.power(ndh, mesh["shininess"][f])
     rim = mesh["rim"][f] * jnp.power(jnp.clip(0.7 - jnp.sum(n * V, -1), 0.0, 1.0), 4)[..., None]
-    direct = (rho * ndl[..., None] + spec[..., None]) * (light_intensity * s[..., None]) + rim
+    li = lead(light_intensity, 3)                                     # [1, 1, 3]
+    direct = (rho * ndl[..., None] + spec[..., None]) * (li * s[..., None]) + rim
     m = hit[..., None]
     bg = jnp.broadcast_to(jnp.asarray(background, x.dtype), direct.shape)
     return MeshLayer(

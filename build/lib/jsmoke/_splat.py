@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._camera import View, focal_px, to_view_space
+from ._camera import View, focal_px, lead, to_view_space
 from ._types import DepthImage, PerParticle, Positions
 
 
@@ -104,8 +104,9 @@ def patches(view: View, width: int, height: int, bound: int, pos: Positions,
     on = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height) & visible[:, None, None]
     kap = jnp.where(on, kap, 0.0)
     index = jnp.where(on, rows * width + cols, height * width)
-    world = (view.eye + zz[..., None] * (view.forward + sx[..., None] * view.right
-                                         + sy[..., None] * view.up))
+    world = (lead(view.eye, 4) + zz[..., None] * (lead(view.forward, 4)
+                                                  + sx[..., None] * lead(view.right, 4)
+                                                  + sy[..., None] * lead(view.up, 4)))
     return Patches(index, world, kap, zs)
 
 

@@ -21,6 +21,9 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="jsmoke", description="Real-time smoke with external "
                                  "shadows and SCAO, in JAX, with a moderngl reference path.")
+    ap.add_argument("--cache-dir", default=None, metavar="DIR|off",
+                    help="JAX's persistent compilation cache (default: $JSMOKE_CACHE_DIR, else "
+                         "~/.cache/jsmoke/jax; 'off' to disable)")
     sub = ap.add_subparsers(dest="command", required=True)
     for command in (_render, _compare, _bench, _fit):
         command.add_parser(sub)
@@ -33,6 +36,8 @@ def main(argv=None) -> int:
         args = ap.parse_args(argv)
     except SystemExit as e:     # a usage error (printed) or --help: the exit code, in-process
         return e.code if isinstance(e.code, int) else EXIT_USAGE
+    from .._cache import enable
+    enable(args.cache_dir)
     try:
         return args.func(args)
     except user_errors() as e:

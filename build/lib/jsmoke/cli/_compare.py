@@ -45,6 +45,7 @@ def cmd_compare(args) -> int:
     print(format_table(rows))
     # the diff image: GL | JAX | 10 x |GL - JAX| of the first frame
     a, b = res.frames[0], jx["frames"][0]
-    write_frames(diff, np.concatenate([a, b, 10.0 * np.abs(a - b)], axis=1))
+    write_frames(diff, np.concatenate([a, b, 10.0 * np.abs(a - b)], axis=1),
+                 color=scene.color())
     print(f"wrote {diff} (GL | JAX | 10 x |difference|, frame 0)")
     return 0 if all(row.ok for row in rows) else 1

@@ -32,6 +32,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--target", dest="targets", action="extend", nargs="+", default=[],
                    metavar="FILE", help=".npy (H,W,3) or (F,H,W,3) float linear RGB, or PNG; "
                    "frames x views images in all, frame-major, in the order given")
+    p.add_argument("--target-encoding", choices=("auto", "linear", "srgb"), default="auto",
+                   help="how target files encode light: auto (8/16-bit images sRGB-decoded, "
+                   "float .npy/.exr linear), linear (integers only scaled), srgb")
     p.add_argument("--params", default=None, metavar="NAME,NAME",
                    help="parameters to fit (default: those of the passes the scene builds)")
     p.add_argument("--init", dest="init", action="append", default=[], metavar="NAME=VALUE",
@@ -107,25 +110,36 @@ def start_values(scene, names, init: dict) -> dict:
     return start
 
 
-def load_targets(paths: list, count: int | None, views: int, width: int, height: int):
-    """Read and stack target files into [K, H, W, 3]; K must be a multiple of `views` and,
-    when `count` is given, equal to it."""
-    from .._io import read_target
-    arrs = []
+def load_targets(paths: list, count: int | None, views: int, width: int, height: int,
+                 encoding: str = "auto"):
+    """Read and stack target files: (images [K, H, W, 3] linear, weights [K, H, W] or None,
+    clip: whether the model is clipped to [0, 1] like a quantised target, notes: one line
+    per file). K must be a multiple of `views` and, when `count` is given, equal to it."""
+    from .._io import read_target, residual_weights
+    arrs, weights, notes = [], [], []
+    clip = False
     for p in paths:
-        a = read_target(p)
+        t = read_target(p, encoding=encoding)
+        a = t.image
         if a.shape[-3:-1] != (height, width):
             raise UserError(f"--target {p}: expected {width}x{height} images (shape "
                             f"{'(F, ' if a.ndim == 4 else '('}{height}, {width}, 3)), got shape "
                             f"{tuple(a.shape)}")
+        w = residual_weights(t)
+        w = np.ones(a.shape[:-1], np.float32) if w is None else w
         arrs.append(a[None] if a.ndim == 3 else a)
-    t = np.concatenate(arrs, 0)
-    if count is not None and t.shape[0] != count:
+        weights.append(w[None] if w.ndim == 2 else w)
+        clip = clip or bool(t.quantised)
+        notes.append(t.summary())
+    images = np.concatenate(arrs, 0)
+    w = np.concatenate(weights, 0)
+    if count is not None and images.shape[0] != count:
         raise UserError(f"--target: expected {count} image(s) ({count // views} frame(s) x "
-                        f"{views} view(s)) of shape ({height}, {width}, 3), got {t.shape[0]}")
-    if t.shape[0] % views:
-        raise UserError(f"--target: {t.shape[0]} image(s) do not split into {views} views")
-    return t
+                        f"{views} view(s)) of shape ({height}, {width}, 3), got "
+                        f"{images.shape[0]}")
+    if images.shape[0] % views:
+        raise UserError(f"--target: {images.shape[0]} image(s) do not split into {views} views")
+    return images, (None if np.all(w == 1.0) else w), clip, notes
 
 
 # --- outputs -------------------------------------------------------------------------------
@@ -241,11 +255,15 @@ def cmd_fit(args) -> int:
     views = len(scene.cameras)
     r = scene.render
 
-    targets = None
+    targets = weights = None
+    clip = False
     frames = args.frames if args.frames is not None else r.frames
     if args.targets:
         count = None if args.frames is None else frames * views
-        targets = load_targets(args.targets, count, views, r.width, r.height)
+        targets, weights, clip, notes = load_targets(args.targets, count, views, r.width,
+                                                     r.height, args.target_encoding)
+        for line in notes:
+            print(f"target: {line}")
         frames = targets.shape[0] // views
 
     prepared = prepare(scene, frames=frames)
@@ -269,7 +287,7 @@ def cmd_fit(args) -> int:
     try:
         res = fit(prepared, targets, names, start, truth, solver=args.solver,
                   max_steps=args.max_steps, rtol=args.rtol, atol=args.atol, progress=progress,
-                  auto_freeze=args.auto_freeze)
+                  auto_freeze=args.auto_freeze, weights=weights, clip_model=clip)
     except FitError as e:
         raise UserError(str(e)) from None
 
@@ -289,7 +307,8 @@ def cmd_fit(args) -> int:
     if out_dir is not None:
         start_img = render_params(prepared, res.params_init)
         fit_img = render_params(prepared, _finite_or(res.params_fit, res.params_init))
-        write_frames(out_dir / "panel.png", panel(targets, start_img, fit_img))
+        write_frames(out_dir / "panel.png", panel(targets, start_img, fit_img),
+                     color=scene.color())
         write_loss_curve(out_dir / "loss.png", res)
         print(f"wrote {out_dir / 'panel.png'} and {out_dir / 'loss.png'}")
     if not res.converged:

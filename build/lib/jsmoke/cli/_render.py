@@ -39,7 +39,8 @@ def cmd_render(args) -> int:
     imgs, stats = render_frames(scene, params, frames, args.backend, progress=tqdm)
     if args.verbose and "layout" in stats:
         print(stats["layout"])
-    write_frames(out, imgs, fps=1.0 / (scene.render.dt * scene.render.steps_per_frame))
+    write_frames(out, imgs, fps=1.0 / (scene.render.dt * scene.render.steps_per_frame),
+                 color=scene.color())
     if args.raw:
         write_raw(args.raw, imgs[0] if frames == 1 else imgs)
     r = scene.render
