@@ -4,6 +4,7 @@ the bundled scenes travel with a non-editable install."""
 
 import ast
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -122,9 +123,17 @@ def test_layout_checks_can_fail(tmp_path):
 def test_non_editable_install_finds_the_bundled_scene(tmp_path):
     # pip install . (no deps: they are this venv's) into a folder, then load and render the
     # default scene from another working directory, with the checkout off sys.path
+    # build from a copy: setuptools writes build/ beside the sources it builds
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    for name in ("jsmoke", "data"):
+        shutil.copytree(ROOT / name, src / name,
+                        ignore=shutil.ignore_patterns("__pycache__"))
     target = tmp_path / "site"
     r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
-                        "--target", str(target), str(ROOT)],
+                        "--target", str(target), str(src)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     script = ("import jsmoke;"

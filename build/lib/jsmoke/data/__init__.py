@@ -1,1 +1,0 @@
-"""The bundled scenes (scenes/*.toml) and meshes (meshes/), installed as `jsmoke.data`."""
