@@ -99,12 +99,16 @@ def _residual(u, scale, targets, frames, cfg: RenderConfig, fit_index: tuple,
     if isinstance(frames, _sharding.ShardedFrames):  # several devices: see _sharding
         return _sharding.sharded_residual(_to_params(u, scale, fit_index), t, frames, cfg)
     img = render_stack(_to_params(u, scale, fit_index), frames, cfg)
+    return weighted_residual(img, t, sw, clip, jnp).reshape(-1)
+
+
+def weighted_residual(img, target, sqrt_weight, clip: bool, xp=jnp):
+    """sqrt(w)[..., None] * (clip(img) - target) for images [..., H, W, 3]; xp: jax.numpy in
+    the solve, numpy (float64) for the host's loss checks."""
     if clip:
-        img = jnp.clip(img, 0.0, 1.0)
-    r = img - t
-    if sw is not None:
-        r = sw[..., None] * r
-    return r.reshape(-1)
+        img = xp.clip(img, 0.0, 1.0)
+    r = img - target
+    return r if sqrt_weight is None else sqrt_weight[..., None] * r
 
 
 # --- the compiled solve --------------------------------------------------------------------
@@ -384,11 +388,7 @@ def _loss_at(prepared, targets, params: dict) -> float:
     from ._render import render_params
     t, weights, clip = targets
     img = render_params(prepared, params).astype(np.float64)
-    if clip:
-        img = np.clip(img, 0.0, 1.0)
-    r = img - t
-    if weights is not None:
-        r = r * np.sqrt(weights)[..., None]
+    r = weighted_residual(img, t, None if weights is None else np.sqrt(weights), clip, np)
     return 0.5 * float(np.sum(r * r))
 
 

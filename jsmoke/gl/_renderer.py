@@ -89,12 +89,6 @@ def param_values(scene: Scene, params=None) -> dict[str, float]:
     return {k: checked[k] for k in PARAM_NAMES}
 
 
-def part_area_tolerance(part: MeshPart) -> float:
-    """The zero-area threshold SCAO applies to this part's faces (the host's, so that both
-    back ends call the same faces degenerate)."""
-    return area_tolerance(part.vertices)
-
-
 class _PartDraw:
     """One MeshPart on the GPU: its vertices, with the adjacency index buffer (mesh pass)
     and the triangle one (shadow pass), and its per-part uniforms."""
@@ -113,7 +107,7 @@ class _PartDraw:
             u_face_offset=part.start,
             # 0: scao = false (x = 0); 1: flat, the GS's own H_f; 2: smooth, the host's x
             u_scao_mode=0 if not s.scao else (1 if scao_mode == "flat" else 2),
-            u_scao_scale=part.scale, u_area_tol=part_area_tolerance(part),
+            u_scao_scale=part.scale, u_area_tol=area_tolerance(part.vertices),
             u_albedo=f32(s.albedo), u_specular=s.specular, u_shininess=s.shininess,
             u_rim=f32(s.rim if s.rim is not None else (0.0, 0.0, 0.0)))
 
@@ -233,7 +227,7 @@ class GLRenderer:
             adj = pool(ctx.buffer(np.ascontiguousarray(part.adjacency, np.int32).tobytes()))
             vao = pool(ctx.vertex_array(self._scao, [(vbo, "3f", "in_pos")], adj, 4))
             out = pool(ctx.buffer(reserve=max(len(part.faces), 1) * 4))
-            set_uniforms(self._scao, u_area_tol=part_area_tolerance(part))
+            set_uniforms(self._scao, u_area_tol=area_tolerance(part.vertices))
             vao.transform(out, mode=moderngl.TRIANGLES_ADJACENCY, vertices=part.adjacency.size)
             return np.frombuffer(out.read(), np.float32)[:len(part.faces)].copy()
         finally:
