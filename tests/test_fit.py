@@ -379,3 +379,48 @@ def test_cli_wrong_target_shape(tmp_path, capsys):
     rc = main(["fit", str(SCENES / "fit_smoke_only.toml"), "--target", str(two), "--frames", "1"])
     err = capsys.readouterr().err
     assert rc == 2 and "expected 1 image(s)" in err and "got 2" in err
+
+
+# --- weights and clipped targets ---------------------------------------------------------------
+
+def test_weights_ignore_corrupted_pixels(softness_case):
+    # a target with one quarter brightened by half: with those pixels at weight 0 the truth
+    # is recovered as from the clean target; unweighted, the fit is pulled off (so the
+    # weights are what makes the difference)
+    c = softness_case
+    bad = c.jax_targets.copy()
+    h, w = bad.shape[1] // 2, bad.shape[2] // 2
+    bad[:, :h, :w] *= 1.5
+    weights = np.ones(bad.shape[:-1], np.float32)
+    weights[:, :h, :w] = 0.0
+    res = fit_from(c, bad, STARTS[0], weights=weights)
+    assert_recovered(res, JAX_RTOL)
+    assert res.num_residuals == 3 * int(weights.sum())
+    plain = fit_from(c, bad, STARTS[0])
+    assert not (plain.converged and plain.max_relative_error < JAX_RTOL)
+
+
+def test_clipped_model_recovers_a_clipped_target(softness_case):
+    # an 8-bit file clips at 1: compared with the model clipped the same way, the fit
+    # recovers the truth; compared unclipped, the clipped pixels pull density down
+    c = softness_case
+    brighter = dict(c.truth, density=c.truth["density"] * 4.0)
+    img = render_params(c.prepared, brighter)
+    assert (img > 1.0).mean() > 0.005          # the test needs clipped pixels
+    clipped = np.clip(img, 0.0, 1.0)
+    init = perturbed(brighter, PARAM_NAMES, STARTS[0])
+    res = fit(c.prepared, clipped, PARAM_NAMES, init, brighter, max_steps=MAX_STEPS,
+              clip_model=True)
+    assert_recovered(res, JAX_RTOL)
+    plain = fit(c.prepared, clipped, PARAM_NAMES, init, brighter, max_steps=MAX_STEPS)
+    assert not (plain.converged and plain.max_relative_error < JAX_RTOL)
+
+
+def test_weights_are_checked(softness_case):
+    c = softness_case
+    t = c.jax_targets
+    for w, msg in [(np.ones((2, 3), np.float32), "weights: expected shape"),
+                   (-np.ones(t.shape[:-1], np.float32), "finite and >= 0"),
+                   (np.zeros(t.shape[:-1], np.float32), "every pixel has weight 0")]:
+        with pytest.raises(FitError, match=msg):
+            fit_from(c, t, STARTS[0], weights=w)
