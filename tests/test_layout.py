@@ -154,3 +154,12 @@ def test_non_editable_install_finds_the_bundled_scene(tmp_path):
                        capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert out.stat().st_size > 0
+
+
+def test_rank_promotion_is_strict_in_the_tests():
+    # tests/conftest.py makes implicit rank promotion an error, so the library's explicit
+    # broadcasts (_camera.lead) stay explicit
+    import jax.numpy as jnp
+    with pytest.raises(ValueError, match="rank_promotion"):
+        jnp.ones(3) + jnp.ones((2, 3))
+    assert os.environ["JAX_NUMPY_RANK_PROMOTION"] == "raise"

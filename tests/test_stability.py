@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import jsmoke
-from jsmoke._camera import pixel_rays
+from jsmoke._camera import lead, pixel_rays
 from jsmoke._fit import TRACE_COUNT, fit
 from jsmoke._params import PARAM_NAMES, Params
 from jsmoke._render import render, render_params, smoke_layer, smoke_layer_jit
@@ -86,9 +86,9 @@ def test_softness_to_zero_tends_to_the_hard_shadow_map_test(soft_case):
     # and the image: smoke_layer(softness) against the same splat with the hard test
     hard_sum = _hard_lit_sum(fr, cfg)
     p = Params.from_scene(scene)
-    albedo = jnp.asarray(cfg.smoke_albedo)
+    albedo = jnp.asarray(cfg.smoke_albedo)[None, None, :]
     hard_img = p.density * albedo * (p.smoke_ambient * fr.smoke.coverage_sum[..., None]
-                                     + fr.light_intensity * hard_sum[..., None])
+                                     + fr.light_intensity[None, None, :] * hard_sum[..., None])
     img_errs = [float(jnp.abs(smoke_layer_jit(p._replace(softness=jnp.float32(s)), fr, cfg)
                               - hard_img).max()) for s in SOFTNESSES]
     assert all(a > b for a, b in zip(img_errs, img_errs[1:])), img_errs
@@ -416,7 +416,7 @@ def test_light_inside_a_closed_box_and_smoke_outside_its_frustum(tmp_path):
     np.testing.assert_array_equal(lit[~inside], 1.0)
     # the floor the camera sees: PCF 0 inside the frustum, 1 outside
     view = fr.view
-    world = view.eye + fr.mesh.depth[..., None] * pixel_rays(view, cfg.width, cfg.height)
+    world = lead(view.eye, 3) + fr.mesh.depth[..., None] * pixel_rays(view, cfg.width, cfg.height)
     floor = np.asarray(jnp.abs(world[..., 1]) < 1e-3)
     fin = np.asarray(shadow_taps(fr.light_view, fr.shadow_map, world).inside)
     sh = np.asarray(fr.mesh.shadow)
@@ -481,7 +481,7 @@ def test_shadow_acne_grows_as_the_bias_goes_to_zero(tmp_path):
     for bias in (0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.0):
         s = jsmoke.load_scene(tmp_path / "acne.toml", [f"light.bias={bias}"])
         fr = jsmoke.prepare(s).frame(0)
-        world = fr.view.eye + fr.mesh.depth[..., None] * pixel_rays(fr.view, 32, 32)
+        world = lead(fr.view.eye, 3) + fr.mesh.depth[..., None] * pixel_rays(fr.view, 32, 32)
         floor = np.asarray(fr.mesh.depth < fr.view.far * 0.999)
         fin = floor & np.asarray(shadow_taps(fr.light_view, fr.shadow_map, world).inside)
         sh = np.asarray(fr.mesh.shadow)[fin]
