@@ -107,8 +107,9 @@ def main(argv=None) -> int:
 
     base = jsmoke.load_scene()
     slots = base.smoke.grid[0] * base.smoke.grid[1]
-    # the default scene's bound scaled to the size; small sizes need a few pixels' margin
-    bound = max(16, int(np.ceil(base.render.splat_bound * a.size / base.render.height)))
+    # a fixed bound scaled to the size, with a few pixels' margin ("auto" measures it)
+    bound = base.render.splat_bound if base.render.splat_bound == "auto" else \
+        max(16, int(np.ceil(base.render.splat_bound * a.size / base.render.height)))
     scene = jsmoke.load_scene(None, [f"render.width={a.size}", f"render.height={a.size}",
                                      f"smoke.per_slot={max(1, a.particles // slots)}",
                                      f"render.splat_bound={bound}",

@@ -36,8 +36,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
 
     base = jsmoke.load_scene(a.scene)
-    # keep the footprint bound proportional to the image height
-    bound = max(8, int(math.ceil(base.render.splat_bound * a.size / base.render.height)) + 2)
+    # a fixed footprint bound is kept proportional to the image height ("auto" measures it)
+    bound = base.render.splat_bound if base.render.splat_bound == "auto" else \
+        max(8, int(math.ceil(base.render.splat_bound * a.size / base.render.height)) + 2)
     scene = jsmoke.load_scene(a.scene, [f"render.width={a.size}", f"render.height={a.size}",
                                         f"render.splat_bound={bound}"])
     prepared = jsmoke.prepare(scene)

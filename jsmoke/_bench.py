@@ -24,7 +24,7 @@ import numpy as np
 
 from ._compare import psnr
 from ._params import PARAM_NAMES, Params, perturbed
-from ._prepare import prepare
+from ._prepare import measured_bound, prepare
 from ._render import render, render_params, smoke_layer
 from ._scene import load_scene
 
@@ -72,7 +72,15 @@ def scene_for(base_overrides, particles: int, size: int, shadow_map: int, bound_
     base = load_scene(scene_path, list(base_overrides))
     slots = base.smoke.grid[0] * base.smoke.grid[1]
     per_slot = max(1, round(particles / slots))
-    bound = max(8, int(np.ceil(base.render.splat_bound * bound_scale * size / base.render.height)))
+    sized = load_scene(scene_path, list(base_overrides) + [
+        f"render.width={size}", f"render.height={size}", f"smoke.per_slot={per_slot}"])
+    if base.render.splat_bound == "auto":
+        # what "auto" resolves to at this size and count (the base row keeps "auto")
+        bound = "auto" if bound_scale == 1.0 else \
+            max(8, int(np.ceil(measured_bound(sized) * bound_scale)))
+    else:
+        bound = max(8, int(np.ceil(base.render.splat_bound * bound_scale * size
+                                   / base.render.height)))
     over = list(base_overrides) + [
         f"render.width={size}", f"render.height={size}", f"smoke.per_slot={per_slot}",
         f"render.splat_bound={bound}", f"light.shadow_map_size={shadow_map}",
@@ -125,7 +133,7 @@ def bench_one(scene, knob: str, value, repeats: int, gl=None, reference=None) ->
         ps, mae = psnr(img, reference), float(np.mean(np.abs(img - reference)))
     r = scene.render
     return Row(knob, str(value), r.width, scene.smoke.count, scene.light.shadow_map_size,
-               r.splat_bound, r.shadow_mode, r.scao_mode, jax.devices()[0].device_kind, t_prep,
+               cfg.splat_bound, r.shadow_mode, r.scao_mode, jax.devices()[0].device_kind, t_prep,
                c_fwd, 1e3 * t_fwd, 1e3 * t_smoke, c_jac, 1e3 * t_jac, gl_frame, gl_smoke, ps,
                mae)
 

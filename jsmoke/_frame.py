@@ -80,7 +80,7 @@ class RenderConfig:
     (hashable; a change recompiles, a change of Params never does)."""
     width: int
     height: int
-    splat_bound: int
+    splat_bound: int | str   # an int once prepare has resolved "auto"
     shadow_mode: str
     background: tuple
     smoke_albedo: tuple
@@ -99,6 +99,7 @@ def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> Rende
     r = scene.render
     sm = scene.smoke
     return RenderConfig(
+        # "auto" until prepare has measured the footprints (footprint_classes)
         width=r.width, height=r.height, splat_bound=r.splat_bound, shadow_mode=r.shadow_mode,
         background=tuple(r.background),
         smoke_albedo=tuple(sm.albedo) if sm else (0.0, 0.0, 0.0), bias=scene.light.bias,

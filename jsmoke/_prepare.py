@@ -32,7 +32,7 @@ from ._raster import rasterize_jit, shadow_map_jit, tile_budget, tile_counts
 from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
 from ._shading import mesh_layer
-from ._splat import check_footprint, footprint_px_jit, splat_sum_jit
+from ._splat import auto_bound, check_footprint, footprint_px_jit, splat_sum_jit
 
 _mesh_layer_jit = jax.jit(mesh_layer, static_argnames=("width", "height"))
 
@@ -94,17 +94,36 @@ def gbuffers(mesh: SceneMesh | None, cams: dict, cfg: RenderConfig) -> dict:
     return out
 
 
-def footprint_classes(scene: Scene, smoke, cams: dict, pairs: list):
-    """(buckets, classes [K, N]) for the K (frame, view) items; raises FootprintError when a
-    particle's footprint exceeds the splat bound."""
+def measured_bound(scene: Scene, frames: int | None = None, views: tuple | None = None) -> int:
+    """The splat bound "auto" resolves to for these frames (default the scene's) and camera
+    views (default all): the particles are simulated, nothing else is prepared."""
+    nframes = scene.render.frames if frames is None else int(frames)
+    views = tuple(range(len(scene.cameras))) if views is None else tuple(views)
+    smoke = simulate_smoke(scene, nframes)
+    if smoke is None:
+        raise SceneError(f"{scene.path}: no smoke, so no splat bound")
+    cams = {v: camera_view(scene, v) for v in views}
     r = scene.render
-    fps = []
-    for f, v in pairs:
-        fp = footprint_px_jit(cams[v], r.height, smoke[0][f], smoke[1][f])
-        check_footprint(cams[v], r.height, r.splat_bound, None, None, footprints=fp,
-                        where=f"{scene.path}: frame {f}, camera {v}: ")
-        fps.append(np.asarray(fp))
-    return assign_buckets(np.stack(fps), r.splat_bound)
+    return auto_bound(np.stack([np.asarray(footprint_px_jit(cams[v], r.height, smoke[0][f],
+                                                             smoke[1][f]))
+                                for f in range(nframes) for v in views]))
+
+
+def footprint_classes(scene: Scene, smoke, cams: dict, pairs: list):
+    """(splat bound, buckets, classes [K, N]) for the K (frame, view) items. A bound the
+    scene sets is checked (FootprintError when a particle's footprint exceeds it); "auto"
+    is resolved from the particles' largest footprint over these frames and views."""
+    r = scene.render
+    fps = [footprint_px_jit(cams[v], r.height, smoke[0][f], smoke[1][f]) for f, v in pairs]
+    if r.splat_bound == "auto":
+        bound = auto_bound(np.stack([np.asarray(fp) for fp in fps]))
+    else:
+        bound = r.splat_bound
+        for (f, v), fp in zip(pairs, fps):
+            check_footprint(cams[v], r.height, bound, None, None, footprints=fp,
+                            where=f"{scene.path}: frame {f}, camera {v}: ")
+    buckets, classes = assign_buckets(np.stack([np.asarray(fp) for fp in fps]), bound)
+    return bound, buckets, classes
 
 
 def _mesh_arrays(mesh: SceneMesh) -> dict:
@@ -200,8 +219,8 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     gbuf = gbuffers(mesh, cams, cfg)
     classes = None
     if smoke is not None:
-        buckets, classes = footprint_classes(scene, smoke, cams, pairs)
-        cfg = replace(cfg, buckets=buckets)
+        bound, buckets, classes = footprint_classes(scene, smoke, cams, pairs)
+        cfg = replace(cfg, splat_bound=bound, buckets=buckets)
     items = frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_views,
                         maps, pairs)
     items, cfg = with_fragment_cache(items, cfg, r.fragment_cache_mb)

@@ -57,10 +57,27 @@ class FitResult:
     def rmse_final(self) -> float:
         return math.sqrt(2.0 * self.loss_final / max(self.num_residuals, 1))
 
+    @property
+    def frozen_error(self) -> dict | None:
+        """|value - true| / |true| of the frozen parameters whose truth is known: a frozen
+        parameter keeps its start, and the summary says how far off that is."""
+        if self.params_true is None:
+            return None
+        out = {}
+        for k in self.frozen:
+            if k in self.params_true:
+                t, f = self.params_true[k], self.params_fit[k]
+                out[k] = abs(f - t) / abs(t) if t != 0 else abs(f - t)
+        return out
+
     def summary(self) -> str:
         status = "converged" if self.converged else f"FAILED: {self.failure}"
         err = self.max_relative_error
         e = f", max relative error {err:.2e}" if err is not None else ""
+        frozen = {k: v for k, v in (self.frozen_error or {}).items() if v > 0}
+        if frozen:
+            k = max(frozen, key=frozen.get)
+            e += f" (fitted; frozen: {k} {frozen[k]:.2e} off)"
         return (f"{self.solver}: {status} in {self.num_steps} steps; loss {self.loss_init:.4g}"
                 f" -> {self.loss_final:.4g}{e}; compile {self.seconds_compile:.2f} s, "
                 f"solve {self.seconds_solve:.2f} s")
@@ -88,6 +105,7 @@ class FitResult:
             "params_fit": self.params_fit,
             "relative_error": self.relative_error,
             "max_relative_error": self.max_relative_error,
+            "frozen_error": self.frozen_error,
             "converged": self.converged,
             "result": self.result,
             "failure": self.failure,

@@ -83,7 +83,7 @@ class RenderSettings:
     width: int = 256
     height: int = 256
     background: tuple = (0.02, 0.02, 0.03)
-    splat_bound: int = 32
+    splat_bound: int | str = "auto"   # "auto": from the particles' largest footprint
     shadow_mode: str = "pixel"
     scao_mode: str = "flat"
     frames: int = 1
@@ -210,7 +210,8 @@ class Scene:
 _KINDS: dict[type, dict[str, Any]] = {
     RenderSettings: dict(
         width=Int(positive=True), height=Int(positive=True), background=V3(nonneg=True),
-        splat_bound=Int(positive=True), shadow_mode=S("pixel", "center"),
+        splat_bound=lambda v, w: v if v == "auto" else _num(v, w, positive=True, integer=True),
+        shadow_mode=S("pixel", "center"),
         scao_mode=S("flat", "smooth"), frames=Int(positive=True), dt=F(positive=True),
         warmup_steps=Int(nonneg=True), seed=Int(nonneg=True), steps_per_frame=Int(positive=True),
         fragment_cache_mb=lambda v, w: v if v == "auto" else _num(v, w, nonneg=True),
@@ -287,6 +288,9 @@ def parse_scene(data: dict, path: str | Path = "<scene>", base: Path | None = No
         if key not in known:
             raise SceneError(f"{path}: [{key}]: unknown section (known: {', '.join(known)})")
     kw: dict[str, Any] = {}
+    if isinstance(data.get("light"), list):
+        raise SceneError(f"{path}: light: one light is supported: a [light] table, not "
+                         f"{len(data['light'])} [[light]] entries")
     for key, cls in (("render", RenderSettings), ("camera", CameraSettings),
                      ("light", LightSettings), ("params", ParamSettings)):
         if key in data:
@@ -381,6 +385,36 @@ def load_scene(path: str | Path | None = None, overrides: list[str] | tuple = ()
     for ov in overrides:
         apply_override(data, ov, path)
     return parse_scene(data, path)
+
+
+def read_params_file(path: str | Path) -> dict[str, float]:
+    """The `[params]` table of a TOML file (what `jsmoke fit --save-params` writes; any
+    scene file works too), checked by the parameters' rule: {name: value}."""
+    path = Path(path)
+    if not path.is_file():
+        raise SceneError(f"{path}: parameter file not found")
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path}: malformed TOML: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneError(f"{path}: cannot read: {e}") from None
+    if "params" not in data:
+        raise SceneError(f"{path}: no [params] table")
+    table = _section(ParamSettings, data["params"], f"{path}: params")
+    return {k: getattr(table, k) for k in data["params"]}
+
+
+def with_params(scene: Scene, values: dict) -> Scene:
+    """The scene with `[params]` replaced, key by key, by `values` (already checked)."""
+    return replace(scene, params=replace(scene.params, **values))
+
+
+def params_toml(values: dict) -> str:
+    """A `[params]` table for `read_params_file` (floats written exactly: repr round-trips)."""
+    lines = ["[params]"] + [f"{k} = {float(v)!r}" for k, v in values.items()]
+    return "\n".join(lines) + "\n"
 
 
 def apply_override(data: dict, override: str, path="<scene>"):

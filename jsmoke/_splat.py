@@ -59,6 +59,15 @@ def required_bound(max_footprint: float) -> int:
     return int(np.ceil(max_footprint - 1e-6)) + 2
 
 
+def auto_bound(footprints) -> int:
+    """The splat bound `render.splat_bound = "auto"` resolves to: the smallest B that holds
+    the largest footprint (px) of these particles (`required_bound`), rounded up to a
+    multiple of 8 (at least 8), so that scenes of similar footprints share one compile."""
+    fp = np.asarray(footprints)
+    b = required_bound(float(fp.max()) if fp.size else 0.0)
+    return max(8, -(-b // 8) * 8)
+
+
 def check_footprint(view: View, height: int, bound: int, pos, radius, where: str = "",
                     footprints=None):
     """Raise FootprintError when some particle's footprint would not fit the B x B patch.

@@ -424,3 +424,44 @@ def test_weights_are_checked(softness_case):
                    (np.zeros(t.shape[:-1], np.float32), "every pixel has weight 0")]:
         with pytest.raises(FitError, match=msg):
             fit_from(c, t, STARTS[0], weights=w)
+
+
+def test_save_params_round_trips_through_render(tmp_path, capsys, smoke_only_case):
+    # jsmoke fit --save-params writes a [params] table; jsmoke render --params renders with
+    # exactly those values (the raw frame equals one rendered from the report's params_fit)
+    saved, report, raw = tmp_path / "fitted.toml", tmp_path / "r.json", tmp_path / "f.npy"
+    target = tmp_path / "t.npy"
+    scene = str(SCENES / "fit_smoke_only.toml")
+    # a target at twice the scene's density, so that the fitted file differs from [params]
+    double = 2.0 * smoke_only_case.truth["density"]
+    assert main(["render", scene, "--set", f"params.density={double}", "--raw", str(target),
+                 "-o", str(tmp_path / "t.png")]) == 0
+    rc = main(["fit", scene, "--target", str(target), "--params", "density", "-q",
+               "--save-params", str(saved), "--report", str(report)])
+    assert rc == 0, capsys.readouterr()
+    fitted = json.loads(report.read_text())["params_fit"]
+    assert fitted["density"] == pytest.approx(double, rel=1e-4)
+    from jsmoke._scene import read_params_file
+    assert read_params_file(saved) == fitted          # floats written exactly
+    assert main(["render", scene, "--params", str(saved), "-o", str(tmp_path / "f.png"),
+                 "--raw", str(raw)]) == 0
+    want = render_params(smoke_only_case.prepared, fitted)[0]
+    np.testing.assert_array_equal(np.load(raw), want)
+
+
+def test_bad_fit_names_are_refused_before_preparation(tmp_path, capsys, monkeypatch):
+    # --params names are checked before prepare runs (it takes seconds)
+    import jsmoke._prepare
+    monkeypatch.setattr(jsmoke._prepare, "prepare",
+                        lambda *a, **k: pytest.fail("prepared before checking --params"))
+    rc = main(["fit", str(SCENES / "fit_smoke_only.toml"), "--params", "densty"])
+    assert rc == 2 and "unknown parameter 'densty'" in capsys.readouterr().err
+
+
+def test_summary_says_how_far_off_a_frozen_parameter_is(smoke_only_case):
+    c = smoke_only_case
+    init = dict(c.truth, smoke_ambient=c.truth["smoke_ambient"] * 1.5)
+    res = fit(c.prepared, c.jax_targets, ("density",), init, c.truth, max_steps=MAX_STEPS)
+    assert res.frozen_error["smoke_ambient"] == pytest.approx(0.5)
+    assert "frozen: smoke_ambient 5.00e-01 off" in res.summary()
+    assert res.to_report()["frozen_error"]["smoke_ambient"] == pytest.approx(0.5)

@@ -225,3 +225,29 @@ def test_slab_size_minimises_slots_and_scatters():
     assert FC.slab_size(sparse) == (4, 4)
     # several items: the capacity holds the worst of them
     assert FC.slab_size([np.array([64, 0]), np.array([0, 128])])[1] == 2
+
+
+def test_auto_splat_bound_holds_the_largest_footprint():
+    # splat_bound = "auto" resolves to the smallest multiple of 8 that holds every
+    # particle's footprint over the prepared frames; the same bound set explicitly renders
+    # the same image, and a bound below the footprint is refused with the bound to use
+    from jsmoke._prepare import measured_bound, prepare
+    from jsmoke._render import render
+    from jsmoke._scene import load_scene
+    from jsmoke._splat import FootprintError, footprint_px, required_bound
+    path = "tests/scenes/fit_smoke_only.toml"
+    auto = load_scene(path, ["render.splat_bound=auto"])
+    prep = prepare(auto)
+    bound = prep.cfg.splat_bound
+    sm = prep.frame(0).smoke
+    worst = float(jnp.max(footprint_px(prep.frame(0).view, auto.render.height, sm.pos,
+                                       sm.radius)))
+    assert bound % 8 == 0 and required_bound(worst) <= bound < required_bound(worst) + 8
+    assert measured_bound(auto) == bound
+    fixed = load_scene(path, [f"render.splat_bound={bound}"])
+    p = Params.from_scene(auto)
+    a = np.asarray(render(p, prep.frame(0), prep.cfg))
+    pf = prepare(fixed)
+    np.testing.assert_array_equal(a, np.asarray(render(p, pf.frame(0), pf.cfg)))
+    with pytest.raises(FootprintError, match=f"at least {required_bound(worst)}"):
+        prepare(load_scene(path, [f"render.splat_bound={required_bound(worst) - 1}"]))

@@ -143,3 +143,22 @@ def test_write_frames_mp4_keeps_size(tmp_path):
     back = iio.imread(tmp_path / "a.mp4")
     assert back.shape == (4, 34, 48, 3)
     assert [p.name for p in tmp_path.iterdir()] == ["a.mp4"]   # no temporary left behind
+
+
+def test_two_lights_say_one_is_supported(tmp_path):
+    p = write(tmp_path, "[[light]]\nposition = [0.0, 5.0, 0.0]\n[[light]]\n"
+                        "position = [1.0, 5.0, 0.0]\n")
+    with pytest.raises(SceneError, match="one light is supported"):
+        load_scene(p)
+
+
+def test_params_file_errors(tmp_path):
+    from jsmoke._scene import read_params_file
+    with pytest.raises(SceneError, match="parameter file not found"):
+        read_params_file(tmp_path / "none.toml")
+    p = write(tmp_path, "[render]\nwidth = 8\n", "no.toml")
+    with pytest.raises(SceneError, match="no \\[params\\] table"):
+        read_params_file(p)
+    p = write(tmp_path, "[params]\nsoftness = 0.0\n", "zero.toml")
+    with pytest.raises(SceneError, match="params.softness: must be > 0"):
+        read_params_file(p)

@@ -49,6 +49,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="keep fitting parameters found unidentifiable (default: refit with "
                    "them frozen at their start, said in the report)")
     p.add_argument("--report", default=None, metavar="REPORT.json", help="write the report")
+    p.add_argument("--save-params", default=None, metavar="PARAMS.toml",
+                   help="write the fitted parameters as a [params] table (jsmoke render "
+                   "--params reads it; any scene accepts it)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="write panel.png (target | start | fit | |fit-target| x 10) and "
                    "loss.png here")
@@ -156,13 +159,17 @@ def _json_safe(x):
     return x
 
 
-def write_report(path: Path, report: dict):
+def write_text(path: Path, text: str):
+    """A text file, whole or not at all (an OSError becomes a one-line OutputError)."""
     from .._io import OutputError, atomic_write
-    text = json.dumps(_json_safe(report), indent=2, allow_nan=False)
     try:
-        atomic_write(path, lambda t: Path(t).write_text(text + "\n"))
+        atomic_write(path, lambda t: Path(t).write_text(text))
     except OSError as e:
         raise OutputError(f"{path}: cannot write: {e.strerror or e}") from None
+
+
+def write_report(path: Path, report: dict):
+    write_text(path, json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
 
 
 def panel(targets, start, fitted, gain: float = 10.0, min_tile: int = 128) -> np.ndarray:
@@ -212,6 +219,8 @@ def _check_outputs(args):
         if report.suffix.lower() != ".json":
             raise UserError(f"--report {report}: must be a .json file")
         check_writable(report, 1, kinds=(".json",))
+    if args.save_params:
+        check_writable(args.save_params, 1, kinds=(".toml",))
     return report, out
 
 
@@ -266,8 +275,10 @@ def cmd_fit(args) -> int:
             print(f"target: {line}")
         frames = targets.shape[0] // views
 
+    # names the user gives are checked before the seconds of preparation
+    names = parse_names(args.params, None) if args.params is not None else None
     prepared = prepare(scene, frames=frames)
-    names = parse_names(args.params, default_names(prepared.cfg))
+    names = names or default_names(prepared.cfg)
     start = start_values(scene, names, init)
     truth = None
     if targets is None:
@@ -298,6 +309,10 @@ def cmd_fit(args) -> int:
         print(f"unidentifiable: {', '.join(res.identifiability['unidentifiable'])}")
     print(res.summary())
 
+    if args.save_params:
+        from .._scene import params_toml
+        write_text(Path(args.save_params), params_toml(res.params_fit))
+        print(f"wrote {args.save_params}")
     if report_path is not None:
         rep = res.to_report()
         rep.update(scene=str(scene.path), frames=frames, views=views,

@@ -18,6 +18,8 @@ def add_parser(sub):
     r.add_argument("--raw", default=None, metavar="OUT.npy",
                    help="also write the float linear-RGB frame(s), (H,W,3) or (F,H,W,3)")
     r.add_argument("--backend", choices=("jax", "gl"), default="jax")
+    r.add_argument("--params", default=None, metavar="PARAMS.toml",
+                   help="take [params] from this file (what jsmoke fit --save-params writes)")
     r.add_argument("-v", "--verbose", action="store_true",
                    help="print the execution layout the JAX path resolved for this device")
     r.set_defaults(func=cmd_render)
@@ -31,6 +33,9 @@ def cmd_render(args) -> int:
     from .._params import Params
 
     scene, frames = load(args)
+    if args.params:
+        from .._scene import read_params_file, with_params
+        scene = with_params(scene, read_params_file(args.params))
     out = Path(args.output) if args.output else Path("jsmoke.png" if frames == 1 else "jsmoke.gif")
     check_writable(out, frames)
     if args.raw:
@@ -80,7 +85,7 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
     prep = prepare(scene, frames=frames, views=(0,))
     jax.block_until_ready(prep.frames)
     t1 = time.perf_counter()
-    layout = prep.cfg.layout.describe()
+    layout = f"{prep.cfg.layout.describe()}; splat bound {prep.cfg.splat_bound}"
     devices = frame_devices(None, frames)
     if len(devices) > 1:
         imgs, t_compile, times = render_batched(params, prep.frames, prep.cfg, devices, progress)
