@@ -1,7 +1,5 @@
 """`python -m jsmoke ...`, the same as the `jsmoke` command."""
 
-import sys
+from .cli import run
 
-from .cli import main
-
-sys.exit(main())
+run()

@@ -246,6 +246,7 @@ def atomic_write(path: str | Path, write):
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent or ".")
     os.close(fd)
+    PENDING.add(tmp)
     try:
         write(tmp)
         # mkstemp makes the file private (0600); give it the mode a plain open() would
@@ -257,6 +258,21 @@ def atomic_write(path: str | Path, write):
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    finally:
+        PENDING.discard(tmp)
+
+
+#: Temporary files `atomic_write` has not renamed yet: what an interrupted process that
+#: exits at once (the CLI on Ctrl-C) removes so that nothing partial is left.
+PENDING: set = set()
+
+
+def remove_pending():
+    for tmp in list(PENDING):
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
 
 
 

@@ -162,3 +162,54 @@ def test_params_file_errors(tmp_path):
     p = write(tmp_path, "[params]\nsoftness = 0.0\n", "zero.toml")
     with pytest.raises(SceneError, match="params.softness: must be > 0"):
         read_params_file(p)
+
+
+# while importing JAX (a KeyboardInterrupt there crashed the process on exit), in its garbage
+# collector callback (which swallowed it), while preparing
+@pytest.mark.parametrize("after", [0.2, 0.5, 2.5])
+def test_ctrl_c_exits_130_with_one_line(tmp_path, after):
+    import os
+    import signal
+    import time
+    out = tmp_path / "f.png"
+    env = dict(os.environ, JSMOKE_CACHE_DIR="off")     # keep it busy compiling
+    proc = subprocess.Popen([sys.executable, "-m", "jsmoke", "render", "-o", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path, env=env)
+    time.sleep(after)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:
+        pytest.fail(f"the render finished within {after} s: the signal came too late")
+    assert proc.returncode == 130, err
+    assert err.strip() == "jsmoke: interrupted", err
+    assert list(tmp_path.iterdir()) == []                 # nothing partial
+
+
+def test_interrupted_writes_leave_nothing(tmp_path):
+    # what the Ctrl-C handler removes: the temporary file of a write not yet renamed
+    from jsmoke import _io
+    seen = []
+
+    def write(tmp):
+        seen.append(tmp in _io.PENDING)
+        _io.remove_pending()                 # as the handler would, mid-write
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _io.atomic_write(tmp_path / "a.png", write)
+    assert seen == [True] and not _io.PENDING and list(tmp_path.iterdir()) == []
+
+
+def test_out_of_memory_is_one_line_with_the_size(tmp_path, capsys, monkeypatch):
+    # XLA reports a failed allocation as RESOURCE_EXHAUSTED with the bytes it wanted
+    from jsmoke.cli import _render
+
+    def oom(*a, **k):
+        raise RuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 10737418240 bytes.")
+
+    monkeypatch.setattr(_render, "render_frames", oom)
+    rc = main(["render", "-o", str(tmp_path / "f.png")] + [x for s in SMALL for x in ("--set", s)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("jsmoke: error: out of memory allocating 10.00 GiB: lower")
+    assert "\n" not in err

@@ -4,10 +4,11 @@ stderr and exit code 2; a fit that fails exits 1."""
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 
-from . import _bench, _compare, _fit, _render
-from ._common import EXIT_USAGE, user_errors
+from ._common import EXIT_INTERRUPTED, EXIT_USAGE, user_errors
 
 
 class _Parser(argparse.ArgumentParser):
@@ -25,29 +26,67 @@ def build_parser() -> argparse.ArgumentParser:
                     help="JAX's persistent compilation cache (default: $JSMOKE_CACHE_DIR, else "
                          "~/.cache/jsmoke/jax; 'off' to disable)")
     sub = ap.add_subparsers(dest="command", required=True)
+    # imported here, inside main's interrupt handling (they import numpy)
+    from . import _bench, _compare, _fit, _render
     for command in (_render, _compare, _bench, _fit):
         command.add_parser(sub)
     return ap
 
 
 def main(argv=None) -> int:
-    ap = build_parser()
     try:
+        ap = build_parser()
         args = ap.parse_args(argv)
     except SystemExit as e:     # a usage error (printed) or --help: the exit code, in-process
         return e.code if isinstance(e.code, int) else EXIT_USAGE
-    from .._cache import enable
-    enable(args.cache_dir)
     try:
+        from .._cache import enable
+        enable(args.cache_dir)
         return args.func(args)
-    except user_errors() as e:
-        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        print(f"jsmoke: error: {msg}", file=sys.stderr)
-        return EXIT_USAGE
     except KeyboardInterrupt:
         print("jsmoke: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except MemoryError as e:
+        print(f"jsmoke: error: {out_of_memory(e)}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as e:
+        if isinstance(e, user_errors()):
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            print(f"jsmoke: error: {msg}", file=sys.stderr)
+            return EXIT_USAGE
+        if "RESOURCE_EXHAUSTED" in str(e) or "Out of memory" in str(e):
+            print(f"jsmoke: error: {out_of_memory(e)}", file=sys.stderr)
+            return EXIT_USAGE
+        raise
+
+
+def out_of_memory(e: BaseException) -> str:
+    """One line for an allocation that failed, with the size when the message has one."""
+    import re
+    m = re.search(r"(\d+) bytes", str(e))
+    size = f" allocating {int(m.group(1)) / 2**30:.2f} GiB" if m else ""
+    return (f"out of memory{size}: lower render.width/height, smoke.per_slot or "
+            "render.splat_bound, or set render.fragment_cache_mb lower")
+
+
+def _interrupted(signum, frame):
+    # Ctrl-C ends the command here, not by a KeyboardInterrupt: raised inside an
+    # extension's import it can crash the process on exit, and raised inside a garbage
+    # collector callback it is swallowed and the command runs on. Exit at once, without
+    # the interpreter's teardown, leaving no partial output.
+    io = sys.modules.get("jsmoke._io")
+    if io is not None:
+        io.remove_pending()
+    print("jsmoke: interrupted", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(EXIT_INTERRUPTED)
+
+
+def run():
+    """The `jsmoke` console command: `main` with Ctrl-C answered by one line and exit 130."""
+    signal.signal(signal.SIGINT, _interrupted)
+    sys.exit(main())
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -6,6 +6,7 @@ import argparse
 
 EXIT_USAGE = 2
 EXIT_FAILED = 1
+EXIT_INTERRUPTED = 130
 
 
 class UserError(Exception):
