@@ -168,18 +168,66 @@ def write_text(path: Path, text: str):
         raise OutputError(f"{path}: cannot write: {e.strerror or e}") from None
 
 
+def write_png(path: Path, img: np.ndarray):
+    """An 8-bit image as it is (no colour pipeline), whole or not at all."""
+    import imageio.v3 as iio
+
+    from .._io import atomic_write
+    atomic_write(path, lambda t: iio.imwrite(t, img))
+
+
 def write_report(path: Path, report: dict):
     write_text(path, json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n")
 
 
-def panel(targets, start, fitted, gain: float = 10.0, min_tile: int = 128) -> np.ndarray:
-    """Rows of target | start | fit | |fit - target| x gain, one row per frame/view; small
-    images are enlarged (nearest pixel) to at least `min_tile` pixels high."""
-    rows = [np.concatenate([t, s, f, gain * np.abs(f - t)], 1)
-            for t, s, f in zip(targets, start, fitted)]
+PANEL_LABELS = ("target", "start", "fit", "|fit - target|")
+
+
+def panel(targets, start, fitted, color, gain: float = 10.0, min_tile: int = 128) -> np.ndarray:
+    """uint8 [rows * h, 4 * w, 3]: target | start | fit | |fit - target| x gain, one row per
+    frame/view, each tile labelled. The images go through the scene's colour pipeline
+    (`color`, a ColorSettings); the difference (mean over channels, x gain, clipped at 1) is
+    drawn with the magma colour map. Small images are enlarged (nearest pixel) to at least
+    `min_tile` pixels high."""
+    import matplotlib
+
+    from .._color import display
+
+    targets, start, fitted = (np.asarray(a, np.float32) for a in (targets, start, fitted))
+    diff = matplotlib.colormaps["magma"](
+        np.clip(gain * np.abs(fitted - targets).mean(-1), 0.0, 1.0))[..., :3]
+    rows = [np.concatenate([display(t, color), display(s, color), display(f, color), d], 1)
+            for t, s, f, d in zip(targets, start, fitted, diff)]
     img = np.concatenate(rows, 0)
-    k = max(1, -(-min_tile // np.asarray(targets).shape[1]))
-    return np.repeat(np.repeat(img, k, 0), k, 1) if k > 1 else img
+    k = max(1, -(-min_tile // targets.shape[1]))
+    if k > 1:
+        img = np.repeat(np.repeat(img, k, 0), k, 1)
+    tile_w = img.shape[1] // 4
+    labels = [*PANEL_LABELS[:3], f"{PANEL_LABELS[3]} x{gain:g}"]
+    return _labelled(np.round(255.0 * np.clip(img, 0.0, 1.0)).astype(np.uint8), labels, tile_w)
+
+
+def _labelled(img: np.ndarray, labels, tile_w: int) -> np.ndarray:
+    """img with each column's label written in its top-left corner (same size out)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = img.shape[:2]
+    dpi = 100
+    fig = plt.figure(figsize=(w / dpi, h / dpi), dpi=dpi)
+    try:
+        ax = fig.add_axes((0, 0, 1, 1))
+        ax.imshow(img, interpolation="nearest")
+        ax.set_axis_off()
+        for i, label in enumerate(labels):
+            ax.text(i * tile_w + 4, 4, label, color="white", fontsize=8, va="top",
+                    bbox=dict(facecolor="black", alpha=0.6, pad=1.5, linewidth=0))
+        fig.canvas.draw()
+        out = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    finally:
+        plt.close(fig)
+    return out
 
 
 def write_loss_curve(path: Path, res):
@@ -244,7 +292,6 @@ def render_targets(scene, prepared, frames: int, backend: str) -> np.ndarray:
 
 def cmd_fit(args) -> int:
     from .._fit import FitError, fit
-    from .._io import write_frames
     from .._params import PARAM_NAMES
     from .._prepare import prepare
     from .._render import render_params
@@ -322,8 +369,7 @@ def cmd_fit(args) -> int:
     if out_dir is not None:
         start_img = render_params(prepared, res.params_init)
         fit_img = render_params(prepared, _finite_or(res.params_fit, res.params_init))
-        write_frames(out_dir / "panel.png", panel(targets, start_img, fit_img),
-                     color=scene.color())
+        write_png(out_dir / "panel.png", panel(targets, start_img, fit_img, scene.color()))
         write_loss_curve(out_dir / "loss.png", res)
         print(f"wrote {out_dir / 'panel.png'} and {out_dir / 'loss.png'}")
     if not res.converged:
