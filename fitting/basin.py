@@ -31,16 +31,13 @@ from pathlib import Path
 import numpy as np
 
 import jsmoke
-from jsmoke._fit import SOLVERS, fit
+from jsmoke._fit import MAX_STEPS, SOLVERS, fit
 from jsmoke._render import render_params
 
 ROOT = Path(__file__).resolve().parent.parent
 # the test size of tests/test_fit.py (a 64-texel shadow map, a bound that holds 96 px)
 SMALL = ["smoke.per_slot=24", "light.shadow_map_size=64", "render.splat_bound=24"]
 BAR = 1e-3
-# least squares converge in ~10 steps from anywhere they converge at all; BFGS needs a few
-# dozen; Nelder-Mead stops by itself (its simplex collapses) well before 1000
-MAX_STEPS = {"lm": 50, "gn": 50, "dogleg": 50, "bfgs": 200, "nelder-mead": 1000}
 
 
 def starts(truth: dict, names, level: float, count: int, seed: int):

@@ -41,6 +41,10 @@ from ._render import render_stack
 from ._report import FitResult
 
 SOLVERS = ("lm", "gn", "dogleg", "bfgs", "nelder-mead")
+# Each solver's default step budget: least squares converge in ~10 steps from anywhere they
+# converge at all; BFGS needs a few dozen; Nelder-Mead stops by itself (its simplex
+# collapses) well before 1000 (fitting/basin.py's runs).
+MAX_STEPS = {"lm": 50, "gn": 50, "dogleg": 50, "bfgs": 200, "nelder-mead": 1000}
 _LEAST_SQUARES = ("lm", "gn", "dogleg")
 
 # Python-side trace counters: each increments only while JAX traces (= compiles) the
@@ -266,9 +270,9 @@ def _check_weights(prepared: Prepared, weights) -> np.ndarray:
 
 def fit(prepared: Prepared, targets, names: tuple | list | None = None,
         init: dict | None = None, truth: dict | None = None, *, solver: str = "lm",
-        max_steps: int = 50, rtol: float = 1e-5, atol: float = 1e-4,
+        max_steps: int | None = None, rtol: float = 1e-5, atol: float = 1e-4,
         progress: Callable[[int, float, float], None] | None = None,
-        auto_freeze: bool = False, devices=None, weights=None,
+        auto_freeze: bool = True, devices=None, weights=None,
         clip_model: bool = False) -> FitResult:
     """Fit the parameters `names` of a prepared scene to `targets` [K, H, W, 3] linear RGB
     (K = prepared.count, frames x views in prepared order).
@@ -276,11 +280,14 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     init: start values, any subset of PARAM_NAMES (the rest from the scene's [params]);
     a fitted parameter must start > 0 (it moves by a factor, u = log(p / p_init)).
     truth: known parameters (any subset), for `relative_error`. solver: one of SOLVERS.
-    rtol, atol: the solver's tolerances on the scaled unknowns u and on the residuals.
-    progress(step, loss, step_size) is called after each solver step. auto_freeze: refit
-    with the parameters found unidentifiable frozen at their initial values (the report
-    says which). devices: None for all of jax.devices(), an int n for the first n, or a list
-    of jax devices; the K items are split across them (at most K of them; see _sharding).
+    max_steps: the step budget (default MAX_STEPS[solver]). rtol, atol: the solver's
+    tolerances on the scaled unknowns u and on the residuals.
+    progress(step, loss, step_size) is called after each solver step. auto_freeze (on by
+    default, as in `jsmoke fit`): refit with the parameters found unidentifiable, and
+    confirmed so by the images, frozen at their initial values (the report says which);
+    off: an unidentifiable parameter makes the fit "unidentifiable", not converged.
+    devices: None for all of jax.devices(), an int n for the first n, or a list of jax
+    devices; the K items are split across them (at most K of them; see _sharding).
     With one device there is no mesh: the single-device fit, unchanged. weights: per-pixel
     weights [K, H, W] (>= 0) on the squared residual, e.g. a target's alpha with its clipped
     pixels at 0 (`jsmoke._io.residual_weights`); clip_model: compare the model clipped to
@@ -289,6 +296,7 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     _cache.enable()
     if solver not in SOLVERS:
         raise FitError(f"unknown solver {solver!r} (known: {', '.join(SOLVERS)})")
+    max_steps = MAX_STEPS[solver] if max_steps is None else max_steps
     if int(max_steps) < 1:
         raise FitError(f"max_steps must be >= 1, got {max_steps}")
     names = check_names(tuple(PARAM_NAMES) if names is None else tuple(names))

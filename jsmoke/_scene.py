@@ -124,7 +124,7 @@ class LightSettings:
     near: float = 0.5
     far: float = 30.0
     shadow_map_size: int = 256
-    bias: float = 0.02
+    bias: float = 0.08   # scene units; smaller biases leave acne on slanted floors (README)
     orbit: Orbit | None = None
 
 

@@ -174,7 +174,7 @@ def test_multi_frame_and_multi_view_stack_all_images(orbit_case, two_views_case)
 
 def test_unidentifiable_parameters_are_named(smoke_only_case):
     c = smoke_only_case
-    res = fit_from(c, c.jax_targets, STARTS[0])
+    res = fit_from(c, c.jax_targets, STARTS[0], auto_freeze=False)   # the first pass alone
     ident = res.identifiability
     # no mesh: the SCAO constants and softness have exactly zero Jacobian columns
     for n in ("softness", "scao_ambient", "scao_gain", "scao_ridge"):
@@ -465,3 +465,13 @@ def test_summary_says_how_far_off_a_frozen_parameter_is(smoke_only_case):
     assert res.frozen_error["smoke_ambient"] == pytest.approx(0.5)
     assert "frozen: smoke_ambient 5.00e-01 off" in res.summary()
     assert res.to_report()["frozen_error"]["smoke_ambient"] == pytest.approx(0.5)
+
+
+def test_default_step_budget_is_per_solver(smoke_only_case):
+    from jsmoke._fit import MAX_STEPS
+    c = smoke_only_case
+    init = dict(c.truth, density=1.5 * c.truth["density"])
+    for solver in ("lm", "bfgs"):
+        res = fit(c.prepared, c.jax_targets, ("density",), init, c.truth, solver=solver)
+        assert res.max_steps == MAX_STEPS[solver]
+    assert MAX_STEPS["bfgs"] > MAX_STEPS["lm"] and MAX_STEPS["nelder-mead"] > MAX_STEPS["bfgs"]

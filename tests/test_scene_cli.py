@@ -110,9 +110,9 @@ def test_cli_render_png_and_raw(tmp_path):
     img = iio.imread(out)
     arr = np.load(raw)
     assert img.shape == (32, 40, 3) and arr.shape == (32, 40, 3) and arr.dtype == np.float32
-    # the PNG holds the raw frame sRGB-encoded (the scene's exposure 0, tone map clip)
-    from jsmoke._color import ColorSettings, to_8bit
-    np.testing.assert_array_equal(img, to_8bit(arr, ColorSettings()))
+    # the PNG holds the raw frame through the scene's exposure, tone map and sRGB encoding
+    from jsmoke._color import to_8bit
+    np.testing.assert_array_equal(img, to_8bit(arr, load_scene(None).color()))
 
 
 def test_cli_render_animation_with_orbit(tmp_path):
@@ -213,3 +213,27 @@ def test_out_of_memory_is_one_line_with_the_size(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.startswith("jsmoke: error: out of memory allocating 10.00 GiB: lower")
     assert "\n" not in err
+
+
+def test_readme_scene_table_gives_every_key_and_its_default():
+    # the README's table of scene keys is the user's reference: every key of the schema is
+    # in it, with the default the code has
+    import re
+    from dataclasses import fields
+    from pathlib import Path
+
+    from jsmoke import _scene as S
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    rows = dict(((sec, key), default) for sec, key, default in
+                re.findall(r"^\| `(\[\[?\w+\]\]?)` \| `(\w+)` \| `([^`]*)` \|", text, re.M))
+    for sec, cls in (("[render]", S.RenderSettings), ("[camera]", S.CameraSettings),
+                     ("[light]", S.LightSettings), ("[[mesh]]", S.MeshSettings),
+                     ("[smoke]", S.SmokeSettings), ("[params]", S.ParamSettings)):
+        for f in fields(cls):
+            assert (sec, f.name) in rows, f"README lacks {sec} {f.name}"
+            shown = rows[(sec, f.name)]
+            d = f.default
+            if isinstance(d, (int, float)) and not isinstance(d, bool):
+                assert float(shown) == pytest.approx(d, rel=1e-5), (sec, f.name, shown, d)
+            elif isinstance(d, str):
+                assert shown.strip('"') == d, (sec, f.name, shown, d)

@@ -40,7 +40,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--init", dest="init", action="append", default=[], metavar="NAME=VALUE",
                    help="start value of a parameter (default: the scene's [init], else x1.5)")
     p.add_argument("--solver", choices=SOLVERS, default="lm")
-    p.add_argument("--max-steps", type=int, default=50)
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="step budget (default per solver: lm, gn, dogleg 50; bfgs 200; "
+                   "nelder-mead 1000)")
     p.add_argument("--rtol", type=float, default=1e-5, help="tolerance on the scaled unknowns")
     p.add_argument("--atol", type=float, default=1e-4)
     p.add_argument("--target-backend", choices=("gl", "jax"), default="gl",
@@ -297,7 +299,7 @@ def cmd_fit(args) -> int:
     from .._render import render_params
     from .._scene import load_scene
 
-    if args.max_steps < 1:
+    if args.max_steps is not None and args.max_steps < 1:
         raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
     for name in ("rtol", "atol"):     # argparse's float() takes nan and inf
         v = getattr(args, name)
