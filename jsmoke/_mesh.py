@@ -167,11 +167,17 @@ def load_meshes(meshes: tuple, scao_mode: str, scene_path: str = "<scene>") -> S
         where = f"{scene_path}: mesh[{i}]"
         m = _load(s, where)
         m = trimesh.Trimesh(np.asarray(m.vertices, np.float64), np.asarray(m.faces), process=False)
-        m.apply_transform(_placement(s))
+        finite = bool(np.all(np.isfinite(m.vertices)))
+        # a huge scale or translate overflows here: the check below says so in one line,
+        # without numpy's RuntimeWarning on stderr first
+        with np.errstate(over="ignore", invalid="ignore"):
+            m.apply_transform(_placement(s))
         # before merging: trimesh's merge casts NaN to int (a RuntimeWarning on stderr)
         if not np.all(np.isfinite(m.vertices)):
-            raise SceneError(f"{where}: mesh has non-finite vertices")
-        if np.linalg.det(_placement(s)[:3, :3]) < 0:
+            raise SceneError(f"{where}: mesh has non-finite vertices" + (
+                "" if not finite else " once placed (scale, rotate_deg, translate too large)"))
+        # the sign alone (slogdet: a large scale's determinant overflows, with a warning)
+        if np.linalg.slogdet(_placement(s)[:3, :3])[0] < 0:
             m.invert()  # a mirroring scale would turn the faces inside out
         # merge coincident vertices so that adjacency sees through seams of the file
         m.merge_vertices(merge_tex=True, merge_norm=True)
