@@ -25,6 +25,7 @@ from ._render import render_stack_jit as render_stack_jit
 from ._render import smoke_layer as smoke_layer
 from ._report import FitResult as FitResult
 from ._scene import DEFAULT_SCENE as DEFAULT_SCENE
+from ._scene import MeshArrays as MeshArrays
 from ._scene import Scene as Scene
 from ._scene import SceneError as SceneError
 from ._scene import load_scene as load_scene

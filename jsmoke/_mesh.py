@@ -1,4 +1,5 @@
-"""Opaque meshes: loading with trimesh, placement, crease normals, per-face shading table.
+"""Opaque meshes: loading with trimesh (files, primitives, a scene's `MeshArrays`),
+placement, crease normals, per-face shading table.
 
 Everything here is host-side numpy and independent of the fitted parameters: it runs once
 per scene, and both back ends draw from the same arrays (`SceneMesh`).
@@ -96,6 +97,11 @@ def _primitive(name: str, subdivisions: int) -> trimesh.Trimesh:
 def _load(settings: MeshSettings, where: str) -> trimesh.Trimesh:
     if settings.primitive is not None:
         return _primitive(settings.primitive, settings.subdivisions)
+    if settings.arrays is not None:
+        # checked when the scene was made (MeshArrays.make); from here on the same steps as
+        # a file's vertices and faces, so the same geometry gives the same part
+        a = settings.arrays
+        return trimesh.Trimesh(a.vertices.copy(), a.faces.copy(), process=False)
     path = Path(settings.path)
     if not path.is_file():
         raise SceneError(f"{where}.path: mesh file not found: {path}")

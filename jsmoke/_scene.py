@@ -1,18 +1,24 @@
-"""Scene files: TOML, read with the standard library, validated key by key.
+"""Scene files: TOML, read with the standard library, validated key by key; the same
+tables from Python through `Scene.from_dict`.
 
-A scene is static (hashable dataclasses of Python scalars and tuples); the fitted
-parameters are a separate pytree (`jsmoke.Params`). Every problem with a file is a
-`SceneError` whose message is one line naming the file and the key.
+A scene is static (hashable dataclasses of Python scalars and tuples, and `MeshArrays` for
+a mesh given as arrays); the fitted parameters are a separate pytree (`jsmoke.Params`).
+Every problem with a file or a dict is a `SceneError` whose message is one line naming the
+file (or the dict's name) and the key.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ._params import PARAM_NAMES, value_problem
 
@@ -128,10 +134,142 @@ class LightSettings:
     orbit: Orbit | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class MeshArrays:
+    """A triangle mesh given as arrays rather than a file: vertices [V, 3] (float64, the
+    mesh's own units before `scale`/`rotate_deg`/`translate`) and faces [F, 3] (int64
+    vertex indices, CCW seen from outside), held as bytes so that the scene stays static
+    and hashable. Equal and hashed by content (a SHA-256 of both arrays). Build it with
+    `MeshArrays.make`, which checks the arrays."""
+    vertex_bytes: bytes
+    face_bytes: bytes
+    num_vertices: int
+    num_faces: int
+    digest: str = field(init=False)
+
+    def __post_init__(self):
+        if (len(self.vertex_bytes) != 24 * self.num_vertices
+                or len(self.face_bytes) != 24 * self.num_faces):
+            raise ValueError("MeshArrays: byte lengths do not match the vertex / face counts")
+        h = hashlib.sha256(f"{self.num_vertices},{self.num_faces};".encode())
+        h.update(self.vertex_bytes)
+        h.update(self.face_bytes)
+        object.__setattr__(self, "digest", h.hexdigest())
+
+    @classmethod
+    def make(cls, vertices, faces, where: str = "mesh") -> MeshArrays:
+        """From array-likes (numpy, lists, anything `np.asarray` takes). Raises a one-line
+        SceneError naming `where` for what a mesh file would be refused for (not a
+        triangle mesh, no faces, non-finite vertices) and for indices out of range."""
+        v = _as_array(vertices, f"{where}.vertices", "a [V, 3] array of numbers")
+        f = _as_array(faces, f"{where}.faces", "an [F, 3] array of vertex indices")
+        if f.size == 0:
+            raise SceneError(f"{where}.faces: not a triangle mesh: no faces")
+        if v.size == 0:
+            raise SceneError(f"{where}.vertices: not a triangle mesh: no vertices")
+        if v.dtype.kind not in "iuf":
+            raise SceneError(f"{where}.vertices: expected numbers, got dtype {v.dtype}")
+        if v.ndim != 2 or v.shape[1] != 3:
+            raise SceneError(f"{where}.vertices: expected a [V, 3] array, got shape "
+                             f"{tuple(v.shape)}")
+        if f.dtype.kind not in "iu":
+            raise SceneError(f"{where}.faces: expected integer vertex indices, got dtype "
+                             f"{f.dtype}")
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise SceneError(f"{where}.faces: not a triangle mesh: expected [F, 3] vertex "
+                             f"indices, got shape {tuple(f.shape)}")
+        v = np.ascontiguousarray(v, np.float64)
+        # the message a mesh file with NaN vertices gets (see _mesh.load_meshes)
+        if not np.all(np.isfinite(v)):
+            raise SceneError(f"{where}.vertices: mesh has non-finite vertices")
+        lo, hi = int(f.min()), int(f.max())
+        if lo < 0 or hi >= len(v):
+            bad = lo if lo < 0 else hi
+            raise SceneError(f"{where}.faces: vertex index {bad} out of range for "
+                             f"{len(v)} vertices")
+        f = np.ascontiguousarray(f, np.int64)
+        return cls(v.tobytes(), f.tobytes(), len(v), len(f))
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """[V, 3] float64, read-only."""
+        return np.frombuffer(self.vertex_bytes, np.float64).reshape(self.num_vertices, 3)
+
+    @property
+    def faces(self) -> np.ndarray:
+        """[F, 3] int64, read-only."""
+        return np.frombuffer(self.face_bytes, np.int64).reshape(self.num_faces, 3)
+
+    def __eq__(self, other):
+        if not isinstance(other, MeshArrays):
+            return NotImplemented
+        return (self.digest == other.digest and self.vertex_bytes == other.vertex_bytes
+                and self.face_bytes == other.face_bytes)
+
+    def __hash__(self):
+        return hash(self.digest)
+
+    def __repr__(self):
+        return (f"MeshArrays({self.num_vertices} vertices, {self.num_faces} faces, "
+                f"sha256 {self.digest[:12]})")
+
+
+def _table(obj) -> dict:
+    """A settings dataclass as its scene-file table (None fields left out: their default)."""
+    out = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if v is None:
+            continue
+        if isinstance(v, MeshArrays):
+            out["vertices"], out["faces"] = v.vertices.copy(), v.faces.copy()
+        elif isinstance(v, Orbit):
+            out[f.name] = _table(v)
+        else:
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def _plain(v):
+    """A from_dict input in a file's types: numpy scalars and arrays, tuples and paths as
+    the numbers, lists and strings TOML gives. A mesh's geometry is left as it is (numpy
+    checks it whole, and a list of a million vertices is not worth making)."""
+    if isinstance(v, dict):
+        return {k: (x if k in _GEOMETRY else _plain(x)) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, os.PathLike):
+        return os.fspath(v)
+    return v
+
+
+def _as_array(v, where, what):
+    try:
+        return np.asarray(v)
+    except (ValueError, TypeError):   # ragged lists, objects numpy cannot take
+        raise SceneError(f"{where}: expected {what}, got {_show(v)}") from None
+
+
+def _trimesh_arrays(v, where):
+    import trimesh  # only a scene that passes one needs it here
+
+    if not isinstance(v, trimesh.Trimesh):
+        hint = (" (concatenate it: trimesh.util.concatenate(scene.dump()))"
+                if isinstance(v, trimesh.Scene) else "")
+        raise SceneError(f"{where}: expected a trimesh.Trimesh, got "
+                         f"{type(v).__name__}{hint}")
+    return MeshArrays.make(v.vertices, v.faces, where)
+
+
 @dataclass(frozen=True)
 class MeshSettings:
     path: str | None = None          # resolved, absolute
     primitive: str | None = None
+    arrays: MeshArrays | None = None  # `vertices` + `faces`, or `trimesh`
     scale: tuple = (1.0, 1.0, 1.0)
     translate: tuple = (0.0, 0.0, 0.0)
     rotate_deg: tuple = (0.0, 0.0, 0.0)
@@ -206,6 +344,43 @@ class Scene:
         """The scene's `[params]` as {name: value} over PARAM_NAMES."""
         return {k: float(getattr(self.params, k)) for k in PARAM_NAMES}
 
+    @classmethod
+    def from_dict(cls, data: dict, base: str | os.PathLike | None = None,
+                  name: str = "<dict>") -> Scene:
+        """A scene from a dict with a scene file's sections: `render`, `camera`, `light`,
+        `params`, `init` (dicts), `mesh`, `view` (lists of dicts), `smoke` (a dict, or
+        False for none). The same keys, defaults and checks as a TOML file; errors are the
+        same one-line SceneErrors, naming `name` (the scene's `path`) and the key.
+
+        `base` resolves relative mesh paths (default: the current folder). Beyond a file's
+        values, numpy scalars and arrays, tuples and `os.PathLike` paths are taken where
+        numbers, lists and strings go.
+
+        A `mesh` entry's geometry is exactly one of `path` (a file trimesh reads),
+        `primitive`, `vertices` ([V, 3] numbers) with `faces` ([F, 3] vertex indices, CCW
+        seen from outside), or `trimesh` (a `trimesh.Trimesh`); the other keys (`scale`,
+        `rotate_deg`, `translate`, `albedo`, ...) apply to all. Arrays are copied into the
+        scene (`MeshArrays`), which stays hashable, and are loaded exactly as a file's
+        vertices and faces are. `vertices` + `faces` work in a TOML file too, as inline
+        lists, for small meshes; `trimesh` does not (a file holds no such object)."""
+        if not isinstance(data, dict):
+            raise SceneError(f"{name}: expected a dict of sections, got {_show(data)}")
+        base = Path(base) if base is not None else Path.cwd()
+        return parse_scene(_plain(data), name, base=base)
+
+    def to_dict(self) -> dict:
+        """The scene as `from_dict` takes it, every key given: `Scene.from_dict(s.to_dict(),
+        name=s.path) == s`. Mesh paths are absolute; array meshes come back as `vertices`
+        and `faces` (numpy arrays)."""
+        out = {k: _table(getattr(self, k)) for k in ("render", "camera", "light", "params")}
+        out["mesh"] = [_table(m) for m in self.meshes]
+        out["smoke"] = _table(self.smoke) if self.smoke is not None else False
+        if self.init:
+            out["init"] = dict(self.init)
+        if self.views:
+            out["view"] = [_table(v) for v in self.views]
+        return out
+
 
 _KINDS: dict[type, dict[str, Any]] = {
     RenderSettings: dict(
@@ -224,7 +399,9 @@ _KINDS: dict[type, dict[str, Any]] = {
         near=F(positive=True), far=F(positive=True), shadow_map_size=Int(positive=True),
         bias=F(nonneg=True), orbit=None),
     MeshSettings: dict(
-        path=S(), primitive=S(*PRIMITIVES), scale=None, translate=V3(), rotate_deg=V3(),
+        # vertices, faces, trimesh: checked together in _section (they become `arrays`)
+        path=S(), primitive=S(*PRIMITIVES), vertices=None, faces=None, trimesh=None,
+        scale=None, translate=V3(), rotate_deg=V3(),
         albedo=V3(nonneg=True), specular=F(nonneg=True), shininess=F(positive=True), scao=B,
         rim=V3(nonneg=True), subdivisions=Int(nonneg=True), crease_deg=F(nonneg=True),
         casts_shadow=B, name=S()),
@@ -269,9 +446,30 @@ def _section(cls, table, where):
             out[key] = _section(Orbit, value, w)
         elif cls is MeshSettings and key == "scale":
             out[key] = _scale(value, w)
+        elif cls is MeshSettings and key in _GEOMETRY:
+            pass  # below, once all keys are known
         else:
             out[key] = kinds[key](value, w)
+    if cls is MeshSettings:
+        given = [k for k in _SOURCES if k in table]
+        if "faces" in table and "vertices" not in table and given:
+            given.append("faces")   # e.g. path + faces: a conflict, not a missing key
+        if len(given) > 1:
+            raise SceneError(f"{where}: give exactly one of path or primitive or vertices + "
+                             f"faces or trimesh; got {' and '.join(given)}")
+        if "vertices" in table or "faces" in table:
+            missing = "faces" if "vertices" in table else "vertices"
+            if missing not in table:
+                raise SceneError(f"{where}.{missing}: missing (vertices and faces go together)")
+            out["arrays"] = MeshArrays.make(table["vertices"], table["faces"], where)
+        elif "trimesh" in table:
+            out["arrays"] = _trimesh_arrays(table["trimesh"], f"{where}.trimesh")
     return cls(**out)
+
+
+# the keys that give a [[mesh]]'s geometry (one source each), and those that become `arrays`
+_SOURCES = ("path", "primitive", "vertices", "trimesh")
+_GEOMETRY = ("vertices", "faces", "trimesh")
 
 
 def _check(cond, msg):
@@ -307,14 +505,15 @@ def parse_scene(data: dict, path: str | Path = "<scene>", base: Path | None = No
     for i, m in enumerate(meshes):
         w = f"{path}: mesh[{i}]"
         ms_i = _section(MeshSettings, m, w)
-        _check((ms_i.path is None) != (ms_i.primitive is None),
-               f"{w}: give exactly one of path or primitive")
+        _check(ms_i.path is not None or ms_i.primitive is not None or ms_i.arrays is not None,
+               f"{w}: give exactly one of path or primitive or vertices + faces or trimesh")
         if ms_i.path is not None:
             p = (base / ms_i.path).resolve()
             _check(p.is_file(), f"{w}.path: mesh file not found: {p}")
             ms_i = replace(ms_i, path=str(p))
         if not ms_i.name:
-            ms_i = replace(ms_i, name=ms_i.primitive or Path(ms_i.path).stem)
+            ms_i = replace(ms_i, name=ms_i.primitive or (Path(ms_i.path).stem if ms_i.path
+                                                         else f"mesh{i}"))
         ms.append(ms_i)
     kw["meshes"] = tuple(ms)
     if "init" in data:
