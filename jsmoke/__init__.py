@@ -9,6 +9,7 @@ from ._frame import Layout as Layout
 from ._frame import Prepared as Prepared
 from ._frame import RenderConfig as RenderConfig
 from ._frame import resolve_layout as resolve_layout
+from ._io import save_image as save_image
 from ._mesh import SceneMesh as SceneMesh
 from ._mesh import load_meshes as load_meshes
 from ._params import PARAM_NAMES as PARAM_NAMES
@@ -29,6 +30,7 @@ from ._scene import MeshArrays as MeshArrays
 from ._scene import Scene as Scene
 from ._scene import SceneError as SceneError
 from ._scene import load_scene as load_scene
+from ._scene import read_params_file as read_params_file
 from ._setup import draw_noise as draw_noise
 from ._sharding import render_sharded as render_sharded
 from ._sharding import shard_frames as shard_frames
