@@ -9,6 +9,9 @@ from importlib import import_module
 from typing import TYPE_CHECKING
 
 _EXPORTS = {
+    "read_params_file": "._scene",
+    "MeshArrays": "._scene",
+    "save_image": "._io",
     "View": "._camera",
     "make_view": "._camera",
     "fit": "._fit",
@@ -68,6 +71,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from ._frame import Prepared as Prepared
     from ._frame import RenderConfig as RenderConfig
     from ._frame import resolve_layout as resolve_layout
+    from ._io import save_image as save_image
     from ._mesh import SceneMesh as SceneMesh
     from ._mesh import load_meshes as load_meshes
     from ._params import PARAM_NAMES as PARAM_NAMES
@@ -84,9 +88,11 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from ._render import smoke_layer as smoke_layer
     from ._report import FitResult as FitResult
     from ._scene import DEFAULT_SCENE as DEFAULT_SCENE
+    from ._scene import MeshArrays as MeshArrays
     from ._scene import Scene as Scene
     from ._scene import SceneError as SceneError
     from ._scene import load_scene as load_scene
+    from ._scene import read_params_file as read_params_file
     from ._setup import draw_noise as draw_noise
     from ._sharding import render_sharded as render_sharded
     from ._sharding import shard_frames as shard_frames

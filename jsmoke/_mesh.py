@@ -1,4 +1,5 @@
-"""Opaque meshes: loading with trimesh, placement, crease normals, per-face shading table.
+"""Opaque meshes: loading with trimesh (files, primitives, a scene's `MeshArrays`),
+placement, crease normals, per-face shading table.
 
 Everything here is host-side numpy and independent of the fitted parameters: it runs once
 per scene, and both back ends draw from the same arrays (`SceneMesh`).
@@ -96,6 +97,11 @@ def _primitive(name: str, subdivisions: int) -> trimesh.Trimesh:
 def _load(settings: MeshSettings, where: str) -> trimesh.Trimesh:
     if settings.primitive is not None:
         return _primitive(settings.primitive, settings.subdivisions)
+    if settings.arrays is not None:
+        # checked when the scene was made (MeshArrays.make); from here on the same steps as
+        # a file's vertices and faces, so the same geometry gives the same part
+        a = settings.arrays
+        return trimesh.Trimesh(a.vertices.copy(), a.faces.copy(), process=False)
     path = Path(settings.path)
     if not path.is_file():
         raise SceneError(f"{where}.path: mesh file not found: {path}")
@@ -167,11 +173,17 @@ def load_meshes(meshes: tuple, scao_mode: str, scene_path: str = "<scene>") -> S
         where = f"{scene_path}: mesh[{i}]"
         m = _load(s, where)
         m = trimesh.Trimesh(np.asarray(m.vertices, np.float64), np.asarray(m.faces), process=False)
-        m.apply_transform(_placement(s))
+        finite = bool(np.all(np.isfinite(m.vertices)))
+        # a huge scale or translate overflows here: the check below says so in one line,
+        # without numpy's RuntimeWarning on stderr first
+        with np.errstate(over="ignore", invalid="ignore"):
+            m.apply_transform(_placement(s))
         # before merging: trimesh's merge casts NaN to int (a RuntimeWarning on stderr)
         if not np.all(np.isfinite(m.vertices)):
-            raise SceneError(f"{where}: mesh has non-finite vertices")
-        if np.linalg.det(_placement(s)[:3, :3]) < 0:
+            raise SceneError(f"{where}: mesh has non-finite vertices" + (
+                "" if not finite else " once placed (scale, rotate_deg, translate too large)"))
+        # the sign alone (slogdet: a large scale's determinant overflows, with a warning)
+        if np.linalg.slogdet(_placement(s)[:3, :3])[0] < 0:
             m.invert()  # a mirroring scale would turn the faces inside out
         # merge coincident vertices so that adjacency sees through seams of the file
         m.merge_vertices(merge_tex=True, merge_norm=True)

@@ -229,11 +229,12 @@ def test_readme_scene_table_gives_every_key_and_its_default():
     for sec, cls in (("[render]", S.RenderSettings), ("[camera]", S.CameraSettings),
                      ("[light]", S.LightSettings), ("[[mesh]]", S.MeshSettings),
                      ("[smoke]", S.SmokeSettings), ("[params]", S.ParamSettings)):
-        for f in fields(cls):
-            assert (sec, f.name) in rows, f"README lacks {sec} {f.name}"
-            shown = rows[(sec, f.name)]
-            d = f.default
+        defaults = {f.name: f.default for f in fields(cls)}
+        for key in S._KINDS[cls]:          # the keys a scene may set
+            assert (sec, key) in rows, f"README lacks {sec} {key}"
+            shown = rows[(sec, key)]
+            d = defaults.get(key)
             if isinstance(d, (int, float)) and not isinstance(d, bool):
-                assert float(shown) == pytest.approx(d, rel=1e-5), (sec, f.name, shown, d)
+                assert float(shown) == pytest.approx(d, rel=1e-5), (sec, key, shown, d)
             elif isinstance(d, str):
-                assert shown.strip('"') == d, (sec, f.name, shown, d)
+                assert shown.strip('"') == d, (sec, key, shown, d)
