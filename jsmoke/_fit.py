@@ -514,7 +514,8 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         gn_step = np.abs(np.asarray(gn_step, np.float64))
         ident["gauss_newton_step"] = {n: float(v) for n, v in zip(names, gn_step)}
         if failure is None:
-            failure = stall(float(decrease), gn_step, loss_init, loss_final, names)
+            se = [ident["standard_errors"][n] for n in names]
+            failure = stall(float(decrease), gn_step, loss_init, loss_final, names, se)
             if failure is not None:
                 result = "stalled"
     ident["frozen"] = list(frozen)

@@ -44,6 +44,11 @@ STALL_FLOOR = 1e-8
 # minimum the step is rounding noise (~1e-6 at the float32 floor, at most the solvers'
 # atol of 1e-4 after LM's last step).
 STALL_STEP = 1e-3
+# With a residual left (noise, quantisation, a model that does not match), a step smaller
+# than this share of the parameter's standard error moves it by less than the images can
+# resolve: that is the noise floor's minimum, not a stall (an 8-bit target of the default
+# scene leaves LM with a Gauss-Newton step of 0.13 standard errors in softness).
+STALL_SIGMA = 0.5
 
 def identifiability(col_norms, singular, vt, names: tuple, loss: float = 0.0,
                     num_residuals: int = 0) -> dict:
@@ -110,11 +115,12 @@ def identifiability(col_norms, singular, vt, names: tuple, loss: float = 0.0,
     }
 
 
-def stall(decrease: float, gn_step, loss_init: float, loss_final: float, names: tuple
-          ) -> str | None:
+def stall(decrease: float, gn_step, loss_init: float, loss_final: float, names: tuple,
+          standard_errors=None) -> str | None:
     """One line saying how a fit that its solver called successful stopped short of a
     minimum, or None. decrease: the share of the loss one Gauss-Newton step would remove;
-    gn_step [n]: |that step| in u per parameter."""
+    gn_step [n]: |that step| in u per parameter; standard_errors [n] (in u, from
+    `identifiability`): a step within STALL_SIGMA of them is below the noise floor."""
     removable = decrease * loss_final / loss_init if loss_init > 0 else 0.0
     gn_step = np.abs(np.asarray(gn_step, np.float64))
     if decrease > STALL_SHARE and removable > STALL_FLOOR:
@@ -123,8 +129,11 @@ def stall(decrease: float, gn_step, loss_init: float, loss_final: float, names: 
         return (f"stalled: stopped at loss {loss_final:.4g}, of which one Gauss-Newton "
                 f"step would remove {100 * decrease:.0f}%")
     if gn_step.size:
-        worst = int(np.argmax(gn_step))
-        if gn_step[worst] > STALL_STEP:
+        se = np.zeros_like(gn_step) if standard_errors is None else \
+            np.nan_to_num(np.asarray(standard_errors, np.float64), nan=0.0, posinf=0.0)
+        excess = gn_step / np.maximum(STALL_STEP, STALL_SIGMA * se)
+        worst = int(np.argmax(excess))
+        if excess[worst] > 1.0:
             return (f"stalled: stopped at loss {loss_final:.4g}, where one Gauss-Newton "
                     f"step would still move {names[worst]} by {100 * gn_step[worst]:.2g}%")
     return None

@@ -475,3 +475,43 @@ def test_default_step_budget_is_per_solver(smoke_only_case):
         res = fit(c.prepared, c.jax_targets, ("density",), init, c.truth, solver=solver)
         assert res.max_steps == MAX_STEPS[solver]
     assert MAX_STEPS["bfgs"] > MAX_STEPS["lm"] and MAX_STEPS["nelder-mead"] > MAX_STEPS["bfgs"]
+
+
+def test_png_target_with_clipped_pixels_recovers_the_default_scene(tmp_path, capsys,
+                                                                    default_case):
+    # The default scene rendered at a density that clips part of the smoke at 1, written
+    # as an 8-bit sRGB PNG (quantised, clipped) and fitted through the CLI: sRGB-decoded,
+    # clipped pixels at weight 0 and the model clipped, the truth comes back within 2%.
+    from jsmoke._color import ColorSettings
+    from jsmoke._io import write_frames
+    c = default_case
+    truth = dict(c.truth, density=4.0 * c.truth["density"])
+    img = render_params(c.prepared, truth)[0]
+    assert (img.max(-1) > 1.0).mean() > 0.01           # some pixels do clip
+    png = tmp_path / "t.png"
+    write_frames(png, img, color=ColorSettings())
+    report = tmp_path / "r.json"
+    args = ["fit", "--target", str(png), "--report", str(report), "-q"]
+    for s in DEFAULT_SMALL:
+        args += ["--set", s]
+    args += ["--set", f"params.density={truth['density']}"]
+    rc = main(args)
+    out = capsys.readouterr().out
+    assert "clipped at 255" in out
+    rep = json.loads(report.read_text())
+    err = {k: abs(rep["params_fit"][k] / truth[k] - 1.0) for k in rep["params_fitted"]}
+    assert rc == 0 and rep["converged"], (out, rep["failure"])
+    assert max(err.values()) < 0.02, err
+
+
+def test_a_step_within_the_noise_is_not_a_stall():
+    from jsmoke._identify import STALL_SIGMA, STALL_STEP, stall
+    names = ("density", "softness")
+    step = [1e-5, 0.0017]
+    # without a residual's standard error, 0.17% is a stall
+    assert "softness by 0.17%" in stall(0.0, step, 1.0, 1e-3, names)
+    # the same step inside half a standard error of 1.3% is the noise floor's minimum
+    assert stall(0.0, step, 1.0, 1e-3, names, [0.004, 0.013]) is None
+    # and beyond it a stall again
+    assert stall(0.0, step, 1.0, 1e-3, names, [0.004, 0.0017 / STALL_SIGMA * 0.9]) is not None
+    assert stall(0.0, [0.0, 0.9 * STALL_STEP], 1.0, 1e-3, names) is None
