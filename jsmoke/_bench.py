@@ -156,9 +156,10 @@ def sweeps(gpu: bool, quick: bool):
         parts = [1024, 4096, 16384, 65536]
         sizes = [128, 256, 512]
         maps = [128, 256, 512, 1024, 2048]
-    if quick:
-        base.update(particles=1024, size=128)
-        parts, sizes, maps = [256, 1024], [64, 128], [128, 512]
+    if quick:   # a check of the whole benchmark in seconds: one more value of three knobs
+        base.update(particles=256, size=64, shadow_map=128)
+        return base, [("base", [None]), ("particles", [1024]), ("size", [96]),
+                      ("shadow_mode", ["center"])]
     out = [("base", [None])]
     out += [("particles", parts), ("size", sizes), ("shadow_map", maps),
             ("bound_scale", [1.5, 2.0]), ("shadow_mode", ["center"]), ("scao_mode", ["smooth"])]

@@ -11,7 +11,8 @@ from ._common import UserError
 def add_parser(sub):
     b = sub.add_parser("bench", help="speed against accuracy: sweeps, charts, a summary")
     b.add_argument("--out", default="bench-out", help="folder for CSV, charts and summary")
-    b.add_argument("--quick", action="store_true", help="tiny settings (a smoke test)")
+    b.add_argument("--quick", action="store_true",
+                   help="tiny settings, 3 repeats, no solver chart: a check of the benchmark")
     b.add_argument("--repeats", type=int, default=10)
     b.add_argument("--no-gl", action="store_true", help="skip the GL back end")
     b.add_argument("--no-solvers", action="store_true", help="skip the per-solver fit chart")
@@ -40,7 +41,9 @@ def cmd_bench(args) -> int:
         raise UserError(f"--knobs: unknown {', '.join(unknown)} (known: {', '.join(known)})")
     print(f"bench on {jax.devices()[0].device_kind} ({tag}); writing {out}/")
     # the two quick measurements first, so that a sweep cut short still leaves them
-    raster = B.bench_raster(size=128 if args.quick else 512, repeats=args.repeats)
+    repeats = min(args.repeats, 3) if args.quick else args.repeats
+    raster = B.bench_raster(size=128 if args.quick else 512,
+                            shadow_map=128 if args.quick else 512, repeats=repeats)
     print(f"G-buffer + shadow map: {raster}")
     over = ["render.width=64", "render.height=64", "smoke.per_slot=16",
             "render.splat_bound=24"] if args.quick else \
@@ -48,9 +51,9 @@ def cmd_bench(args) -> int:
           "render.splat_bound=96"] if gpu else [])
     fit = B.fit_seconds(None, over)
     print(f"fit: {fit}")
-    rows = B.run_sweep(out, gpu=gpu, quick=args.quick, repeats=args.repeats,
+    rows = B.run_sweep(out, gpu=gpu, quick=args.quick, repeats=repeats,
                        with_gl=not args.no_gl, knobs=knobs)
-    if not args.no_solvers:
+    if not (args.no_solvers or args.quick):
         B.run_solvers(out, None, over if args.quick else ["render.width=96", "render.height=96",
                       "smoke.per_slot=24", "render.splat_bound=24"], tag=tag)
     base = next(asdict(r) for r in rows if r.knob == "base")
