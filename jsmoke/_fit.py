@@ -220,8 +220,9 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
 
 def _jacobian(u, scale, targets, frames, *, cfg, fit_index, clip):
     """Scaled Jacobian dr/du at u: column norms, singular values and right singular vectors,
-    the share of the loss that one Gauss-Newton step would remove, and that step [n] over
-    the constrained directions (singular values >= SINGULAR_RTOL of the largest)."""
+    the share of the loss that one Gauss-Newton step would remove, that step [n] over
+    the constrained directions (singular values >= SINGULAR_RTOL of the largest), and
+    J^T diag(r^2) J [n, n] for the robust (sandwich) standard errors."""
     TRACE_COUNT["jacobian"] += 1
 
     def f(v):
@@ -234,7 +235,9 @@ def _jacobian(u, scale, targets, frames, *, cfg, fit_index, clip):
     decrease = jnp.sum(jnp.square(uu.T @ r)) / jnp.maximum(jnp.sum(jnp.square(r)), 1e-30)
     keep = s >= SINGULAR_RTOL * jnp.max(s)
     step = -vt.T @ jnp.where(keep, (uu.T @ r) / jnp.where(keep, s, 1.0), 0.0)
-    return jnp.sqrt(jnp.sum(jnp.square(jac), 0)), s, vt, decrease, step
+    # the sandwich's meat J^T diag(r^2) J [n, n]: how the residuals actually spread
+    jr = jac * r[:, None]
+    return jnp.sqrt(jnp.sum(jnp.square(jac), 0)), s, vt, decrease, step, jr.T @ jr
 
 
 # --- the entry point -----------------------------------------------------------------------
@@ -508,8 +511,8 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         jac, t_jac = compiled("jacobian", _jacobian, jac_args,
                                dict(cfg=cfg, fit_index=fit_index, clip=clip))
         t_compile += t_jac
-        cols, s, vt, decrease, gn_step = jac(*jac_args)
-        ident = identifiability(cols, s, vt, names, loss_final, num_residuals)
+        cols, s, vt, decrease, gn_step, meat = jac(*jac_args)
+        ident = identifiability(cols, s, vt, names, loss_final, num_residuals, meat)
         ident["gauss_newton_decrease"] = float(decrease)
         gn_step = np.abs(np.asarray(gn_step, np.float64))
         ident["gauss_newton_step"] = {n: float(v) for n, v in zip(names, gn_step)}

@@ -51,7 +51,7 @@ STALL_STEP = 1e-3
 STALL_SIGMA = 0.5
 
 def identifiability(col_norms, singular, vt, names: tuple, loss: float = 0.0,
-                    num_residuals: int = 0) -> dict:
+                    num_residuals: int = 0, meat=None) -> dict:
     """Which of `names` (the Jacobian's columns, in order) the images constrain.
 
     Structural: a column ~0 relative to the largest (COLUMN_RTOL), or a singular direction
@@ -94,6 +94,14 @@ def identifiability(col_norms, singular, vt, names: tuple, loss: float = 0.0,
     keep = s >= SINGULAR_RTOL * smax if smax > 0 else np.zeros(s.shape, bool)
     var = np.sum((vt[keep] / s[keep, None]) ** 2, 0) if keep.any() else np.full(n, np.inf)
     se = np.sqrt(s2 * var) if s2 > 0 else np.zeros(n)
+    # Robust (sandwich, HC0) standard errors: (J^T J)^+ J^T diag(r^2) J (J^T J)^+. The
+    # classical ones assume the residual is the same small noise at every pixel; where a few
+    # pixels carry most of it (silhouettes where the back ends differ) they are too small.
+    robust = None
+    if meat is not None and keep.any():
+        bread = (vt[keep].T / s[keep] ** 2) @ vt[keep]
+        cov = bread @ np.asarray(meat, np.float64) @ bread
+        robust = np.sqrt(np.maximum(np.diag(cov), 0.0))
     for i, name in enumerate(names):
         if se[i] > STANDARD_ERROR_MAX:
             unident.setdefault(name, f"standard error {se[i]:.2g} in log(p) given the residual "
@@ -106,6 +114,8 @@ def identifiability(col_norms, singular, vt, names: tuple, loss: float = 0.0,
         "column_norms": {k: float(c) for k, c in zip(names, col)},
         "column_norms_relative": {k: float(c) for k, c in zip(names, rel_col)},
         "standard_errors": {k: float(e) for k, e in zip(names, se)},
+        "standard_errors_robust": None if robust is None else
+        {k: float(e) for k, e in zip(names, robust)},
         "unidentifiable": list(unident),
         "reasons": unident,
         "degenerate": degenerate,

@@ -531,3 +531,30 @@ def test_no_fit_reports_convergence_with_wrong_values(softness_case, solver, fac
         assert max(every.values()) < GL_RTOL, (res.summary(), every)
     else:
         assert res.failure
+
+
+def test_robust_standard_errors_are_the_sandwich_and_see_outliers():
+    from jsmoke._identify import identifiability
+    rng = np.random.default_rng(3)
+    m, n = 400, 3
+    jac = rng.normal(size=(m, n))
+    r = rng.normal(scale=1e-3, size=m)
+    r[7] = 0.5                                        # one pixel carries the residual
+    jac[7] *= 20.0                                    # ... and it moves with the parameters
+    u, s, vt = np.linalg.svd(jac, full_matrices=False)
+    jr = jac * r[:, None]
+    ident = identifiability(np.linalg.norm(jac, axis=0), s, vt, ("a", "b", "c"),
+                            0.5 * float(r @ r), m, jr.T @ jr)
+    inv = np.linalg.inv(jac.T @ jac)
+    want = np.sqrt(np.diag(inv @ (jac.T * r**2) @ jac @ inv))
+    got = np.array([ident["standard_errors_robust"][k] for k in "abc"])
+    np.testing.assert_allclose(got, want, rtol=1e-10)
+    classic = np.array([ident["standard_errors"][k] for k in "abc"])
+    assert np.all(got > 2.0 * classic)      # the outlier makes the classical ones optimistic
+
+
+def test_fit_report_has_robust_standard_errors(softness_case):
+    c = softness_case
+    res = fit_from(c, c.gl_targets(), STARTS[0])
+    robust = res.identifiability["standard_errors_robust"]
+    assert set(robust) == set(res.fitted) and all(v > 0 for v in robust.values())
