@@ -24,7 +24,10 @@ from ._params import PARAM_NAMES, value_problem
 
 #: The bundled scenes and meshes: package data (`jsmoke.data`, the repository's data/), so
 #: that they are there after a non-editable install too.
-DATA_DIR = Path(str(resources.files("jsmoke.data")))
+try:
+    DATA_DIR = Path(str(resources.files("jsmoke.data")))
+except ModuleNotFoundError:   # a source checkout put on sys.path without installing it
+    DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 DEFAULT_SCENE = DATA_DIR / "scenes" / "default.toml"
 
 PRIMITIVES = ("box", "sphere", "plane", "capsule", "cylinder", "torus")
