@@ -248,6 +248,8 @@ def test_auto_splat_bound_holds_the_largest_footprint():
     p = Params.from_scene(auto)
     a = np.asarray(render(p, prep.frame(0), prep.cfg))
     pf = prepare(fixed)
-    np.testing.assert_array_equal(a, np.asarray(render(p, pf.frame(0), pf.cfg)))
+    # equal on a CPU; a GPU's atomic sums may differ in the last bits
+    np.testing.assert_allclose(a, np.asarray(render(p, pf.frame(0), pf.cfg)), rtol=1e-6,
+                               atol=1e-7)
     with pytest.raises(FootprintError, match=f"at least {required_bound(worst)}"):
         prepare(load_scene(path, [f"render.splat_bound={required_bound(worst) - 1}"]))
