@@ -32,6 +32,7 @@ def cmd_compare(args) -> int:
     params = Params.from_scene(scene)
     t0 = time.perf_counter()
     prep = prepare(scene, frames=frames)
+    tp = time.perf_counter()
     jx = jax_buffers(scene, prep, params)
     t1 = time.perf_counter()
     with GLRenderer() as gl:
@@ -41,7 +42,8 @@ def cmd_compare(args) -> int:
     r = scene.render
     print(f"{scene.path}: {frames} frame(s) x {len(scene.cameras)} camera(s) at "
           f"{r.width}x{r.height}, {scene.smoke.count if scene.smoke else 0} particles; "
-          f"JAX {t1 - t0:.1f} s (with compile), GL {t2 - t1:.1f} s")
+          f"JAX prepare {tp - t0:.1f} s, buffers {t1 - tp:.1f} s (compiles included), "
+          f"GL {t2 - t1:.1f} s")
     print(format_table(rows))
     # the diff image: GL | JAX | 10 x |GL - JAX| of the first frame
     a, b = res.frames[0], jx["frames"][0]
