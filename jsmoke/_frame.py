@@ -91,7 +91,9 @@ class RenderConfig:
     has_shadow: bool
     layout: Layout
     buckets: tuple = ()   # ((B, capacity), ...): splat patch size and particle slots per class
-    cached: bool = False  # the smoke's fragments are cached (see _fragcache)
+    cached: bool = False  # the smoke's fragments are cached (see _fragcache, or _over)
+    blend: str = "additive"  # additive (the thesis) | over (absorbing; see _over)
+    over_capacity: int = 0   # blend = over with a shadow: fragment slots a frame (see _over)
 
 
 def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> RenderConfig:
@@ -105,7 +107,8 @@ def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> Rende
         smoke_albedo=tuple(sm.albedo) if sm else (0.0, 0.0, 0.0), bias=scene.light.bias,
         soft_fade_distance=sm.soft_fade_distance if sm else 1.0,
         has_mesh=mesh is not None, has_smoke=sm is not None,
-        has_shadow=mesh is not None and bool(np.any(mesh.casts_shadow)), layout=layout)
+        has_shadow=mesh is not None and bool(np.any(mesh.casts_shadow)), layout=layout,
+        blend=sm.blend if sm else "additive")
 
 
 class SmokeFrame(NamedTuple):
@@ -116,7 +119,9 @@ class SmokeFrame(NamedTuple):
     order [M] int32 index of the particle in the system (-1 for padding); coverage_sum
     [H, W] sum over fragments of kappa*f*phi (alpha / density), which the ambient part of
     the smoke's colour needs and no parameter but density scales. cache, lit_outside: the
-    fragment cache (see `_fragcache`), when `RenderConfig.cached`."""
+    fragment cache (see `_fragcache`), when `RenderConfig.cached`. over: the depth-sorted
+    fragments of `blend = "over"` (`_over.OverCache`), when cached and the scene has a
+    shadow."""
     pos: jax.Array
     radius: jax.Array
     fade: jax.Array
@@ -124,6 +129,7 @@ class SmokeFrame(NamedTuple):
     coverage_sum: jax.Array
     cache: tuple | None = None
     lit_outside: jax.Array | None = None
+    over: tuple | None = None
 
 
 class FrameData(NamedTuple):

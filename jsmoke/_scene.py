@@ -164,6 +164,7 @@ class SmokeSettings:
     fade_out: float = 1.0
     albedo: tuple = (0.8, 0.8, 0.82)
     soft_fade_distance: float = 0.3
+    blend: str = "additive"      # additive (the thesis) | over (absorbing, MODEL.md 7)
 
     @property
     def count(self) -> int:
@@ -233,7 +234,7 @@ _KINDS: dict[type, dict[str, Any]] = {
         lifetime=F(positive=True), rise_speed=F(), buoyancy=F(), drag=F(nonneg=True),
         jitter=F(nonneg=True), spawn_jitter=F(nonneg=True), radius=F(positive=True),
         growth=F(), fade_in=F(positive=True), fade_out=F(positive=True), albedo=V3(nonneg=True),
-        soft_fade_distance=F(positive=True)),
+        soft_fade_distance=F(positive=True), blend=S("additive", "over")),
     # the parameters' own rule (_params.value_problem), so that a value the fit or Params
     # would refuse is refused here, with the file and key, before anything is prepared
     ParamSettings: {k: (lambda name: lambda v, w: _param(name, v, w))(k) for k in PARAM_NAMES},
