@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _cache, _fragcache
+from . import _cache, _fragcache, _over
 from . import _particles as particles
 from ._buckets import assign_buckets, bucketed
 from ._frame import (
@@ -223,7 +223,8 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
         cfg = replace(cfg, splat_bound=bound, buckets=buckets)
     items = frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_views,
                         maps, pairs)
-    items, cfg = with_fragment_cache(items, cfg, r.fragment_cache_mb)
+    items, cfg = (_over.with_over_fragments if cfg.blend == "over" else with_fragment_cache)(
+        items, cfg, r.fragment_cache_mb)
 
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *items)
     return Prepared(scene, cfg, stacked, tuple(f for f, _ in pairs), tuple(v for _, v in pairs),

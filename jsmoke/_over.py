@@ -1,0 +1,260 @@
+"""Over blending, `[smoke] blend = "over"` (MODEL.md 7, beyond the thesis): smoke that
+absorbs what lies behind it.
+
+A fragment f of optical depth tau_f = density * kappa f phi (the additive rung's alpha) has
+opacity alpha_f = 1 - exp(-tau_f) and colour c_f = rho_s (A_s + I_L lit_f). Billboards face
+the camera, so a particle has one view depth and sorting the particles by view depth orders
+every pixel's fragments. With P_f the sum of kappa f phi over the fragments in front of f at
+its pixel,
+
+    T_f = exp(-density P_f),   T = exp(-density * sum_f kappa f phi)
+    C   = sum_f T_f alpha_f c_f + T * C_mesh_or_background
+        = rho_s (A_s (1 - T) + I_L sum_f T_f alpha_f lit_f) + T * C_mesh_or_background
+
+(the ambient sum telescopes). Nothing in P_f, kappa f phi or the lit-side inputs (shadow
+taps, depth margins) depends on a fitted parameter, so `build` computes them once per frame
+(`prepare`): the fragments sorted by (pixel, particle depth rank), P_f their exclusive sums
+per pixel run. A solver step then evaluates two exponentials and the soft weight per
+fragment and one sum (`lit_sum`, with a JVP that gives d/d density and d/d softness as two
+more images of the same pass). Without a shadow caster lit = 1 and the whole layer is a
+function of the coverage image: nothing is built.
+
+Ties in view depth: the particle of lower index in the system is in front (both back ends).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _fragcache
+from ._camera import lead, to_view_space
+from ._shadow import SOFTNESS_FLOOR, shadow_taps, soft_step
+from ._splat import coverage, patches
+
+
+class OverCache(NamedTuple):
+    """C live fragments, sorted by pixel and, within a pixel, front to back (padded to a
+    static capacity with index = H*W, cov 0).
+
+    index [C] int32 flat pixel; cov [C] kappa f phi; front [C] P_f, the sum of cov over the
+    fragments in front of f at its pixel (0 for the frontmost). pixel mode: taps [C, 4]
+    bilinear weights b_i, margin [C, 4] z_i + bias - z_w (scene units), inside [C] bool (in
+    the light's frustum; lit = 1 outside); particle None. center mode: particle [C] int32
+    slot, and taps, margin [M, 4], inside [M] of each particle's centre."""
+    index: jax.Array
+    cov: jax.Array
+    front: jax.Array
+    taps: jax.Array
+    margin: jax.Array
+    inside: jax.Array
+    particle: jax.Array | None = None
+
+
+def depth_rank(view, pos, order):
+    """rank [M] int32 of each particle slot in front-to-back order: by view depth, ties by
+    the particle's index in the system (`order`, lower in front); padding (order -1) last."""
+    _, _, z = to_view_space(view, pos)
+    real = order >= 0
+    z = jnp.where(real, z, jnp.inf)
+    idx = jnp.where(real, order, jnp.iinfo(jnp.int32).max)
+    perm = jnp.lexsort((idx, z))                  # the last key is the primary one
+    return jnp.zeros_like(perm).at[perm].set(jnp.arange(perm.shape[0], dtype=perm.dtype))
+
+
+def exclusive_run_sums(values, index):
+    """For values [C] sorted so that equal `index` are adjacent: the sum of the earlier
+    values of the same run, [C] (0 for a run's first). A segmented scan, so its rounding is
+    that of the run's own sum, not of the whole array's prefix."""
+    start = jnp.concatenate([jnp.ones(1, bool), index[1:] != index[:-1]])
+    prev = jnp.concatenate([jnp.zeros(1, values.dtype), values[:-1]])
+    shifted = jnp.where(start, 0.0, prev)
+
+    def op(a, b):
+        (va, sa), (vb, sb) = a, b
+        return jnp.where(sb, vb, va + vb), sa | sb
+
+    return jax.lax.associative_scan(op, (shifted, start))[0]
+
+
+def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
+               depth, fade_distance, mode):
+    """All patch fragments, flat: (index, cov, particle slot, taps4, margin4, inside)."""
+    idx, cov, part, b4, m4, ins = [], [], [], [], [], []
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(view, width, height, bound, pos[sl], radius[sl])
+        c = coverage(pt, fade[sl], depth, fade_distance)
+        idx.append(pt.index.reshape(-1))
+        cov.append(c.reshape(-1))
+        part.append(jnp.broadcast_to(jnp.arange(start, start + cap, dtype=jnp.int32)
+                                     [:, None, None], c.shape).reshape(-1))
+        if mode == "pixel":
+            t = shadow_taps(light_view, shadow_map, pt.world)
+            b4.append(t.weights.reshape(-1, 4))
+            m4.append((t.depths + bias - t.z[..., None]).reshape(-1, 4))
+            ins.append(t.inside.reshape(-1))
+        start += cap
+    cat = lambda xs: jnp.concatenate(xs) if xs else None
+    return cat(idx), cat(cov), cat(part), cat(b4), cat(m4), cat(ins)
+
+
+def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, order,
+          depth, fade_distance, mode, capacity) -> OverCache:
+    """The depth-sorted fragments of one frame (see OverCache), `capacity` slots."""
+    idx, cov, part, b4, m4, ins = _fragments(view, light_view, shadow_map, bias, width,
+                                             height, buckets, pos, radius, fade, depth,
+                                             fade_distance, mode)
+    hw = width * height
+    rank = depth_rank(view, pos, order)
+    live = cov > 0
+    perm = jnp.lexsort((rank[part], jnp.where(live, idx, hw)))[:capacity]
+    keep = live[perm]
+    index = jnp.where(keep, idx[perm], hw)
+    c = jnp.where(keep, cov[perm], 0.0)
+    front = exclusive_run_sums(c, index)
+    if mode == "pixel":
+        return OverCache(index, c, front, jnp.where(keep[:, None], b4[perm], 0.0),
+                         jnp.where(keep[:, None], m4[perm], 0.0), keep & ins[perm])
+    t = shadow_taps(light_view, shadow_map, pos)
+    return OverCache(index, c, front, t.weights, t.depths + bias - t.z[:, None], t.inside,
+                     part[perm])
+
+
+build_jit = jax.jit(build, static_argnames=("width", "height", "buckets", "mode", "capacity"))
+
+
+def bytes_per_fragment(mode: str) -> int:
+    # index, cov, front; pixel mode: 4 taps, 4 margins, inside; center mode: the particle
+    return 12 + (33 if mode == "pixel" else 4)
+
+
+def build_args(fr, cfg) -> tuple:
+    """The arguments of `build` for one prepared item (a FrameData)."""
+    sm = fr.smoke
+    return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
+            cfg.buckets, sm.pos, sm.radius, sm.fade, sm.order, fr.mesh.depth,
+            cfg.soft_fade_distance, cfg.shadow_mode)
+
+
+def _count_args(fr, cfg) -> tuple:
+    sm = fr.smoke
+    return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
+            cfg.buckets, sm.pos, sm.radius, sm.fade, fr.mesh.depth, cfg.soft_fade_distance,
+            "center")
+
+
+def with_over_fragments(items: list, cfg, budget_mb):
+    """prepare's stage for blend = over: with a shadow caster, the fragment capacity (into
+    cfg.over_capacity) and, when it fits the budget (MB or "auto", as the additive cache),
+    each item's OverCache (cfg.cached). Returns (items, cfg)."""
+    from dataclasses import replace
+
+    if not (cfg.has_shadow and cfg.has_smoke):
+        return items, cfg
+    # the live count does not depend on the shadow mode; "center" skips the taps
+    per_pixel = [np.asarray(_fragcache.count_jit(*_count_args(fr, cfg))) for fr in items]
+    capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
+    cfg = replace(cfg, over_capacity=capacity)
+    nbytes = capacity * bytes_per_fragment(cfg.shadow_mode)
+    if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
+        return items, cfg
+    out = [fr._replace(smoke=fr.smoke._replace(over=build_jit(*build_args(fr, cfg),
+                                                               capacity=capacity)))
+           for fr in items]
+    return out, replace(cfg, cached=True)
+
+
+# --- what a solver step evaluates ------------------------------------------------------------
+
+def _lit(cache: OverCache, softness):
+    """Per fragment lit_f and d lit_f / d softness, [C] each."""
+    s = jnp.maximum(softness, SOFTNESS_FLOOR)
+    sig = soft_step(cache.margin, softness)
+    # d sigma(m / s) / ds = -sigma (1 - sigma) m / s^2; 0 below the floor, where s is clamped
+    dsig = jnp.where(softness > SOFTNESS_FLOOR, -sig * (1.0 - sig) * cache.margin / (s * s), 0.0)
+    lit = jnp.where(cache.inside, jnp.sum(cache.taps * sig, -1), 1.0)
+    dlit = jnp.where(cache.inside, jnp.sum(cache.taps * dsig, -1), 0.0)
+    if cache.particle is not None:
+        lit, dlit = lit[cache.particle], dlit[cache.particle]
+    return lit, dlit
+
+
+def _weights(cache: OverCache, density):
+    """T_f alpha_f = exp(-density P_f) (1 - exp(-density cov_f)) and its derivative in
+    density, [C] each."""
+    t = jnp.exp(-density * cache.front)
+    a = -jnp.expm1(-density * cache.cov)
+    return t * a, t * (cache.cov * (1.0 - a) - cache.front * a)
+
+
+def _scatter(values, index, width, height, layout):
+    """Sum fragments [C, ...] (sorted by pixel) into [H, W, ...]; index H*W is dropped."""
+    hw = width * height
+    if layout.scatter_runs and values.shape[0] % _fragcache.CHUNK == 0:
+        runs = [_fragcache._run_sums(values[:, j], index, hw) for j in range(values.shape[1])]
+        values = jnp.stack([v for v, _ in runs], 1)
+        index = runs[0][1]
+    out = jnp.zeros((hw,) + values.shape[1:], values.dtype)
+    out = out.at[index].add(values, mode="drop", indices_are_sorted=True)
+    return out.reshape((height, width) + values.shape[1:])
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5))
+def _lit_sum(density, softness, cache, width, height, layout):
+    w, _ = _weights(cache, density)
+    lit, _ = _lit(cache, softness)
+    return _scatter((w * lit)[:, None], cache.index, width, height, layout)[..., 0]
+
+
+@_lit_sum.defjvp
+def _lit_sum_jvp(width, height, layout, primals, tangents):
+    # Only density and softness reach the sum (the cache is a constant of the frame): the
+    # tangent is two derivative images of one pass, however many tangents a jacfwd pushes.
+    density, softness, cache = primals
+    w, dw = _weights(cache, density)
+    lit, dlit = _lit(cache, softness)
+    out = _scatter(jnp.stack([w * lit, dw * lit, w * dlit], 1), cache.index, width, height,
+                   layout)
+    return out[..., 0], out[..., 1] * tangents[0] + out[..., 2] * tangents[1]
+
+
+def lit_sum(cache: OverCache, density, softness, width, height, layout):
+    """sum over fragments of T_f alpha_f lit_f, [H, W]. Differentiable in density and
+    softness (by a custom JVP; the cache's arrays are constants of the frame)."""
+    return _lit_sum(density, softness, cache, width, height, layout)
+
+
+def transmittance(params, frame):
+    """T = exp(-density * sum_f kappa f phi) [H, W]: what the smoke lets through of the
+    mesh or background behind it."""
+    return jnp.exp(-params.density * frame.smoke.coverage_sum)
+
+
+def smoke_layer(params, frame, cfg):
+    """The smoke alone over a black background, sum_f T_f alpha_f c_f, [H, W, 3] linear RGB:
+    rho_s (A_s (1 - T) + I_L sum_f T_f alpha_f lit_f)."""
+    sm = frame.smoke
+    opacity = -jnp.expm1(-params.density * sm.coverage_sum)        # 1 - T
+    if cfg.has_shadow:
+        cache = sm.over
+        if cache is None:       # over the budget: sorted here, every call (same values)
+            cache = build(*build_args(frame, cfg), capacity=cfg.over_capacity)
+        lit = lit_sum(cache, params.density, params.softness, cfg.width, cfg.height,
+                      cfg.layout)
+    else:
+        lit = opacity           # nothing casts a shadow: lit = 1
+    albedo = jnp.asarray(cfg.smoke_albedo, opacity.dtype)
+    light = params.smoke_ambient * opacity[..., None] \
+        + lead(frame.light_intensity, 3) * lit[..., None]
+    return lead(albedo, 3) * light
+
+
+def composite(params, frame, cfg, behind):
+    """The frame: the smoke over `behind` [H, W, 3] (mesh or background)."""
+    return smoke_layer(params, frame, cfg) + behind * transmittance(params, frame)[..., None]
