@@ -54,6 +54,11 @@ class ParticleSim:
             (slot_buf, "3f", "in_slot"), (phase_buf, "i", "in_phase")])) for s in self.state]
         self._splat_vao = [pool(ctx.vertex_array(splat_prog, [
             (s, "3f 12x", "in_pos"), (phase_buf, "i", "in_phase")])) for s in self.state]
+        # blend = over: the same points drawn in an order the host writes into `draw_order`
+        self.draw_order = pool(ctx.buffer(reserve=self.n * 4))
+        self._sorted_vao = [pool(ctx.vertex_array(splat_prog, [
+            (s, "3f 12x", "in_pos"), (phase_buf, "i", "in_phase")], self.draw_order, 4))
+            for s in self.state]
         self._prog = step_prog
         self._cur = 0
         self.step = 0
@@ -80,6 +85,14 @@ class ParticleSim:
     @property
     def splat_vao(self):
         return self._splat_vao[self._cur]
+
+    def draw_sorted(self, order: np.ndarray):
+        """Draw the current state as points in the order of `order` [N] (particle indices,
+        first drawn first): GL blends a draw's fragments in primitive order."""
+        import moderngl
+
+        self.draw_order.write(np.ascontiguousarray(order, np.int32).tobytes())
+        self._sorted_vao[self._cur].render(moderngl.POINTS, vertices=self.n)
 
     def positions(self) -> np.ndarray:
         """[N, 3] float32 world positions after `step` steps."""

@@ -8,7 +8,9 @@
 3. mesh pass: GL_TRIANGLES_ADJACENCY with SCAO's curvature in the geometry shader,
    Blinn-Phong + PCF + rim + ambient k_a ao(x), colour and view depth as MRT;
 4. particle pass: points expanded to billboards in a geometry shader, soft particles,
-   external shadow, SRC_ALPHA/ONE blending into the mesh colour and into a zero layer.
+   external shadow, SRC_ALPHA/ONE blending into the mesh colour and into a zero layer
+   (`[smoke] blend = "over"`: sorted back to front on the host, premultiplied, ONE /
+   ONE_MINUS_SRC_ALPHA, the zero layer's alpha keeping the transmittance).
 
 Every input that is not geometry (frame steps, light per frame, cameras, noise, slots and
 phases, tolerances) comes from the host functions both back ends share (`jsmoke._setup`),
@@ -59,7 +61,9 @@ class GLResult:
     shadow (the pass is not built). particles [F, N, 3] world positions at each frame's
     step; None without smoke. K = frames x views, frame-major (as `jsmoke.prepare`):
     frames[k] is frame frame_index[k] from camera view_index[k]; steps[f] the step of frame
-    f. seconds: wall time of each pass (ctx.finish() before each clock read).
+    f. transmittance [K, H, W] (blend = over only, else None): the share of the mesh or
+    background that the smoke lets through, exp(-density sum kappa f phi). seconds: wall
+    time of each pass (ctx.finish() before each clock read).
     """
     frames: np.ndarray
     smoke: np.ndarray
@@ -70,6 +74,7 @@ class GLResult:
     frame_index: tuple
     view_index: tuple
     steps: tuple
+    transmittance: np.ndarray | None = None
     seconds: dict = field(default_factory=dict)
 
 
@@ -145,6 +150,19 @@ class _Targets:
 def _read_rgb(tex, w: int, h: int) -> np.ndarray:
     """RGBA32F texture -> [H, W, 3], row 0 the top row (GL's rows run bottom-up)."""
     return np.frombuffer(tex.read(), np.float32).reshape(h, w, 4)[::-1, :, :3]
+
+
+def _read_alpha(tex, w: int, h: int) -> np.ndarray:
+    return np.frombuffer(tex.read(), np.float32).reshape(h, w, 4)[::-1, :, 3]
+
+
+def back_to_front(cam: View, positions: np.ndarray) -> np.ndarray:
+    """Particle indices [N] in drawing order for blend = over: by view depth, farthest
+    first; of equal depths the higher index first, so that the lower one ends in front
+    (MODEL.md 7). Depth in float64 from the float32 positions."""
+    z = (np.asarray(positions, np.float64) - np.asarray(cam.eye, np.float64)) \
+        @ np.asarray(cam.forward, np.float64)
+    return np.lexsort((np.arange(len(z)), z))[::-1].astype(np.int32)
 
 
 def _read_r(tex, w: int, h: int) -> np.ndarray:
@@ -284,18 +302,31 @@ class GLRenderer:
             set_uniforms(self._mesh, **pd.uniforms)
             pd.mesh_vao.render(moderngl.TRIANGLES_ADJACENCY)
 
-    def _smoke_pass(self, tg: _Targets, sim: ParticleSim, cam: View, step: int):
-        """Billboards blended SRC_ALPHA, ONE onto the mesh colour and onto zero."""
+    def _smoke_pass(self, tg: _Targets, sim: ParticleSim, cam: View, step: int,
+                    positions: np.ndarray | None = None):
+        """Billboards blended SRC_ALPHA, ONE onto the mesh colour and onto zero; with
+        `positions` [N, 3] (blend = over), drawn back to front (`back_to_front`),
+        premultiplied, ONE / ONE_MINUS_SRC_ALPHA, the smoke layer's alpha starting at 1 and
+        multiplied by 1 - opacity (ZERO / ONE_MINUS_SRC_ALPHA): the transmittance."""
         ctx = self.ctx
-        tg.smoke_fbo.clear(0.0, 0.0, 0.0, 0.0)
+        over = positions is not None
+        tg.smoke_fbo.clear(0.0, 0.0, 0.0, 1.0 if over else 0.0)
         tg.splat_fbo.use()
         ctx.enable_only(moderngl.BLEND)
         ctx.blend_equation = moderngl.FUNC_ADD
-        ctx.blend_func = moderngl.SRC_ALPHA, moderngl.ONE
+        if over:
+            ctx.blend_func = (moderngl.ONE, moderngl.ONE_MINUS_SRC_ALPHA, moderngl.ZERO,
+                              moderngl.ONE_MINUS_SRC_ALPHA)
+        else:
+            ctx.blend_func = moderngl.SRC_ALPHA, moderngl.ONE
         tg.shadow.use(_SHADOW_UNIT)
         tg.depth.use(_DEPTH_UNIT)
-        set_uniforms(self._splat, u_step=step, u_clip=clip_matrix(cam), **view_uniforms(cam))
-        sim.splat_vao.render(moderngl.POINTS, vertices=sim.n)
+        set_uniforms(self._splat, u_step=step, u_clip=clip_matrix(cam), u_over=over,
+                     **view_uniforms(cam))
+        if over:
+            sim.draw_sorted(back_to_front(cam, positions))
+        else:
+            sim.splat_vao.render(moderngl.POINTS, vertices=sim.n)
 
     # --- the frame ---------------------------------------------------------------------
 
@@ -333,6 +364,7 @@ class GLRenderer:
         background = tuple(float(c) for c in f32(r.background))
 
         kk = nframes * len(views)
+        over = smoke is not None and smoke.blend == "over"
         out = GLResult(
             frames=np.empty((kk, h, w, 3), np.float32),
             smoke=np.zeros((kk, h, w, 3), np.float32),
@@ -342,7 +374,8 @@ class GLRenderer:
             particles=np.empty((nframes, smoke.count, 3), np.float32) if smoke else None,
             frame_index=tuple(f for f in range(nframes) for _ in views),
             view_index=tuple(v for _ in range(nframes) for v in views),
-            steps=steps)
+            steps=steps,
+            transmittance=np.empty((kk, h, w), np.float32) if over else None)
 
         pool = Pool()
         try:
@@ -401,10 +434,13 @@ class GLRenderer:
                         out.depth[k] = _read_r(tg.depth, w, h)
                     if sim is not None:
                         with clock("smoke"):
-                            self._smoke_pass(tg, sim, cams[v], steps[f])
+                            self._smoke_pass(tg, sim, cams[v], steps[f],
+                                             out.particles[f] if over else None)
                         with clock("readback"):
                             out.frames[k] = _read_rgb(tg.color, w, h)
                             out.smoke[k] = _read_rgb(tg.smoke, w, h)
+                            if over:
+                                out.transmittance[k] = _read_alpha(tg.smoke, w, h)
                     else:
                         out.frames[k] = out.mesh[k]
                     k += 1

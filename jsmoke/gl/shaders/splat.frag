@@ -1,8 +1,11 @@
 #version 330 core
 // A billboard fragment (MODEL.md 4): sprite kernel, soft-particle fade against the opaque
-// view depth, life fade, external shadow; blended SRC_ALPHA, ONE into two float targets:
-// attachment 0 starts as the mesh colour (the final frame), attachment 1 at zero (the smoke
-// layer alone).
+// view depth, life fade, external shadow; blended into two float targets: attachment 0
+// starts as the mesh colour (the final frame), attachment 1 at zero (the smoke layer alone).
+// Additive (the thesis): (c, alpha) under SRC_ALPHA, ONE. Over (MODEL.md 7): opacity
+// 1 - exp(-alpha), premultiplied (opacity c, opacity) under ONE, ONE_MINUS_SRC_ALPHA, drawn
+// back to front; attachment 1's alpha, cleared to 1 and blended ZERO, ONE_MINUS_SRC_ALPHA,
+// is the transmittance.
 
 #include "shadow_taps.glsl"
 
@@ -21,6 +24,7 @@ uniform vec3 u_light_intensity;    // I_L
 uniform int u_lit_mode;            // 0: lit = 1; 1: pixel (here, at w); 2: center (from the VS)
 uniform float u_bias;
 uniform float u_softness;
+uniform bool u_over;               // blend = over
 
 layout(location = 0) out vec4 o_final;
 layout(location = 1) out vec4 o_smoke;
@@ -38,6 +42,7 @@ void main() {
     float alpha = u_density * kappa * g_fade * phi;
     float lit = u_lit_mode == 1 ? soft_lit(shadow_taps(g_world), u_bias, u_softness) : g_lit;
     vec3 c = u_smoke_albedo * (u_smoke_ambient + u_light_intensity * lit);
-    o_final = vec4(c, alpha);
-    o_smoke = vec4(c, alpha);
+    vec4 o = u_over ? vec4((1.0 - exp(-alpha)) * c, 1.0 - exp(-alpha)) : vec4(c, alpha);
+    o_final = o;
+    o_smoke = o;
 }
