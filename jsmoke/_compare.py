@@ -2,7 +2,8 @@
 parity tests assert.
 
 Buffers: particle positions at each frame (scene units), shadow map (linear light depth),
-opaque view depth, mesh shading (the opaque pass alone), smoke layer alone, final frame.
+opaque view depth, mesh shading (the opaque pass alone), smoke layer alone, final frame; and
+for blend = over the smoke's transmittance.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _over
 from ._params import Params
 from ._prepare import prepare
 from ._render import render_jit, smoke_layer_jit
@@ -47,12 +49,14 @@ def jax_buffers(scene, prep=None, params: Params | None = None) -> dict:
     """The JAX path's buffers, stacked over the K prepared frames (as the GL result)."""
     prep = prepare(scene) if prep is None else prep
     params = Params.from_scene(scene) if params is None else params
-    out = dict(frames=[], smoke=[], mesh=[], depth=[], shadow=[])
+    out = dict(frames=[], smoke=[], mesh=[], depth=[], shadow=[], transmittance=[])
     for k in range(prep.count):
         fr = prep.frame(k)
         out["frames"].append(np.asarray(render_jit(params, fr, prep.cfg)))
         if prep.cfg.has_smoke:
             out["smoke"].append(np.asarray(smoke_layer_jit(params, fr, prep.cfg)))
+        if prep.cfg.has_smoke and prep.cfg.blend == "over":
+            out["transmittance"].append(np.asarray(_over.transmittance(params, fr)))
         if prep.cfg.has_mesh:
             out["mesh"].append(np.asarray(mesh_color(fr.mesh, params.scao_ambient,
                                                      params.scao_gain, params.scao_ridge)))
@@ -107,6 +111,7 @@ def compare(gl_result, jx: dict) -> list[Row]:
                         w >= DEPTH_FRACTION))
     for name, a, b in (("mesh shading", gl_result.mesh, jx.get("mesh")),
                        ("smoke layer", gl_result.smoke, jx.get("smoke")),
+                       ("transmittance", gl_result.transmittance, jx.get("transmittance")),
                        ("final frame", gl_result.frames, jx.get("frames"))):
         if a is None or b is None:
             continue
