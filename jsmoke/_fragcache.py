@@ -204,7 +204,7 @@ def _fragment_values(cache: FragmentCache, softness):
 CHUNK = 256
 
 
-def _run_sums(val, index, hw):
+def run_sums(val, index, hw):
     """(values, indices) with the fragments of each run of equal `index` inside a chunk of
     CHUNK summed onto the run's last fragment (others get index hw: dropped)."""
     v = val.reshape(-1, CHUNK)
@@ -224,7 +224,7 @@ def _run_sums(val, index, hw):
 def _scatter(val, index, width, height, layout):
     hw = width * height
     if layout.scatter_runs and val.shape[0] % CHUNK == 0:
-        val, index = _run_sums(val, index, hw)
+        val, index = run_sums(val, index, hw)
     out = jnp.zeros(hw, val.dtype).at[index].add(val, mode="drop", indices_are_sorted=True)
     return out.reshape(height, width)
 

@@ -135,13 +135,13 @@ def test_fragment_cache_equals_direct_path(mode):
 
 
 def test_run_sums_equal_plain_scatter():
-    # the GPU's pre-summed scatter (jsmoke._fragcache._run_sums), checked here on the CPU
+    # the GPU's pre-summed scatter (jsmoke._fragcache.run_sums), checked here on the CPU
     from jsmoke import _fragcache as FC
     rng = np.random.default_rng(1)
     hw = 50
     index = np.sort(rng.integers(0, hw + 1, 4 * FC.CHUNK)).astype(np.int32)  # hw: padding
     val = rng.uniform(0, 1, index.shape).astype(np.float32)
-    runs, idx = FC._run_sums(jnp.asarray(val), jnp.asarray(index), hw)
+    runs, idx = FC.run_sums(jnp.asarray(val), jnp.asarray(index), hw)
     a = jnp.zeros(hw).at[idx].add(runs, mode="drop")
     b = np.zeros(hw + 1)
     np.add.at(b, index, val)
