@@ -1,4 +1,4 @@
-"""Over blending, `[smoke] blend = "over"` (MODEL.md 7, beyond the thesis): smoke that
+"""Over blending, `[smoke] blend = "over"` (MODEL.md 8.1, beyond the thesis): smoke that
 absorbs what lies behind it.
 
 A fragment f of optical depth tau_f = density * kappa f phi (the additive rung's alpha) has
@@ -16,8 +16,10 @@ taps, depth margins) depends on a fitted parameter, so `build` computes them onc
 (`prepare`): the fragments sorted by (pixel, particle depth rank), P_f their exclusive sums
 per pixel run. A solver step then evaluates two exponentials and the soft weight per
 fragment and one sum (`lit_sum`, with a JVP that gives d/d density and d/d softness as two
-more images of the same pass). Without a shadow caster lit = 1 and the whole layer is a
-function of the coverage image: nothing is built.
+more images of the same pass). The sum follows the execution layout as `_fragcache`'s
+does: slabs on a CPU, run sums before the scatter on a GPU, else a plain sorted scatter.
+Without a shadow caster lit = 1 and the whole layer is a function of the coverage image:
+nothing is built. Over the cache budget, `build` runs inside `render` (the same values).
 
 Ties in view depth: the particle of lower index in the system is in front (both back ends).
 """
@@ -45,7 +47,12 @@ class OverCache(NamedTuple):
     fragments in front of f at its pixel (0 for the frontmost). pixel mode: taps [C, 4]
     bilinear weights b_i, margin [C, 4] z_i + bias - z_w (scene units), inside [C] bool (in
     the light's frustum; lit = 1 outside); particle None. center mode: particle [C] int32
-    slot, and taps, margin [M, 4], inside [M] of each particle's centre."""
+    slot, and taps, margin [M, 4], inside [M] of each particle's centre.
+
+    Slab layout (`Layout.lit_sum == "slabs"`, as `_fragcache`'s): index [S] the pixel of
+    each slab, and every per-fragment field [S, L, ...]: a pixel's fragments, in order,
+    padded to a multiple of L with cov 0, so that a slab's sum is a plain reduction and the
+    scatter gets one value a slab."""
     index: jax.Array
     cov: jax.Array
     front: jax.Array
@@ -126,12 +133,47 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
                      part[perm])
 
 
-build_jit = jax.jit(build, static_argnames=("width", "height", "buckets", "mode", "capacity"))
+def to_slabs(cache: OverCache, hw: int, size: int, slabs: int) -> OverCache:
+    """The flat cache in slab layout (see OverCache): fragment j of a pixel whose run
+    starts at `first` goes to slot j - first of the pixel's slabs (the order is kept)."""
+    index = cache.index
+    live = index < hw
+    ci = jnp.minimum(index, hw - 1)
+    cnt = jnp.zeros(hw, jnp.int32).at[index].add(1, mode="drop")
+    first = jnp.cumsum(cnt) - cnt
+    per = (cnt + size - 1) // size
+    start = jnp.cumsum(per) - per
+    rank = jnp.arange(index.shape[0], dtype=jnp.int32) - first[ci]
+    dest = jnp.where(live, start[ci] * size + rank, slabs * size)   # padding: dropped
+    put = lambda a: jnp.zeros((slabs * size,) + a.shape[1:], a.dtype).at[dest].set(
+        a, mode="drop").reshape((slabs, size) + a.shape[1:])
+    pixel = jnp.full(slabs, hw, jnp.int32).at[dest // size].set(index, mode="drop")
+    if cache.particle is None:      # pixel mode: the taps are the fragments'
+        return OverCache(pixel, put(cache.cov), put(cache.front), put(cache.taps),
+                         put(cache.margin), put(cache.inside))
+    return cache._replace(index=pixel, cov=put(cache.cov), front=put(cache.front),
+                          particle=put(cache.particle))
+
+
+def build_slabs(*args, capacity, slab=None) -> OverCache:
+    """`build`, then the slab layout when `slab` = (L, S) is given."""
+    cache = build(*args, capacity=capacity)
+    width, height = args[4], args[5]
+    return cache if slab is None else to_slabs(cache, width * height, *slab)
+
+
+build_jit = jax.jit(build_slabs, static_argnums=(4, 5, 6, 13),
+                    static_argnames=("capacity", "slab"))
 
 
 def bytes_per_fragment(mode: str) -> int:
     # index, cov, front; pixel mode: 4 taps, 4 margins, inside; center mode: the particle
     return 12 + (33 if mode == "pixel" else 4)
+
+
+def slab_bytes(mode: str, size: int, slabs: int) -> int:
+    """A slab-layout cache: a slot holds a fragment less its index; a slab its pixel."""
+    return slabs * ((bytes_per_fragment(mode) - 4) * size + 4)
 
 
 def build_args(fr, cfg) -> tuple:
@@ -161,11 +203,15 @@ def with_over_fragments(items: list, cfg, budget_mb):
     per_pixel = [np.asarray(_fragcache.count_jit(*_count_args(fr, cfg))) for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
     cfg = replace(cfg, over_capacity=capacity)
+    slab = None
     nbytes = capacity * bytes_per_fragment(cfg.shadow_mode)
+    if cfg.layout.lit_sum == "slabs":
+        slab = _fragcache.slab_size(per_pixel)   # (L, S)
+        nbytes = slab_bytes(cfg.shadow_mode, *slab)
     if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
         return items, cfg
     out = [fr._replace(smoke=fr.smoke._replace(over=build_jit(*build_args(fr, cfg),
-                                                               capacity=capacity)))
+                                                               capacity=capacity, slab=slab)))
            for fr in items]
     return out, replace(cfg, cached=True)
 
@@ -194,10 +240,13 @@ def _weights(cache: OverCache, density):
 
 
 def _scatter(values, index, width, height, layout):
-    """Sum fragments [C, ...] (sorted by pixel) into [H, W, ...]; index H*W is dropped."""
+    """Sum fragments [C, k] (sorted by pixel; or slabs [S, L, k], summed over L first) into
+    [H, W, k]; index H*W is dropped."""
     hw = width * height
+    if values.ndim == 3:
+        values = jnp.sum(values, 1)
     if layout.scatter_runs and values.shape[0] % _fragcache.CHUNK == 0:
-        runs = [_fragcache._run_sums(values[:, j], index, hw) for j in range(values.shape[1])]
+        runs = [_fragcache.run_sums(values[:, j], index, hw) for j in range(values.shape[1])]
         values = jnp.stack([v for v, _ in runs], 1)
         index = runs[0][1]
     out = jnp.zeros((hw,) + values.shape[1:], values.dtype)
@@ -209,7 +258,7 @@ def _scatter(values, index, width, height, layout):
 def _lit_sum(density, softness, cache, width, height, layout):
     w, _ = _weights(cache, density)
     lit, _ = _lit(cache, softness)
-    return _scatter((w * lit)[:, None], cache.index, width, height, layout)[..., 0]
+    return _scatter((w * lit)[..., None], cache.index, width, height, layout)[..., 0]
 
 
 @_lit_sum.defjvp
@@ -219,7 +268,7 @@ def _lit_sum_jvp(width, height, layout, primals, tangents):
     density, softness, cache = primals
     w, dw = _weights(cache, density)
     lit, dlit = _lit(cache, softness)
-    out = _scatter(jnp.stack([w * lit, dw * lit, w * dlit], 1), cache.index, width, height,
+    out = _scatter(jnp.stack([w * lit, dw * lit, w * dlit], -1), cache.index, width, height,
                    layout)
     return out[..., 0], out[..., 1] * tangents[0] + out[..., 2] * tangents[1]
 

@@ -1,4 +1,5 @@
-"""`[smoke] blend = "over"` (MODEL.md 7, beyond the thesis): absorbing smoke, both back ends.
+"""`[smoke] blend = "over"` (MODEL.md 8.1, beyond the thesis): absorbing smoke, both back
+ends.
 
 - hand-computed frames from an independent float64 reference (`composite_over`, written
   from the formula as a front-to-back loop, not the closed form the library uses);
@@ -52,7 +53,7 @@ def gl():
 # --- the reference -----------------------------------------------------------------------------
 
 def composite_over(behind, fragments):
-    """MODEL.md 7, front to back: each fragment (depth, index, tau, colour) in the order of
+    """MODEL.md 8.1, front to back: each fragment (depth, index, tau, colour) in the order of
     (depth, index) (ties: the lower index in front) lets through exp(-tau) of what lies
     behind it and adds (1 - exp(-tau)) c of its own. Returns (C, T): the colour over
     `behind` and the transmittance. A loop over products, not the closed form
@@ -440,3 +441,37 @@ def test_fit_gl_targets(gl, fit_case):
         res = _fit(prep, targets, truth, factors)
         assert not res.identifiability["unidentifiable"]
         assert_recovered(res, GL_RTOL)
+
+
+# --- execution layouts ------------------------------------------------------------------------
+
+def test_layouts_sum_the_same():
+    """The cached sum in slabs (a CPU's layout), as a plain sorted scatter, and with run sums
+    before the scatter (a GPU's; run here on the CPU): the same frame, and the same
+    derivative images through the custom JVP."""
+    from dataclasses import replace
+
+    from jsmoke._frame import resolve_layout
+
+    scene = jsmoke.load_scene(GRAD_SCENE, GRAD_SMALL)
+    cpu = resolve_layout("cpu")
+    layouts = {"slabs": cpu, "scatter": replace(cpu, lit_sum="scatter"),
+               "runs": replace(cpu, lit_sum="scatter", scatter_runs=True)}
+    p = Params.from_scene(scene)
+    th = jnp.asarray([getattr(scene.params, k) for k in PARAM_NAMES], jnp.float32)
+    out = {}
+    for name, lay in layouts.items():
+        prep = jsmoke.prepare(scene, layout=lay)
+        assert prep.cfg.cached and prep.cfg.layout == lay
+        c = prep.frames.smoke.over
+        assert c.front.ndim == (3 if name == "slabs" else 2)    # [K, S, L] or [K, C]
+        fr = prep.frame(0)
+        if name == "runs":
+            from jsmoke import _fragcache
+            assert c.index.shape[1] % _fragcache.CHUNK == 0      # the run sums apply
+        jac = jax.jacfwd(lambda t, fr=fr, cfg=prep.cfg: render(Params(*t), fr, cfg))(th)
+        out[name] = (np.asarray(render_jit(p, fr, prep.cfg)), np.asarray(jac))
+    for name in ("scatter", "runs"):
+        np.testing.assert_allclose(out[name][0], out["slabs"][0], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(out[name][1], out["slabs"][1], rtol=1e-4,
+                                   atol=1e-5 * np.abs(out["slabs"][1]).max())
