@@ -164,7 +164,7 @@ class SmokeSettings:
     fade_out: float = 1.0
     albedo: tuple = (0.8, 0.8, 0.82)
     soft_fade_distance: float = 0.3
-    blend: str = "additive"      # additive (the thesis) | over (absorbing, MODEL.md 7)
+    blend: str = "additive"      # additive (the thesis) | over (absorbing, MODEL.md 8.1)
 
     @property
     def count(self) -> int:

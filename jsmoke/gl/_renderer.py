@@ -159,7 +159,7 @@ def _read_alpha(tex, w: int, h: int) -> np.ndarray:
 def back_to_front(cam: View, positions: np.ndarray) -> np.ndarray:
     """Particle indices [N] in drawing order for blend = over: by view depth, farthest
     first; of equal depths the higher index first, so that the lower one ends in front
-    (MODEL.md 7). Depth in float64 from the float32 positions."""
+    (MODEL.md 8.1). Depth in float64 from the float32 positions."""
     z = (np.asarray(positions, np.float64) - np.asarray(cam.eye, np.float64)) \
         @ np.asarray(cam.forward, np.float64)
     return np.lexsort((np.arange(len(z)), z))[::-1].astype(np.int32)

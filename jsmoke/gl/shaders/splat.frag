@@ -2,7 +2,7 @@
 // A billboard fragment (MODEL.md 4): sprite kernel, soft-particle fade against the opaque
 // view depth, life fade, external shadow; blended into two float targets: attachment 0
 // starts as the mesh colour (the final frame), attachment 1 at zero (the smoke layer alone).
-// Additive (the thesis): (c, alpha) under SRC_ALPHA, ONE. Over (MODEL.md 7): opacity
+// Additive (the thesis): (c, alpha) under SRC_ALPHA, ONE. Over (MODEL.md 8.1): opacity
 // 1 - exp(-alpha), premultiplied (opacity c, opacity) under ONE, ONE_MINUS_SRC_ALPHA, drawn
 // back to front; attachment 1's alpha, cleared to 1 and blended ZERO, ONE_MINUS_SRC_ALPHA,
 // is the transmittance.
