@@ -218,6 +218,8 @@ def test_tied_depths_shadow_and_mesh_behind(backend, request):
 PARITY = {
     "box_sphere_pixel": ("over_box_sphere.toml", []),
     "box_sphere_center": ("over_box_sphere.toml", ["render.shadow_mode=center"]),
+    # an orbiting light, two frames from two cameras (a sort per camera and frame)
+    "orbit_torus": ("gl_orbit_torus.toml", OVER + ["params.density=0.3"]),
     # the default scene (the figure's shadow through the smoke) at 8 x its density
     "default": (None, OVER + ["render.width=64", "render.height=64", "smoke.per_slot=16",
                               "light.shadow_map_size=64", "params.density=0.28"]),
