@@ -16,13 +16,111 @@ from ._prepare import prepare
 from ._render import render_jit, smoke_layer_jit
 from ._shading import mesh_color
 
-# parity bars: one per buffer kind
-PARTICLE_ATOL = 1e-4          # scene units, max abs after the warm-up
-DEPTH_RTOL = 1e-3             # relative, per texel / pixel ...
-DEPTH_FRACTION = 0.99         # ... for at least this share (edges follow other raster rules)
-IMAGE_PSNR_DB = 40.0
-IMAGE_ATOL = 2.0 / 255.0      # per pixel, largest channel ...
-IMAGE_FRACTION = 0.99         # ... for at least this share
+# --- parity bars, one per buffer -------------------------------------------------------------
+# Each is set a stated margin below the parity reached (benchmarks/parity.py measures it; the
+# numbers below are from llvmpipe, LLVM 15, Mesa 22.3, against XLA:CPU, on the default scene
+# as `jsmoke compare` renders it (256 px, 1152 particles, map 512) and the four scenes of
+# tests/test_gl.py (64 px)). "Worst" is over every frame and view of those scenes.
+
+#: Particles, max |GL - JAX| (scene units): the same float32 operations in the same order;
+#: XLA:CPU contracts p + v dt (and others) into FMAs, llvmpipe does not, so coordinates
+#: drift apart by a few ulp over a life. Worst at the compared frames 3.6e-7 (step 30 of
+#: the default scene; <= 4.8e-7 to step 210 on the test scenes); the default scene run to
+#: step 380 (8 frames of 50 steps, every particle reset 4 times) reaches 1.2e-6 and no more
+#: (a particle's error resets with it). 3e-6 is 2.5x that and 8x what the tests see; a
+#: wrong update moves a particle by >= 1e-4 in one step.
+PARTICLE_ATOL = 3e-6
+
+
+@dataclass(frozen=True)
+class DepthBar:
+    """At least `fraction` of the texels / pixels within `rtol` of the JAX depth, relative."""
+    rtol: float
+    fraction: float
+
+    def share(self, a, b) -> float:
+        return within_rel(a, b, self.rtol)
+
+    def describe(self) -> str:
+        return f">= {100 * self.fraction:g}% within {self.rtol:g} rel"
+
+
+@dataclass(frozen=True)
+class ImageBar:
+    """PSNR (peak 1, linear RGB) >= psnr_db, at least `fraction` of the pixels within `atol`
+    (largest channel) and, where `tight_atol` is set, at least `tight_fraction` within it."""
+    psnr_db: float
+    atol: float
+    fraction: float
+    tight_atol: float | None = None
+    tight_fraction: float = 0.0
+
+    def measure(self, a, b) -> tuple[float, float, float | None]:
+        """(PSNR, share within atol, share within tight_atol or None)."""
+        tight = None if self.tight_atol is None else within(a, b, self.tight_atol)
+        return psnr(a, b), within(a, b, self.atol), tight
+
+    def failures(self, a, b) -> list[str]:
+        """What the pair misses of the bar, one phrase each; [] when it meets it."""
+        p, w, t = self.measure(a, b)
+        out = []
+        if not p >= self.psnr_db:
+            out.append(f"PSNR {p:.2f} dB < {self.psnr_db:g}")
+        if not w >= self.fraction:
+            out.append(f"{100 * w:.3f}% of pixels within {_atol(self.atol)} "
+                       f"(< {100 * self.fraction:g}%)")
+        if t is not None and not t >= self.tight_fraction:
+            out.append(f"{100 * t:.3f}% of pixels within {_atol(self.tight_atol)} "
+                       f"(< {100 * self.tight_fraction:g}%)")
+        return out
+
+    def describe(self) -> str:
+        s = f">= {self.psnr_db:g} dB, >= {100 * self.fraction:g}% within {_atol(self.atol)}"
+        if self.tight_atol is not None:
+            s += f", >= {100 * self.tight_fraction:g}% within {_atol(self.tight_atol)}"
+        return s
+
+
+def _atol(x: float) -> str:
+    k = x * 255.0
+    return f"{k:.0f}/255" if abs(k - round(k)) < 1e-9 and k >= 1 else f"{x:g}"
+
+
+#: Shadow map (linear light depth): the same perspective-correct depth, so every texel but
+#: those whose centre lies within ~1/256 px of a silhouette agrees to float32 rounding
+#: (llvmpipe snaps vertices to 8 sub-pixel bits and applies the top-left rule; the JAX
+#: rasteriser tests the exact centre with a 2^-20 tolerance, see _raster.py). Reached: 100%
+#: within 1e-4 on the test scenes (64^2 maps), 99.9969% on the default scene's 512^2 map
+#: (8 silhouette texels of 262144); interior texels within ~1e-6. 99.9% allows 4 texels of
+#: a 64^2 map to sit on an edge, where 0 do.
+SHADOW_MAP = DepthBar(rtol=1e-4, fraction=0.999)
+#: Opaque view depth: as the shadow map. Reached: 100% within 1e-4 at 64 px, 99.9985% at
+#: 256 px (1 pixel); 99.95-100% within 1e-5.
+MESH_DEPTH = DepthBar(rtol=1e-4, fraction=0.999)
+#: Mesh shading (the opaque pass alone): inside a face the same float32 formulas agree to
+#: ~1e-6 (box_sphere reaches 135.5 dB); a silhouette pixel that takes the other face (or
+#: the background) differs by up to ~0.7 and sets the PSNR: worst 51.0 dB (default scene,
+#: 256 px), 61.6 dB at 64 px, 98.8 dB on the torus. 45 dB is 6 dB (4x the squared error)
+#: below the worst. Within 2/255: worst 99.951% (default scene at 64 px: 2 of 4096 pixels
+#: off; 99.9% allows 4); this is the bar llvmpipe's edge rule sets: on a GPU's rasteriser
+#: other pixels flip, in about the same number. Within 1e-4 (every float32 formula error
+#: is far below it, any formula error far above): worst 99.83% (torus: its SCAO x from
+#: the geometry shader's atan, see tests/test_gl.py's SCAO_X_ATOL), so >= 99% of pixels.
+MESH_SHADING = ImageBar(psnr_db=45.0, atol=2.0 / 255.0, fraction=0.999,
+                        tight_atol=1e-4, tight_fraction=0.99)
+#: Smoke layer alone: no rasterised edges, the same per-fragment float32 formulas and a
+#: sum in another order (GL blends in draw order, XLA scatters). Reached: 132.3 dB and max
+#: |GL - JAX| 2.6e-5 on the default scene at 256 px (1152 particles summed, soft shadow
+#: edges), >= 146.9 dB and <= 1.3e-6 at 64 px. 120 dB is 12 dB below the worst; every
+#: pixel within 1e-4 is 4x the worst. A formula error moves it by orders of magnitude more.
+SMOKE_LAYER = ImageBar(psnr_db=120.0, atol=1e-4, fraction=1.0)
+#: Final frame = mesh (or background) + smoke: its differences are the mesh's silhouettes
+#: (measured equal to the mesh shading's to 3 digits), so the mesh's bar; where there is no
+#: mesh (smoke_only: 146.8 dB) the smoke layer's bar is the tight one.
+FINAL_FRAME = MESH_SHADING
+
+BARS = {"shadow map": SHADOW_MAP, "mesh depth": MESH_DEPTH, "mesh shading": MESH_SHADING,
+        "smoke layer": SMOKE_LAYER, "final frame": FINAL_FRAME}
 
 
 def psnr(a, b) -> float:
@@ -83,7 +181,7 @@ class Row:
     max_abs: float
     mean_abs: float
     psnr: float | None
-    within: float          # share within the buffer's bar
+    within: float          # share within the bar's tolerance (worst frame / view)
     bar: str
     ok: bool
 
@@ -100,21 +198,22 @@ def compare(gl_result, jx: dict) -> list[Row]:
                        ("mesh depth", gl_result.depth, jx.get("depth"))):
         if a is None or b is None:
             continue
+        bar = BARS[name]
         d = np.abs(a - b)
-        w = within_rel(a, b, DEPTH_RTOL)
-        rows.append(Row(name, float(d.max()), float(d.mean()), None, w,
-                        f">= {100 * DEPTH_FRACTION:g}% within {DEPTH_RTOL:g} rel",
-                        w >= DEPTH_FRACTION))
+        w = min(bar.share(x, y) for x, y in zip(a, b))   # the worst frame / view
+        rows.append(Row(name, float(d.max()), float(d.mean()), None, w, bar.describe(),
+                        w >= bar.fraction))
     for name, a, b in (("mesh shading", gl_result.mesh, jx.get("mesh")),
                        ("smoke layer", gl_result.smoke, jx.get("smoke")),
                        ("final frame", gl_result.frames, jx.get("frames"))):
         if a is None or b is None:
             continue
+        bar = BARS[name]
         d = np.abs(a - b)
-        p, w = psnr(a, b), within(a, b, IMAGE_ATOL)
-        rows.append(Row(name, float(d.max()), float(d.mean()), p, w,
-                        f">= {IMAGE_PSNR_DB:g} dB, >= {100 * IMAGE_FRACTION:g}% within 2/255",
-                        p >= IMAGE_PSNR_DB and w >= IMAGE_FRACTION))
+        p = min(psnr(x, y) for x, y in zip(a, b))
+        w = min(within(x, y, bar.atol) for x, y in zip(a, b))
+        ok = not any(bar.failures(x, y) for x, y in zip(a, b))
+        rows.append(Row(name, float(d.max()), float(d.mean()), p, w, bar.describe(), ok))
     return rows
 
 

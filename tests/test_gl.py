@@ -21,16 +21,16 @@ from jsmoke import _particles as P
 from jsmoke import _setup as S
 from jsmoke import load_scene
 from jsmoke._compare import (
-    DEPTH_FRACTION,
-    DEPTH_RTOL,
-    IMAGE_ATOL,
-    IMAGE_FRACTION,
-    IMAGE_PSNR_DB,
+    FINAL_FRAME,
+    MESH_DEPTH,
+    MESH_SHADING,
     PARTICLE_ATOL,
+    SHADOW_MAP,
+    SMOKE_LAYER,
+    DepthBar,
+    ImageBar,
     jax_buffers,
     psnr,
-    within,
-    within_rel,
 )
 from jsmoke._mesh import MeshPart, load_meshes
 from jsmoke._params import Params
@@ -45,17 +45,15 @@ pytestmark = [pytest.mark.gl,
 
 FAILURES = Path(__file__).resolve().parent.parent / "test-failures" / "gl"
 
-# --- tolerances, one per buffer (the bars live in jsmoke._compare; why each is what it is:)
-# Particles: both back ends run the same float32 operations in the same order on the same
-# noise. llvmpipe's transform feedback matches a strict-IEEE numpy float32 step bit for bit;
-# XLA:CPU contracts p + v dt (and others) into FMAs, so ~1% of coordinates differ by an ulp
-# after one step, and the differences stay below 4e-7 after 30 steps.
-# Shadow map and view depth: the same perspective-correct linear depth. Texels/pixels whose
-# centre lies within ~1/256 px of a silhouette edge may be covered in one back end and not
-# the other: llvmpipe snaps vertices to 8 sub-pixel bits and applies the top-left rule, the
-# JAX rasteriser tests the exact centre with a 2^-20 tolerance (see _raster.py).
-# Images (linear RGB, unclamped; PSNR with peak 1): the same edge pixels take the other
-# face's shading (a different flat SCAO x, a different PCF tap at a shadow-map edge).
+# --- tolerances, one per buffer: the bars live in jsmoke._compare (PARTICLE_ATOL, SHADOW_MAP,
+# MESH_DEPTH, MESH_SHADING, SMOKE_LAYER, FINAL_FRAME), each with the parity measured on these
+# scenes and on `jsmoke compare`'s default scene and the margin below it
+# (`python benchmarks/parity.py` measures them again). In short: particles agree to a few
+# float32 ulp (XLA:CPU's FMAs against llvmpipe's strict IEEE steps); depths and the mesh
+# shading to float32 rounding except at silhouette pixels, whose centre lies within ~1/256 px
+# of an edge, where llvmpipe's 8 sub-pixel bits and top-left rule give the other face (or
+# the background) than the JAX rasteriser's exact test; the smoke layer, which has no
+# edges, to ~1e-6 (a sum in another order).
 # SCAO's x = lambda H_f from the geometry shader vs _scao.face_curvature (float64): Mesa's
 # GLSL atan has a relative error of up to 2e-5 (measured: 350 ulp), and one edge's term
 # l beta lambda / (4 A) reaches ~3 on the figure's folds while their sum is small, so the
@@ -109,19 +107,18 @@ def _dump(tag, a, b):
     iio.imwrite(FAILURES / f"{tag}.png", (np.clip(img, 0, 1) * 255).round().astype(np.uint8))
 
 
-def check_image(tag, a, b):
-    p, w = psnr(a, b), within(a, b, IMAGE_ATOL)
-    if not (p >= IMAGE_PSNR_DB and w >= IMAGE_FRACTION):
+def check_image(tag, a, b, bar: ImageBar):
+    missed = bar.failures(a, b)
+    if missed:
         _dump(tag, a, b)
-    assert p >= IMAGE_PSNR_DB, f"{tag}: PSNR {p:.2f} dB < {IMAGE_PSNR_DB}"
-    assert w >= IMAGE_FRACTION, f"{tag}: {100 * w:.3f}% of pixels within 2/255"
+    assert not missed, f"{tag}: " + "; ".join(missed)
 
 
-def check_depth(tag, a, b):
-    w = within_rel(a, b, DEPTH_RTOL)
-    if w < DEPTH_FRACTION:
+def check_depth(tag, a, b, bar: DepthBar):
+    w = bar.share(a, b)
+    if w < bar.fraction:
         _dump(tag, a, b)
-    assert w >= DEPTH_FRACTION, f"{tag}: {100 * w:.3f}% within {DEPTH_RTOL} relative"
+    assert w >= bar.fraction, f"{tag}: {100 * w:.3f}% within {bar.rtol} relative"
 
 
 # --- the two back ends on one scene ----------------------------------------------------
@@ -161,21 +158,21 @@ def test_parity_shadow_map(parity, name):
     assert res.shadow_maps.shape == jx["shadow"].shape
     assert res.shadow_maps.shape[0] == len(prep.steps)
     for f in range(len(prep.steps)):
-        check_depth(f"{name}_shadow_f{f}", res.shadow_maps[f], jx["shadow"][f])
+        check_depth(f"{name}_shadow_f{f}", res.shadow_maps[f], jx["shadow"][f], SHADOW_MAP)
 
 
 @pytest.mark.parametrize("name", [n for n in SCENES if n != "smoke_only"])
 def test_parity_depth(parity, name):
     _, prep, res, jx = parity(name)
     for k in range(prep.count):
-        check_depth(f"{name}_depth_{k}", res.depth[k], jx["depth"][k])
+        check_depth(f"{name}_depth_{k}", res.depth[k], jx["depth"][k], MESH_DEPTH)
 
 
 @pytest.mark.parametrize("name", [n for n in SCENES if n != "smoke_only"])
 def test_parity_mesh_layer(parity, name):
     _, prep, res, jx = parity(name)
     for k in range(prep.count):
-        check_image(f"{name}_mesh_{k}", res.mesh[k], jx["mesh"][k])
+        check_image(f"{name}_mesh_{k}", res.mesh[k], jx["mesh"][k], MESH_SHADING)
 
 
 @pytest.mark.parametrize("name", list(SCENES))
@@ -183,7 +180,7 @@ def test_parity_smoke_layer(parity, name):
     _, prep, res, jx = parity(name)
     for k in range(prep.count):
         assert jx["smoke"][k].max() > 0.05, "the smoke is not in view"
-        check_image(f"{name}_smoke_{k}", res.smoke[k], jx["smoke"][k])
+        check_image(f"{name}_smoke_{k}", res.smoke[k], jx["smoke"][k], SMOKE_LAYER)
 
 
 @pytest.mark.parametrize("name", list(SCENES))
@@ -191,7 +188,7 @@ def test_parity_frame(parity, name):
     _, prep, res, jx = parity(name)
     assert res.frames.shape == (prep.count, prep.cfg.height, prep.cfg.width, 3)
     for k in range(prep.count):
-        check_image(f"{name}_frame_{k}", res.frames[k], jx["frames"][k])
+        check_image(f"{name}_frame_{k}", res.frames[k], jx["frames"][k], FINAL_FRAME)
 
 
 def test_orbiting_light_moves_the_shadow(parity):
@@ -342,7 +339,7 @@ def test_cli_render_backend_gl_and_compare(gl, tmp_path, capsys):
                  *CLI_SMALL]) == 0
     a, b = np.load(raw_gl), np.load(raw_jax)
     assert a.shape == b.shape == (64, 64, 3)
-    assert psnr(a, b) >= IMAGE_PSNR_DB
+    assert psnr(a, b) >= FINAL_FRAME.psnr_db
     capsys.readouterr()
     diff = tmp_path / "diff.png"
     rc = main(["compare", "--diff", str(diff), *CLI_SMALL])
