@@ -121,8 +121,13 @@ SMOKE_LAYER = ImageBar(psnr_db=120.0, atol=1e-4, fraction=1.0)
 #: mesh (smoke_only: 146.8 dB) the smoke layer's bar is the tight one.
 FINAL_FRAME = MESH_SHADING
 
+#: Transmittance (blend = over): a product over the same fragments' coverage, no
+#: rasterised edges: reached >= 139 dB, max 3.6e-6 (tests/test_over.py's scenes and the
+#: default scene at 256 px), so the smoke layer's bar.
+TRANSMITTANCE = SMOKE_LAYER
+
 BARS = {"shadow map": SHADOW_MAP, "mesh depth": MESH_DEPTH, "mesh shading": MESH_SHADING,
-        "smoke layer": SMOKE_LAYER, "final frame": FINAL_FRAME}
+        "smoke layer": SMOKE_LAYER, "transmittance": TRANSMITTANCE, "final frame": FINAL_FRAME}
 
 
 def psnr(a, b) -> float:

@@ -28,7 +28,7 @@ from test_gradients import as_float64, check_gradient, weights
 
 import jsmoke
 from jsmoke import _over
-from jsmoke._compare import IMAGE_ATOL, IMAGE_FRACTION, IMAGE_PSNR_DB, jax_buffers, psnr, within
+from jsmoke._compare import FINAL_FRAME, SMOKE_LAYER, ImageBar, jax_buffers
 from jsmoke._fit import fit
 from jsmoke._params import PARAM_NAMES, Params, perturbed
 from jsmoke._render import render, render_jit, render_params, smoke_layer
@@ -237,10 +237,9 @@ def parity_buffers(gl_renderer, name):
     return _PARITY[name]
 
 
-def check_image(tag, a, b):
-    p, w = psnr(a, b), within(a, b, IMAGE_ATOL)
-    assert p >= IMAGE_PSNR_DB, f"{tag}: PSNR {p:.2f} dB < {IMAGE_PSNR_DB}"
-    assert w >= IMAGE_FRACTION, f"{tag}: {100 * w:.3f}% of pixels within 2/255"
+def check_image(tag, a, b, bar: ImageBar):
+    missed = bar.failures(a, b)
+    assert not missed, f"{tag}: " + "; ".join(missed)
 
 
 # The additive rung's bars over the whole image see little of the smoke when it covers a
@@ -256,12 +255,8 @@ SMOKE_MAX_ABS = 1e-4
 def smoke_problems(a, b, covered) -> list[str]:
     """What keeps the smoke buffer a (GL) from matching b (JAX) over the covered pixels."""
     a, b = np.asarray(a)[covered], np.asarray(b)[covered]
-    out = []
-    p, w, m = psnr(a, b), within(a, b, IMAGE_ATOL), float(np.abs(a - b).max())
-    if p < IMAGE_PSNR_DB:
-        out.append(f"PSNR {p:.2f} dB over the smoke < {IMAGE_PSNR_DB}")
-    if w < IMAGE_FRACTION:
-        out.append(f"{100 * w:.3f}% of the smoke's pixels within 2/255")
+    out = [f"{x} over the smoke" for x in SMOKE_LAYER.failures(a, b)]
+    m = float(np.abs(a - b).max())
     if m > SMOKE_MAX_ABS:
         out.append(f"max abs {m:.3g} > {SMOKE_MAX_ABS}")
     return out
@@ -277,9 +272,10 @@ def test_parity_frame_smoke_transmittance(gl, name):
         covered = jx["transmittance"][k] < COVERED
         # the smoke is in view and absorbs
         assert jx["transmittance"][k].min() < 0.3 and covered.mean() > 0.05
-        check_image(f"{name} frame {k}", res.frames[k], jx["frames"][k])
-        check_image(f"{name} smoke {k}", res.smoke[k], jx["smoke"][k])
-        check_image(f"{name} transmittance {k}", res.transmittance[k], jx["transmittance"][k])
+        check_image(f"{name} frame {k}", res.frames[k], jx["frames"][k], FINAL_FRAME)
+        check_image(f"{name} smoke {k}", res.smoke[k], jx["smoke"][k], SMOKE_LAYER)
+        check_image(f"{name} transmittance {k}", res.transmittance[k], jx["transmittance"][k],
+                    SMOKE_LAYER)
         for buf in ("smoke", "transmittance"):
             bad = smoke_problems(getattr(res, buf)[k], jx[buf][k], covered)
             assert not bad, f"{name} {buf} {k}: {bad}"
