@@ -319,11 +319,13 @@ def test_reexports(tmp_path):
 
 @pytest.mark.gl
 def test_gl_renders_an_array_mesh(sphere_variants):
-    from jsmoke._compare import IMAGE_PSNR_DB, jax_buffers, psnr
+    import os
+
+    from jsmoke._compare import MESH_SHADING, jax_buffers
     from jsmoke.gl import GLRenderer, gl_available
     ok, why = gl_available()
-    if not ok:
-        pytest.skip(why)
+    if not ok:   # as tests/test_gl.py: a missing context is a failure under CI
+        (pytest.fail if os.environ.get("CI", "").lower() == "true" else pytest.skip)(why)
     folder, _ = sphere_variants
     v, f = geometry()
     arrays = sphere_scene({"vertices": v, "faces": f}, folder)
@@ -340,4 +342,4 @@ def test_gl_renders_an_array_mesh(sphere_variants):
     blue = res.mesh[0, ..., 2] > res.mesh[0, ..., 0] + 0.05
     assert blue.mean() > 0.1
     jx = jax_buffers(arrays)
-    assert psnr(res.mesh[0], jx["mesh"][0]) >= IMAGE_PSNR_DB
+    assert not MESH_SHADING.failures(res.mesh[0], jx["mesh"][0])
