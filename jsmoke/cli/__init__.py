@@ -1,5 +1,5 @@
-"""The `jsmoke` command line: render, compare, fit, bench. Every user error is one line on
-stderr and exit code 2; a fit that fails exits 1."""
+"""The `jsmoke` command line: render, compare, fit, bench, reference. Every user error is one
+line on stderr and exit code 2; a fit that fails exits 1."""
 
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "~/.cache/jsmoke/jax; 'off' to disable)")
     sub = ap.add_subparsers(dest="command", required=True)
     # imported here, inside main's interrupt handling (they import numpy)
-    from . import _bench, _compare, _fit, _render
-    for command in (_render, _compare, _bench, _fit):
+    from . import _bench, _compare, _fit, _reference, _render
+    for command in (_render, _compare, _bench, _fit, _reference):
         command.add_parser(sub)
     return ap
 

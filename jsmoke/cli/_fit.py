@@ -35,6 +35,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--target-encoding", choices=("auto", "linear", "srgb"), default="auto",
                    help="how target files encode light: auto (8/16-bit images sRGB-decoded, "
                    "float .npy/.exr linear), linear (integers only scaled), srgb")
+    p.add_argument("--mask", default=None, metavar="smoke|FILE",
+                   help="compare only these pixels: 'smoke' (where the smoke's coverage sum is "
+                   ">= 0.3) or a .npy/.png of weights in [0, 1], (H, W) or one per image")
+    p.add_argument("--noise", default=None, metavar="FILE|none",
+                   help="the targets' per-pixel standard error (default: TARGET.noise.npy "
+                   "beside a target, as jsmoke reference writes); residuals are weighted by "
+                   "its inverse variance and the report gives the noise floor; 'none' to "
+                   "ignore it")
     p.add_argument("--params", default=None, metavar="NAME,NAME",
                    help="parameters to fit (default: those of the passes the scene builds)")
     p.add_argument("--init", dest="init", action="append", default=[], metavar="NAME=VALUE",
@@ -57,6 +65,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, metavar="DIR",
                    help="write panel.png (target | start | fit | |fit-target| x 10) and "
                    "loss.png here")
+    p.add_argument("--ladder", action="store_true",
+                   help="fit each rung of the model ladder (additive, over, each with and "
+                   "without light falloff) to the targets, tabulate and chart them, and "
+                   "choose the smallest rung that explains the targets (within 1.25x the "
+                   "noise RMS on smoke pixels)")
     p.add_argument("-q", "--quiet", action="store_true", help="no per-step progress")
     p.set_defaults(func=cmd_fit)
     return p
@@ -306,6 +319,8 @@ def cmd_fit(args) -> int:
         if not (math.isfinite(v) and v > 0):
             raise UserError(f"--{name} must be finite and > 0, got {v}")
     report_path, out_dir = _check_outputs(args)
+    if args.ladder:
+        return cmd_ladder(args, report_path, out_dir)
     scene = load_scene(args.scene, args.overrides)
     if args.frames is not None and args.frames < 1:
         raise UserError(f"--frames must be >= 1, got {args.frames}")
@@ -336,6 +351,8 @@ def cmd_fit(args) -> int:
     source = [str(p) for p in args.targets] or f"rendered by {args.target_backend} at [params]"
     shown = ", ".join(source) if isinstance(source, list) else source
 
+    weights, noise, mask = pixel_weights(args, prepared, weights)
+
     print(f"fit: {', '.join(names)} to {prepared.count} image(s) ({frames} frame(s) x {views} "
           f"view(s)) at {r.width}x{r.height}; targets {shown}; "
           f"solver {args.solver}")
@@ -352,6 +369,9 @@ def cmd_fit(args) -> int:
         raise UserError(str(e)) from None
 
     _print_table(res)
+    floor = noise_floor(prepared, targets, res, noise, mask)
+    if floor:
+        print(floor.pop("line"))
     if res.auto_frozen:
         print(f"auto-frozen at their start (unidentifiable): {', '.join(res.auto_frozen)}")
     elif res.identifiability.get("unidentifiable"):
@@ -365,7 +385,8 @@ def cmd_fit(args) -> int:
     if report_path is not None:
         rep = res.to_report()
         rep.update(scene=str(scene.path), frames=frames, views=views,
-                   size=[r.width, r.height], targets=source)
+                   size=[r.width, r.height], targets=source, mask=args.mask,
+                   noise_floor=floor or None)
         write_report(report_path, rep)
         print(f"wrote {report_path}")
     if out_dir is not None:
@@ -380,6 +401,88 @@ def cmd_fit(args) -> int:
     return 0
 
 
+def pixel_weights(args, prepared, weights):
+    """(weights [K, H, W] or None, noise [K, H, W, 3] or None, mask [K, H, W] or None): the
+    target files' own weights times the --mask times the noise's inverse variance."""
+    from .._weights import (
+        MaskError,
+        inverse_variance,
+        noise_sidecar,
+        read_mask,
+        read_noise,
+        smoke_mask,
+    )
+    shape = (prepared.count, prepared.cfg.height, prepared.cfg.width)
+    try:
+        mask = None
+        if args.mask == "smoke":
+            if not prepared.cfg.has_smoke:
+                raise UserError("--mask smoke: the scene has no smoke")
+            mask = smoke_mask(prepared.frames.smoke.coverage_sum)
+            if not mask.any():
+                raise UserError("--mask smoke: no pixel has smoke")
+        elif args.mask is not None:
+            mask = read_mask(args.mask, shape)
+        noise = None
+        if args.noise not in (None, "none"):
+            noise = read_noise(args.noise, shape)
+        elif args.noise is None and args.targets:
+            found = [noise_sidecar(t) for t in args.targets]
+            if all(found):
+                noise = np.concatenate([_noise_of(f, shape[1:]) for f in found], 0)
+                if noise.shape[0] != shape[0]:
+                    raise UserError(f"noise beside the targets: {noise.shape[0]} image(s) for "
+                                    f"{shape[0]} target image(s)")
+                print(f"noise: {', '.join(str(f) for f in found)}")
+    except MaskError as e:
+        raise UserError(str(e)) from None
+    w = np.ones(shape, np.float32) if weights is None else np.asarray(weights, np.float32)
+    if mask is not None:
+        w = w * mask
+        print(f"mask: {args.mask}, {int(np.count_nonzero(mask))} of {mask.size} pixels")
+    if noise is not None:
+        w = w * inverse_variance(noise)
+    if not np.any(w > 0):
+        raise UserError("every pixel has weight 0 (mask x target alpha)")
+    return (None if weights is None and mask is None and noise is None else w), noise, mask
+
+
+def _noise_of(path, hw):
+    from .._weights import MaskError
+    a = np.load(path, allow_pickle=False).astype(np.float32)
+    a = a[None] if a.ndim == 3 else a
+    if a.shape[1:] != (*hw, 3) or not np.all(np.isfinite(a)) or a.min() < 0:
+        raise MaskError(f"{path}: expected finite standard errors >= 0 of shape "
+                        f"({hw[0]}, {hw[1]}, 3) or (F, {hw[0]}, {hw[1]}, 3), got "
+                        f"{tuple(a.shape)}")
+    return a
+
+
+def noise_floor(prepared, targets, res, noise, mask) -> dict:
+    """RMSE of the fit over the compared pixels and over the smoke's, beside the targets'
+    noise RMS there (the floor a right model reaches: its ratio to the floor is ~1), or {}
+    without a noise estimate."""
+    if noise is None:
+        return {}
+    from .._render import render_params
+    from .._weights import noise_rms, rmse, smoke_mask
+    fit_img = render_params(prepared, _finite_or(res.params_fit, res.params_init))
+    out = {"noise_rms": noise_rms(noise, mask), "rmse": rmse(fit_img, targets, mask)}
+    out["ratio"] = out["rmse"] / out["noise_rms"] if out["noise_rms"] > 0 else float("inf")
+    line = (f"noise floor: RMSE {out['rmse']:.4f} over the compared pixels, noise RMS "
+            f"{out['noise_rms']:.4f} (ratio {out['ratio']:.2f})")
+    if prepared.cfg.has_smoke:
+        sm = smoke_mask(prepared.frames.smoke.coverage_sum)
+        if sm.any():
+            out["smoke_rmse"] = rmse(fit_img, targets, sm)
+            out["smoke_noise_rms"] = noise_rms(noise, sm)
+            out["smoke_ratio"] = out["smoke_rmse"] / max(out["smoke_noise_rms"], 1e-30)
+            line += (f"; smoke pixels: RMSE {out['smoke_rmse']:.4f}, noise RMS "
+                     f"{out['smoke_noise_rms']:.4f} (ratio {out['smoke_ratio']:.2f})")
+    out["line"] = line
+    return out
+
+
 def _finite_or(params: dict, fallback: dict) -> dict:
     return {k: v if math.isfinite(v) else fallback[k] for k, v in params.items()}
 
@@ -392,3 +495,86 @@ def _print_table(res):
         tag = "" if k in res.fitted else "  (frozen)"
         print(f"  {k:14s} {'' if t is None else f'{t:11.6g}':>11s} {res.params_init[k]:11.6g} "
               f"{res.params_fit[k]:11.6g} {f'{err[k]:.2e}' if k in err else '':>10s}{tag}")
+
+
+def cmd_ladder(args, report_path, out_dir) -> int:
+    """`jsmoke fit --ladder`: one fit per rung to the same targets, a table, a chart."""
+    from .._fit import FitError, fit
+    from .._ladder import RUNGS, RungResult, chart, choose, table
+    from .._prepare import prepare
+    from .._render import render_params
+    from .._scene import SceneError, load_scene
+    from .._weights import noise_rms, rmse, smoke_mask
+
+    if not args.targets:
+        raise UserError("--ladder needs --target (a reference to choose a rung for)")
+    if args.params is not None:
+        raise UserError("--ladder fits each rung's own parameters; drop --params")
+    init = parse_init(args.init)
+    base = load_scene(args.scene, args.overrides)
+    r = base.render
+    views = len(base.cameras)
+    count = None if args.frames is None else args.frames * views
+    targets, weights0, clip, notes = load_targets(args.targets, count, views, r.width,
+                                                  r.height, args.target_encoding)
+    for line in notes:
+        print(f"target: {line}")
+    frames = targets.shape[0] // views
+    results, skipped = [], []
+    for rung in RUNGS:
+        try:
+            scene = load_scene(args.scene, list(args.overrides) + list(rung.overrides))
+        except SceneError as e:
+            skipped.append((rung.name, str(e)))
+            continue
+        prepared = prepare(scene, frames=frames)
+        weights, noise, mask = pixel_weights(args, prepared, weights0)
+        names = default_names(prepared.cfg)
+        start = start_values(scene, names, init)
+        print(f"rung {rung.name}: fit {', '.join(names)}", flush=True)
+        try:
+            res = fit(prepared, targets, names, start, None, solver=args.solver,
+                      max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
+                      auto_freeze=args.auto_freeze, weights=weights, clip_model=clip)
+        except FitError as e:
+            raise UserError(str(e)) from None
+        img = render_params(prepared, _finite_or(res.params_fit, res.params_init))
+        sm = smoke_mask(prepared.frames.smoke.coverage_sum) if prepared.cfg.has_smoke else None
+        has_sm = sm is not None and bool(sm.any())
+        results.append(RungResult(
+            rung=rung.name, names=tuple(res.fitted), params=dict(res.params_fit),
+            converged=bool(res.converged), steps=int(res.num_steps),
+            seconds_compile=float(res.seconds_compile),
+            seconds_per_step=float(res.seconds_solve) / max(int(res.num_steps), 1),
+            rmse=rmse(img, targets, mask), smoke_rmse=rmse(img, targets, sm) if has_sm else None,
+            noise_rms=None if noise is None else noise_rms(noise, mask),
+            smoke_noise_rms=None if noise is None or not has_sm else noise_rms(noise, sm),
+            unidentifiable=list(res.identifiability.get("unidentifiable", [])),
+            failure=res.failure))
+        if out_dir is not None:
+            start_img = render_params(prepared, res.params_init)
+            slug = rung.name.replace(" + ", "_").replace(" ", "_")
+            write_png(out_dir / f"panel_{slug}.png",
+                      panel(targets, start_img, img, scene.color()))
+    for name, why in skipped:
+        print(f"rung {name}: not available ({why})")
+    if not results:
+        raise UserError("no rung of the ladder applies to this scene")
+    chosen, why = choose(results)
+    print(table(results, chosen))
+    if chosen >= 0:
+        print(f"chosen: {results[chosen].rung}: {why}")
+    else:
+        print(f"chosen: none: {why}")
+    if out_dir is not None:
+        chart(out_dir / "ladder.png", results, chosen,
+              f"model ladder: {Path(args.targets[0]).name}")
+        print(f"wrote {out_dir / 'ladder.png'} and one panel per rung")
+    if report_path is not None:
+        write_report(report_path, {
+            "targets": [str(t) for t in args.targets], "mask": args.mask,
+            "rungs": [x.as_dict() for x in results],
+            "skipped": [{"rung": n, "why": w} for n, w in skipped],
+            "chosen": results[chosen].rung if chosen >= 0 else None, "why": why})
+        print(f"wrote {report_path}")
+    return 0 if chosen >= 0 else EXIT_FAILED

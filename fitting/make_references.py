@@ -1,0 +1,54 @@
+"""Render the committed physically based references in data/references/ (Mitsuba 3).
+
+    pip install -e '.[mitsuba]'     # and the system's libLLVM, e.g. apt-get install libllvm19
+    python fitting/make_references.py [--spp 1024] [--only NAME]
+
+Each reference is `jsmoke reference` with the settings below; it writes NAME.npy (the
+target), NAME.noise.npy (its per-pixel standard error) and NAME.json (spp, seed, seconds,
+noise RMS, what the export could not match). Tests and the README read these files, so they
+need no Mitsuba.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "data" / "references"
+SMALL = ["render.width=128", "render.height=128"]
+
+#: name -> (scene, --set overrides, frames)
+REFERENCES = {
+    # the default scene at its density, and at 4x (dense smoke that shadows itself)
+    "default_128": ("default.toml", SMALL, 1),
+    "default_128_x4": ("default.toml", SMALL + ["params.density=0.14"], 1),
+    # a box's shadow falls through dense smoke onto a wall (diffuse only, one ambient level)
+    "shadow_wall": ("shadow_wall.toml", [], 1),
+    # the thesis's orbiting light, two frames a second apart
+    "orbit_128": ("orbit.toml", SMALL + ["render.steps_per_frame=30"], 2),
+}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spp", type=int, default=1024)
+    ap.add_argument("--only", action="append", default=None, choices=sorted(REFERENCES))
+    args = ap.parse_args(argv)
+    OUT.mkdir(parents=True, exist_ok=True)
+    for name in args.only or REFERENCES:
+        scene, sets, frames = REFERENCES[name]
+        cmd = [sys.executable, "-m", "jsmoke", "reference", str(ROOT / "data" / "scenes" / scene),
+               "-o", str(OUT / f"{name}.npy"), "--spp", str(args.spp), "--frames", str(frames),
+               "-q"]
+        for s in sets:
+            cmd += ["--set", s]
+        print(" ".join(cmd[2:]), flush=True)
+        subprocess.run(cmd, check=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

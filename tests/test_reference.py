@@ -1,0 +1,186 @@
+"""The physically based reference (jsmoke reference, Mitsuba 3): the medium's construction
+checked by hand in numpy, the export against jsmoke's own formulas where the two must agree
+(the light's irradiance at its target, the smoke's transmittance), and the command.
+
+The Mitsuba tests need `pip install -e '.[mitsuba]'` and the system's libLLVM; elsewhere they
+skip with the reason, except under CI=true, where a missing Mitsuba fails them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jsmoke import _reference as ref
+from jsmoke._mesh import load_meshes
+from jsmoke._scene import load_scene
+
+SCENES = Path(__file__).parent / "scenes"
+PLANE = SCENES / "reference_plane.toml"
+IN_CI = os.environ.get("CI", "").lower() == "true"
+
+try:
+    ref.mitsuba()
+    MI_OK, MI_WHY = True, ""
+except ref.ReferenceError as e:
+    MI_OK, MI_WHY = False, str(e)
+
+needs_mitsuba = pytest.mark.skipif(not MI_OK and not IN_CI, reason=MI_WHY)
+
+
+def _require():
+    if not MI_OK:   # only reached under CI=true: a missing Mitsuba is a failure there
+        pytest.fail(f"Mitsuba is required under CI: {MI_WHY}")
+
+
+# --- the medium, in numpy ------------------------------------------------------------------
+
+def _line_integral(grid: ref.Grid, x: float, y: float) -> float:
+    """Optical depth along z through the grid at (x, y), by the voxel sum (nearest column)."""
+    i = int((x - grid.lo[0]) / grid.voxel[0])
+    j = int((y - grid.lo[1]) / grid.voxel[1])
+    return float(grid.sigma_t[:, j, i].astype(np.float64).sum() * grid.voxel[2])
+
+
+@pytest.mark.parametrize("q", [0.0, 0.5, 0.8])
+def test_particle_optical_depth_is_the_billboard_alpha(q):
+    # tau along a line at billboard coordinate q = density f kappa(q), kappa = (1 - q^2)^2:
+    # the 3D kernel (1 - r^2)^(3/2) with KERNEL_NORM = 8 / (3 pi) projects onto it exactly
+    r, dens, fade = 0.5, 0.7, 0.8
+    g = ref.voxelise(np.zeros((1, 3)), np.array([r]), np.array([fade]), dens, voxel=r / 120)
+    x = q * r + 0.5 * g.voxel[0]    # through a voxel column's centre
+    x -= (x - g.lo[0]) % g.voxel[0] - 0.5 * g.voxel[0]
+    qq = abs(x) / r
+    want = dens * fade * max(1 - qq * qq, 0) ** 2
+    assert _line_integral(g, x, 0.5 * g.voxel[1] - (-g.lo[1]) % g.voxel[1] + 0.0) \
+        == pytest.approx(want, rel=2e-2, abs=1e-4)
+
+
+def test_kernel_norm_against_a_wrong_power():
+    # the same integral with the 2D kernel's power (2) in 3D projects to (16/15)(1-q^2)^(5/2):
+    # not kappa; the chosen power 3/2 is what makes KERNEL_NORM exact
+    u = np.linspace(-1, 1, 200001)
+    du = u[1] - u[0]
+    assert ref.KERNEL_NORM * np.sum((1 - u * u) ** 1.5) * du == pytest.approx(1.0, rel=1e-6)
+    assert ref.KERNEL_NORM * np.sum((1 - u * u) ** 2) * du != pytest.approx(1.0, rel=1e-2)
+
+
+def test_voxels_add_particles_and_skip_dead_ones():
+    pos = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [5.0, 5.0, 5.0]])
+    g2 = ref.voxelise(pos[:2], np.full(2, 0.4), np.array([1.0, 1.0]), 1.0, voxel=0.05)
+    g1 = ref.voxelise(pos[:1], np.full(1, 0.4), np.array([1.0]), 1.0, voxel=0.05,
+                      box=ref.Box(g2.lo, g2.hi, ()))
+    # a dead particle (fade 0) adds nothing and does not grow the grid's box beyond the box
+    g3 = ref.voxelise(pos, np.full(3, 0.4), np.array([1.0, 1.0, 0.0]), 1.0, voxel=0.05,
+                      box=ref.Box(g2.lo, g2.hi, ()))
+    np.testing.assert_array_equal(g3.sigma_t, g2.sigma_t)
+    assert g1.sigma_t.sum() == pytest.approx(g2.sigma_t.sum() / 2, rel=1e-3)
+
+
+def test_medium_box_takes_in_the_meshes_that_reach_into_it():
+    scene = load_scene(PLANE)
+    mesh = load_meshes(scene.meshes, scene.render.scao_mode, scene.path)
+    pos = np.array([[0.0, 1.0, 0.0]])
+    near = ref.medium_box(pos, np.array([0.6]), mesh)     # reaches the backdrop at z = -0.5
+    far = ref.medium_box(pos, np.array([0.2]), mesh)
+    assert near.parts == (0,) and far.parts == ()
+    assert near.lo[0] <= -3.0 and near.hi[0] >= 3.0       # the whole backdrop is inside
+    assert far.hi[0] < 1.0
+
+
+# --- Mitsuba -------------------------------------------------------------------------------
+
+def _render(scene, spp=64, batches=4):
+    return ref.render(scene, 1, spp=spp, seed=1, batches=batches, max_depth=8)
+
+
+@needs_mitsuba
+def test_irradiance_matches_at_the_light_target():
+    # no smoke, no ambient, a plane facing the light: at the pixel looking at the light's
+    # target Mitsuba's diffuse plane gives jsmoke's rho I_L (N.L = 1), the intensity export
+    # pi I_L d0^2 undone by the BSDF's 1/pi and the 1/d0^2 falloff
+    _require()
+    from jsmoke._camera import pixel_rays
+    from jsmoke._setup import camera_view
+    scene = load_scene(PLANE, ["params.density=0.0"])
+    out = _render(scene, spp=128)
+    # the expected radiance of each pixel centre's point x on the plane z = -0.5:
+    # rho I_L (d0 / |x - p_L|)^2 cos(theta), d0 = |target - p_L|
+    view = camera_view(scene)
+    rays = np.asarray(pixel_rays(view, 32, 32), np.float64)
+    eye = np.asarray(view.eye, np.float64)
+    x = eye + rays * ((-0.5 - eye[2]) / rays[..., 2])[..., None]
+    p_light = np.asarray(scene.light.position)
+    d0 = np.linalg.norm(np.asarray(scene.light.target) - p_light)
+    to_light = p_light - x
+    d = np.linalg.norm(to_light, axis=-1)
+    shade = (d0 / d) ** 2 * (to_light[..., 2] / d)
+    want = shade[..., None] * (np.array([0.6, 0.5, 0.4]) * np.array([1.0, 0.9, 0.8]))
+    c = slice(12, 20)          # the central 8 x 8 pixels (all on the plane)
+    np.testing.assert_allclose(out.target[0, c, c].mean((0, 1)), want[c, c].mean((0, 1)),
+                               rtol=0.03)
+    assert np.all(out.noise >= 0) and out.meta["spp"] == 128
+
+
+@needs_mitsuba
+def test_transmittance_matches_the_over_rung():
+    # black smoke (albedo 0) in front of the lit plane: Mitsuba's image over the smoke-free
+    # one is the medium's transmittance; jsmoke's over rung says exp(-density sum kappa f)
+    # (the plane lies beyond the soft-particle fade distance, and the puff's shadow misses
+    # the plane, so that the light's path is clear)
+    _require()
+    from jsmoke._prepare import prepare
+    scene = load_scene(PLANE)
+    clear = _render(load_scene(PLANE, ["params.density=0.0"]))
+    smoky = _render(scene)
+    # Mitsuba's pixels are area means, jsmoke's centre samples: the model's transmittance is
+    # averaged over 4 x 4 samples of each pixel (a 128 x 128 render), as exp is not linear
+    big = load_scene(PLANE, ["render.width=128", "render.height=128"])
+    cov = np.asarray(prepare(big).frames.smoke.coverage_sum[0], np.float64)
+    t_model = np.exp(-scene.params.density * cov).reshape(32, 4, 32, 4).mean((1, 3))
+    t_ref = smoky.target[0].mean(-1) / np.maximum(clear.target[0].mean(-1), 1e-6)
+    covered = t_model < 0.9
+    assert covered.sum() > 20, "the puff covers too few pixels to test"
+    assert t_ref[covered].mean() == pytest.approx(t_model[covered].mean(), abs=0.02)
+    # the puff's shape, pixel by pixel (Monte Carlo noise of ~0.05 a pixel at this spp)
+    assert np.corrcoef(t_ref[covered], t_model[covered])[0, 1] > 0.8
+    # and the medium is not the billboards' coverage at twice or half the density
+    for wrong in (0.5, 2.0):
+        t_wrong = np.exp(-wrong * scene.params.density * cov).reshape(32, 4, 32, 4).mean((1, 3))
+        assert abs(t_ref[covered].mean() - t_wrong[covered].mean()) > 0.05
+
+
+@needs_mitsuba
+def test_reference_command_writes_target_noise_and_metadata(tmp_path):
+    _require()
+    out = tmp_path / "ref.npy"
+    p = subprocess.run([sys.executable, "-m", "jsmoke", "reference", str(PLANE), "-o", str(out),
+                        "--spp", "8", "--batches", "2", "--max-depth", "4", "-q"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    target = np.load(out)
+    noise = np.load(tmp_path / "ref.noise.npy")
+    meta = json.loads((tmp_path / "ref.json").read_text())
+    assert target.shape == noise.shape == (32, 32, 3)
+    assert np.all(np.isfinite(target)) and noise.max() > 0
+    assert meta["spp"] == 8 and meta["batches"] == 2 and meta["seconds"][0] > 0
+    assert math.isclose(meta["noise_rms"], float(np.sqrt(np.mean(noise.astype(np.float64) ** 2))),
+                        rel_tol=1e-5)
+
+
+def test_reference_command_refuses_bad_arguments(tmp_path):
+    for extra, words in ((["--spp", "0"], "--spp must be >= 1"),
+                         (["--batches", "1"], "--batches must be >= 2"),
+                         (["-o", str(tmp_path / "x.png")], ".npy")):
+        args = ["-o", str(tmp_path / "r.npy")] + extra if extra[0] != "-o" else extra
+        p = subprocess.run([sys.executable, "-m", "jsmoke", "reference", str(PLANE), *args],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2, p.stderr
+        assert words in p.stderr and p.stderr.count("\n") == 1, p.stderr
