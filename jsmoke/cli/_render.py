@@ -20,6 +20,10 @@ def add_parser(sub):
     r.add_argument("--backend", choices=("jax", "gl"), default="jax")
     r.add_argument("--params", default=None, metavar="PARAMS.toml",
                    help="take [params] from this file (what jsmoke fit --save-params writes)")
+    r.add_argument("--loop", action="store_true",
+                   help="JAX: draw each frame as it comes with the compiled frame loop "
+                   "(particle steps, shadow map, shading and smoke in one program a frame, "
+                   "nothing prepared ahead): the first frame in seconds")
     r.add_argument("-v", "--verbose", action="store_true",
                    help="print the execution layout the JAX path resolved for this device")
     r.set_defaults(func=cmd_render)
@@ -41,7 +45,13 @@ def cmd_render(args) -> int:
     if args.raw:
         check_writable(args.raw, frames, kinds=(".npy",))
     params = Params.from_scene(scene)
-    imgs, stats = render_frames(scene, params, frames, args.backend, progress=tqdm)
+    if args.loop and args.backend != "jax":
+        from ._common import UserError
+        raise UserError("--loop is the JAX path's frame loop; drop --backend gl")
+    if args.loop:
+        imgs, stats = loop_frames(scene, params, frames, progress=tqdm)
+    else:
+        imgs, stats = render_frames(scene, params, frames, args.backend, progress=tqdm)
     if args.verbose and "layout" in stats:
         print(stats["layout"])
     write_frames(out, imgs, fps=1.0 / (scene.render.dt * scene.render.steps_per_frame),
@@ -49,6 +59,13 @@ def cmd_render(args) -> int:
     if args.raw:
         write_raw(args.raw, imgs[0] if frames == 1 else imgs)
     r = scene.render
+    if args.loop:
+        print(f"jax loop: {frames} frame(s) at {r.width}x{r.height}, {scene.smoke.count} "
+              f"particles; setup {stats['setup']:.2f} s, first frame {stats['first']:.2f} s "
+              f"after setup (compile included), then {1e3 * stats['per_frame']:.1f} ms a frame "
+              f"(median of {stats['timed']}); wrote {out}" + (f" and {args.raw}" if args.raw
+                                                              else ""))
+        return 0
     print(f"{args.backend}: {frames} frame(s) at {r.width}x{r.height}, "
           f"{scene.smoke.count if scene.smoke else 0} particles; prepare {stats['prepare']:.2f} s, "
           f"compile {stats['compile']:.2f} s, per frame {1e3 * stats['per_frame']:.1f} ms "
@@ -117,3 +134,33 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
     return np.stack(out), {"prepare": t1 - t0, "compile": t2 - t1,
                            "per_frame": float(np.median(times)), "timed": len(times),
                            "layout": layout}
+
+
+def loop_frames(scene, params, frames: int, progress=None):
+    """Render `frames` frames of camera 0 with the compiled frame loop (`_loop`): ([F, H,
+    W, 3] float32, timings: setup (what the frames share), first (the first frame, its
+    compile included), per_frame (median of the later frames, or of 5 reruns of the first
+    when there is one))."""
+    from .._loop import make_loop
+    t0 = time.perf_counter()
+    lp = make_loop(scene, frames)
+    t1 = time.perf_counter()
+    st, img = lp.step(params, lp.initial)
+    out = [np.asarray(img)]      # on the host: the frame is ready
+    t2 = time.perf_counter()
+    times = []
+    it = range(1, frames)
+    if progress is not None and frames > 1:
+        it = progress(it, desc="render", unit="frame")
+    for _ in it:
+        ta = time.perf_counter()
+        st, img = lp.step(params, st)
+        out.append(np.asarray(img))
+        times.append(time.perf_counter() - ta)
+    if frames == 1:
+        for _ in range(5):
+            ta = time.perf_counter()
+            np.asarray(lp.step(params, lp.initial)[1])
+            times.append(time.perf_counter() - ta)
+    return np.stack(out), {"setup": t1 - t0, "first": t2 - t1,
+                           "per_frame": float(np.median(times)), "timed": len(times)}

@@ -1,0 +1,181 @@
+"""The real-time frame loop: one jit-compiled step, particle state in, next state and the
+frame out, everything on the device.
+
+`prepare` computes every frame's fixed inputs up front, for a fit that renders the same
+frames many times. A viewer renders each frame once, as it comes: `FrameLoop.step(state)`
+runs the frame's particle steps, sorts the particles into their footprint classes, draws the
+shadow map when the light moves, shades the mesh, splats the smoke and composites, in one
+program, and returns the next state with the image. What no frame changes is computed once
+in `make_loop`: the camera's G-buffer, the mesh arrays, the shadow map of a still light, the
+footprint classes' sizes, and the particles' noise, uploaded as one table (the same numbers
+`prepare` and the GL path use, so that frame k of the loop is frame k of `prepare`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _particles as particles
+from ._frame import FrameData, RenderConfig, SmokeFrame, render_config, resolve_layout
+from ._mesh import load_meshes
+from ._params import Params
+from ._prepare import _mesh_arrays, footprint_classes, gbuffers
+from ._raster import shadow_map, tile_budget, tile_counts
+from ._render import render
+from ._scene import Scene, SceneError
+from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
+from ._shading import mesh_layer
+from ._splat import footprint_px, splat_sum
+
+
+class LoopState(NamedTuple):
+    """particles: the system after frame `frame`'s last step; frame: int32 [] index of the
+    next frame to draw."""
+    particles: particles.ParticleState
+    frame: jax.Array
+
+
+@dataclass(frozen=True, eq=False)
+class FrameLoop:
+    """A compiled frame step for one scene and camera: `step(state) -> (state, image [H, W,
+    3] linear RGB)`; `initial` is the state before frame 0 (after the warm-up)."""
+    scene: Scene
+    cfg: RenderConfig
+    frames: int
+    initial: LoopState
+    step: object        # jitted (params, state) -> (state, image)
+
+    def run(self, params: Params, state: LoopState | None = None):
+        """Yield each frame [H, W, 3] (device array) in order, frames in all."""
+        st = self.initial if state is None else state
+        for _ in range(int(self.frames) - int(st.frame)):
+            st, img = self.step(params, st)
+            yield img
+
+
+def _class_slots(cls, buckets):
+    """Slot order of a frame's particles by footprint class (stable: ascending index within
+    a class, as `_buckets.bucketed`), padded with -1: int32 [M] (traceable)."""
+    n = cls.shape[0]
+    out = []
+    for k, (_, cap) in enumerate(buckets):
+        member = cls == k
+        # the first `cap` members in index order; slots past the class's count are -1
+        key = jnp.where(member, jnp.arange(n), n + jnp.arange(n))
+        idx = jnp.argsort(key)[:cap] if cap <= n else \
+            jnp.concatenate([jnp.argsort(key), jnp.full(cap - n, n)])
+        count = jnp.sum(member)
+        out.append(jnp.where(jnp.arange(cap) < count, idx, -1))
+    return jnp.concatenate(out).astype(jnp.int32)
+
+
+def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLoop:
+    """Everything the frames share, computed once, and the compiled step."""
+    r = scene.render
+    nframes = r.frames if frames is None else int(frames)
+    if nframes < 1:
+        raise SceneError(f"{scene.path}: frames must be >= 1")
+    mesh = load_meshes(scene.meshes, r.scao_mode, scene.path)
+    cfg = render_config(scene, mesh, resolve_layout())
+    steps = frame_steps(r, nframes)
+    cam = camera_view(scene, view)
+    still = scene.light.orbit is None
+    light_pos = np.stack([light_position(scene, int(n)) for n in steps])
+    gbuf = gbuffers(mesh, {view: cam}, cfg).get(view)
+    marr = _mesh_arrays(mesh) if mesh is not None else None
+    intensity = jnp.asarray(scene.light.intensity, jnp.float32)
+
+    # the shadow map: once for a still light; for a moving one, drawn every frame with a
+    # tile budget measured over the frames' light positions
+    fixed_map, map_budget, occ = None, None, None
+    lay = cfg.layout
+    if cfg.has_shadow:
+        occ = jnp.asarray(mesh.triangles[mesh.casts_shadow])
+        size = scene.light.shadow_map_size
+        views = [light_view(scene, light_pos[0 if still else f])
+                 for f in range(1 if still else nframes)]
+        map_budget = tile_budget(*(tile_counts(v, occ, size, size, bottom_up=True,
+                                               tile=lay.raster_tile) for v in views),
+                                 pairs=lay.raster_pair_slots)
+        if still:
+            fixed_map = shadow_map(views[0], occ, size, max_per_tile=map_budget,
+                                   tile=lay.raster_tile, chunk=lay.raster_chunk)
+
+    # the particles: the footprint classes' sizes from the frames' footprints (as prepare
+    # measures them), the noise of every step as one device table
+    if scene.smoke is None:
+        raise SceneError(f"{scene.path}: the frame loop draws smoke; this scene has none "
+                         "(render it with jsmoke render)")
+    sm = scene.smoke
+    consts = particles.make_consts(sm, r.dt)
+    last = int(steps[-1])
+    noise = jnp.asarray(draw_noise(sm, r, nframes)) if last > 0 else \
+        jnp.zeros((0, sm.count, 3), jnp.float32)
+    sim = particles.simulate_jit(consts, noise, warmup=r.warmup_steps,
+                                 steps_per_frame=r.steps_per_frame, frames=nframes)
+    radius, fade = jax.vmap(lambda s: particles.radius_and_fade(particles.age(s, consts), sm))(sim)
+    bound, buckets, _ = footprint_classes(scene, (sim.pos, radius, fade), {view: cam},
+                                          [(f, view) for f in range(nframes)])
+    cfg = replace(cfg, splat_bound=bound, buckets=buckets)
+    sizes = tuple(b for b, _ in buckets)
+
+    warm = r.warmup_steps
+    spf = r.steps_per_frame
+    body = lambda s, xi: (particles.step(s, xi, consts), None)
+    state0 = particles.initial_state(consts)
+    if warm > 0:
+        state0, _ = jax.lax.scan(body, state0, noise[:warm])
+    initial = LoopState(state0, jnp.asarray(0, jnp.int32))
+    light_table = jnp.asarray(light_pos, jnp.float32)
+    light_views = jax.tree.map(lambda *xs: jnp.stack(xs),
+                               *[light_view(scene, light_pos[0 if still else k])
+                                 for k in range(nframes)])
+
+    def step(params: Params, st: LoopState):
+        f = st.frame
+        # frame 0 is drawn at the end of the warm-up; frame f > 0 after spf more steps
+        if spf > 0 and nframes > 1:
+            rows = jax.lax.dynamic_slice_in_dim(
+                noise, jnp.asarray(warm, jnp.int32) + (jnp.maximum(f, 1) - 1) * spf, spf)
+            moved, _ = jax.lax.scan(body, st.particles, rows)
+            ps = jax.tree.map(lambda a, b: jnp.where(f > 0, a, b), moved, st.particles)
+        else:
+            ps = st.particles
+        rad, fad = particles.radius_and_fade(particles.age(ps, consts), sm)
+        fp = footprint_px(cam, r.height, ps.pos, rad)
+        cls = jnp.zeros(fp.shape, jnp.int32)
+        for k, b in enumerate(sizes):      # the smallest class that holds the footprint
+            cls = jnp.where(fp <= b - 2, k, cls)
+        order = _class_slots(cls, buckets)
+        take = jnp.maximum(order, 0)
+        pad = order < 0
+        pos = jnp.where(pad[:, None], cam.eye[None], ps.pos[take])
+        rr = jnp.where(pad, 1.0, rad[take])
+        ff = jnp.where(pad, 0.0, fad[take])
+
+        # the light's path is a table of the frames' positions and views (host float64, as
+        # prepare makes them), so that an orbiting light is where prepare puts it
+        lpos = light_table[jnp.minimum(f, nframes - 1)]
+        lview = jax.tree.map(lambda a: a[jnp.minimum(f, nframes - 1)], light_views)
+        smap = fixed_map
+        if cfg.has_shadow and fixed_map is None:
+            smap = shadow_map(lview, occ, scene.light.shadow_map_size, max_per_tile=map_budget,
+                              tile=lay.raster_tile, chunk=lay.raster_chunk)
+        layer = None
+        if mesh is not None:
+            layer = mesh_layer(cam, r.width, r.height, gbuf, marr, lpos, intensity, lview,
+                               smap, cfg.bias, cfg.background)
+        depth = layer.depth if layer is not None else \
+            jnp.full((r.height, r.width), cam.far, jnp.float32)
+        cov = splat_sum(cam, r.width, r.height, buckets, pos, rr, ff, depth,
+                        cfg.soft_fade_distance)
+        frame = FrameData(cam, lview, intensity, layer, smap, SmokeFrame(pos, rr, ff, order, cov))
+        img = render(params, frame, cfg)
+        return LoopState(ps, f + 1), img
+
+    return FrameLoop(scene, cfg, nframes, initial, jax.jit(step))
