@@ -77,6 +77,25 @@ def loss_of(residual) -> jax.Array:
 
 # --- parameters <-> the solver's unknowns --------------------------------------------------
 
+def default_names(cfg: RenderConfig) -> tuple:
+    """The parameters of the passes a scene builds (MODEL.md 5: model no more than the scene
+    needs); whether the images constrain them is the Jacobian's to say. The lit gain only
+    with blend = over: on the additive rung the smoke is density * rho_s (A_s sum kappa f phi
+    + g I_L sum kappa f phi F lit), where density * A_s and density * g are all that the
+    images see (MODEL.md 8.3)."""
+    names = []
+    if cfg.has_smoke:
+        names.append("density")
+        if cfg.has_shadow:
+            names.append("softness")
+        names.append("smoke_ambient")
+        if cfg.blend == "over":
+            names.append("lit_gain")
+    if cfg.has_mesh:
+        names += ["scao_ambient", "scao_gain", "scao_ridge"]
+    return tuple(names)
+
+
 def check_names(names: tuple) -> tuple:
     """The fitted parameters' names: at least one, each known, none twice (FitError)."""
     return _check_names(names, error=FitError)
@@ -278,7 +297,8 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
         auto_freeze: bool = True, devices=None, weights=None,
         clip_model: bool = False) -> FitResult:
     """Fit the parameters `names` of a prepared scene to `targets` [K, H, W, 3] linear RGB
-    (K = prepared.count, frames x views in prepared order).
+    (K = prepared.count, frames x views in prepared order); names None: `default_names`,
+    the parameters of the passes the scene builds.
 
     init: start values, any subset of PARAM_NAMES (the rest from the scene's [params]);
     a fitted parameter must start > 0 (it moves by a factor, u = log(p / p_init)).
@@ -302,7 +322,7 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     max_steps = MAX_STEPS[solver] if max_steps is None else max_steps
     if int(max_steps) < 1:
         raise FitError(f"max_steps must be >= 1, got {max_steps}")
-    names = check_names(tuple(PARAM_NAMES) if names is None else tuple(names))
+    names = check_names(default_names(prepared.cfg) if names is None else tuple(names))
     start = {k: float(getattr(prepared.scene.params, k)) for k in PARAM_NAMES}
     start.update(check_params(init or {}, "init: "))
     truth = None if truth is None else check_params(truth, "truth: ")

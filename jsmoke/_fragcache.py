@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _litsum_gpu
+from ._falloff import falloff
 from ._shadow import SOFTNESS_FLOOR, shadow_taps, soft_step
 from ._splat import coverage, patches
 
@@ -35,10 +36,11 @@ from ._splat import coverage, patches
 class FragmentCache(NamedTuple):
     """C live fragments (padded to a static capacity with index = H*W, weight 0).
 
-    index [C] int32 flat pixel, sorted. pixel mode: weight [C, 4] cov*b_i, margin [C, 4]
-    z_i + bias - z_w (scene units); particle, taps, inside None. center mode: weight [C]
-    cov; particle [C] int32; margin [M, 4], taps [M, 4] b_i and inside [M] bool per
-    particle (a particle outside the light's frustum is lit).
+    index [C] int32 flat pixel, sorted. pixel mode: weight [C, 4] cov*b_i (cov*F*b_i with
+    falloff on), margin [C, 4] z_i + bias - z_w (scene units); particle, taps, inside None.
+    center mode: weight [C] cov (cov*F of the particle's centre with falloff on); particle
+    [C] int32; margin [M, 4], taps [M, 4] b_i and inside [M] bool per particle (a particle
+    outside the light's frustum is lit).
 
     Slab layout (pixel mode with `Layout.lit_sum == "slabs"`, see `slab_size`): index [S]
     the pixel of each slab, weight and margin [S, L, 4]: each pixel's fragments padded to a
@@ -99,8 +101,9 @@ def slab_size(pixel_counts) -> tuple[int, int]:
 
 
 def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
-               depth, fade_distance, mode):
-    """All patch fragments, flat: (index, cov, weight4, margin4, particle, outside)."""
+               depth, fade_distance, mode, target=None):
+    """All patch fragments, flat: (index, cov, weight4, margin4, particle, outside). With
+    the light's `target` (falloff on), pixel mode's weight4 and outside carry F(w)."""
     idx, cov, w4, m4, part, outside = [], [], [], [], [], []
     start = 0
     for bound, cap in buckets:
@@ -114,9 +117,10 @@ def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, 
         if mode == "pixel":
             t = shadow_taps(light_view, shadow_map, pt.world)
             ins = t.inside[..., None]
-            w4.append(jnp.where(ins, c[..., None] * t.weights, 0.0).reshape(-1, 4))
+            cl = c if target is None else c * falloff(pt.world, light_view.eye, target)
+            w4.append(jnp.where(ins, cl[..., None] * t.weights, 0.0).reshape(-1, 4))
             m4.append(jnp.where(ins, t.depths + bias - t.z[..., None], 0.0).reshape(-1, 4))
-            outside.append(jnp.where(t.inside, 0.0, c).reshape(-1))
+            outside.append(jnp.where(t.inside, 0.0, cl).reshape(-1))
         start += cap
     cat = lambda xs: jnp.concatenate(xs) if xs else None
     return cat(idx), cat(cov), cat(w4), cat(m4), cat(part), cat(outside)
@@ -148,14 +152,17 @@ def _to_slabs(index, weight, margin, hw: int, size: int, slabs: int) -> Fragment
 
 
 def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
-          fade_distance, mode, capacity, slab=None):
+          fade_distance, mode, capacity, slab=None, target=None):
     """-> (FragmentCache with `capacity` slots, lit_outside [H, W]: the coverage of pixel-mode
     fragments outside the light's frustum, whose lit is 1 whatever the softness).
 
-    slab: None (flat, sorted by pixel), or (L, S) for the slab layout (pixel mode only)."""
+    slab: None (flat, sorted by pixel), or (L, S) for the slab layout (pixel mode only).
+    target: the light's target [3] when falloff is on: F (`_falloff`) is multiplied into
+    the weights and lit_outside, at the fragment's w (pixel mode) or at its particle's
+    centre (center mode)."""
     idx, cov, w4, m4, part, outside = _fragments(
         view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
-        fade_distance, mode)
+        fade_distance, mode, target)
     hw = width * height
     lit_outside = jnp.zeros(hw, cov.dtype)
     if mode == "pixel":
@@ -172,7 +179,9 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
             cache = _to_slabs(*cache[:3], hw, *slab)
     else:
         t = shadow_taps(light_view, shadow_map, pos)
-        cache = FragmentCache(index, jnp.where(keep, cov[order], 0.0), t.depths + bias -
+        w = cov[order] if target is None else \
+            cov[order] * falloff(pos, light_view.eye, target)[part[order]]
+        cache = FragmentCache(index, jnp.where(keep, w, 0.0), t.depths + bias -
                               t.z[:, None], part[order], t.weights, t.inside)
     return cache, lit_outside.reshape(height, width)
 

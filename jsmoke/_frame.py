@@ -94,6 +94,8 @@ class RenderConfig:
     cached: bool = False  # the smoke's fragments are cached (see _fragcache, or _over)
     blend: str = "additive"  # additive (the thesis) | over (absorbing; see _over)
     over_capacity: int = 0   # blend = over with a shadow: fragment slots a frame (see _over)
+    falloff: str = "none"    # none (constant I_L, the thesis) | inverse_square (see _falloff)
+    light_target: tuple | None = None   # the light's target, when falloff is on
 
 
 def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> RenderConfig:
@@ -108,7 +110,9 @@ def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> Rende
         soft_fade_distance=sm.soft_fade_distance if sm else 1.0,
         has_mesh=mesh is not None, has_smoke=sm is not None,
         has_shadow=mesh is not None and bool(np.any(mesh.casts_shadow)), layout=layout,
-        blend=sm.blend if sm else "additive")
+        blend=sm.blend if sm else "additive", falloff=scene.light.falloff,
+        light_target=(None if scene.light.falloff == "none"
+                      else tuple(float(c) for c in scene.light.target)))
 
 
 class SmokeFrame(NamedTuple):
@@ -121,7 +125,9 @@ class SmokeFrame(NamedTuple):
     the smoke's colour needs and no parameter but density scales. cache, lit_outside: the
     fragment cache (see `_fragcache`), when `RenderConfig.cached`. over: the depth-sorted
     fragments of `blend = "over"` (`_over.OverCache`), when cached and the scene has a
-    shadow."""
+    shadow, or when falloff is on (see `_falloff`). falloff_sum [H, W]: with falloff on,
+    additive blending and no shadow caster, the sum over fragments of kappa f phi F (the
+    lit sum, lit being 1), else None."""
     pos: jax.Array
     radius: jax.Array
     fade: jax.Array
@@ -130,6 +136,7 @@ class SmokeFrame(NamedTuple):
     cache: tuple | None = None
     lit_outside: jax.Array | None = None
     over: tuple | None = None
+    falloff_sum: jax.Array | None = None
 
 
 class FrameData(NamedTuple):

@@ -2,14 +2,15 @@
 absorbs what lies behind it.
 
 A fragment f of optical depth tau_f = density * kappa f phi (the additive rung's alpha) has
-opacity alpha_f = 1 - exp(-tau_f) and colour c_f = rho_s (A_s + I_L lit_f). Billboards face
+opacity alpha_f = 1 - exp(-tau_f) and colour c_f = rho_s (A_s + g I_L lit_f) (g the lit
+gain, I_L times F with falloff on, MODEL.md 8.2-8.3). Billboards face
 the camera, so a particle has one view depth and sorting the particles by view depth orders
 every pixel's fragments. With P_f the sum of kappa f phi over the fragments in front of f at
 its pixel,
 
     T_f = exp(-density P_f),   T = exp(-density * sum_f kappa f phi)
     C   = sum_f T_f alpha_f c_f + T * C_mesh_or_background
-        = rho_s (A_s (1 - T) + I_L sum_f T_f alpha_f lit_f) + T * C_mesh_or_background
+        = rho_s (A_s (1 - T) + g I_L sum_f T_f alpha_f lit_f) + T * C_mesh_or_background
 
 (the ambient sum telescopes). Nothing in P_f, kappa f phi or the lit-side inputs (shadow
 taps, depth margins) depends on a fitted parameter, so `build` computes them once per frame
@@ -35,6 +36,7 @@ import numpy as np
 
 from . import _fragcache
 from ._camera import lead, to_view_space
+from ._falloff import falloff, target_of
 from ._shadow import SOFTNESS_FLOOR, shadow_taps, soft_step
 from ._splat import coverage, patches
 
@@ -52,7 +54,12 @@ class OverCache(NamedTuple):
     Slab layout (`Layout.lit_sum == "slabs"`, as `_fragcache`'s): index [S] the pixel of
     each slab, and every per-fragment field [S, L, ...]: a pixel's fragments, in order,
     padded to a multiple of L with cov 0, so that a slab's sum is a plain reduction and the
-    scatter gets one value a slab."""
+    scatter gets one value a slab.
+
+    falloff [C] (slabs: [S, L]): F of each fragment (`_falloff`; at w in pixel mode, at its
+    particle's centre in center mode) when `[light] falloff` is on, else None. Without a
+    shadow caster (a cache built for falloff alone) taps and margin are 0 and inside False:
+    lit = 1."""
     index: jax.Array
     cov: jax.Array
     front: jax.Array
@@ -60,6 +67,7 @@ class OverCache(NamedTuple):
     margin: jax.Array
     inside: jax.Array
     particle: jax.Array | None = None
+    falloff: jax.Array | None = None
 
 
 def depth_rank(view, pos, order):
@@ -88,10 +96,17 @@ def exclusive_run_sums(values, index):
     return jax.lax.associative_scan(op, (shifted, start))[0]
 
 
+def _no_taps(shape, dtype):
+    """(weights, margins [..., 4], inside [...]) of points no occluder can shade: lit = 1."""
+    zero = jnp.zeros(shape + (4,), dtype)
+    return zero, zero, jnp.zeros(shape, bool)
+
+
 def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
-               depth, fade_distance, mode):
-    """All patch fragments, flat: (index, cov, particle slot, taps4, margin4, inside)."""
-    idx, cov, part, b4, m4, ins = [], [], [], [], [], []
+               depth, fade_distance, mode, target=None):
+    """All patch fragments, flat: (index, cov, particle slot, taps4, margin4, inside, F)
+    (F None without a `target`; taps4, margin4, inside None in center mode)."""
+    idx, cov, part, b4, m4, ins, fall = [], [], [], [], [], [], []
     start = 0
     for bound, cap in buckets:
         sl = slice(start, start + cap)
@@ -101,22 +116,33 @@ def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, 
         cov.append(c.reshape(-1))
         part.append(jnp.broadcast_to(jnp.arange(start, start + cap, dtype=jnp.int32)
                                      [:, None, None], c.shape).reshape(-1))
-        if mode == "pixel":
+        if mode == "pixel" and shadow_map is None:
+            b, m, i = _no_taps(c.shape, c.dtype)
+            b4.append(b.reshape(-1, 4))
+            m4.append(m.reshape(-1, 4))
+            ins.append(i.reshape(-1))
+        elif mode == "pixel":
             t = shadow_taps(light_view, shadow_map, pt.world)
             b4.append(t.weights.reshape(-1, 4))
             m4.append((t.depths + bias - t.z[..., None]).reshape(-1, 4))
             ins.append(t.inside.reshape(-1))
+        if mode == "pixel" and target is not None:
+            fall.append(falloff(pt.world, light_view.eye, target).reshape(-1))
         start += cap
     cat = lambda xs: jnp.concatenate(xs) if xs else None
-    return cat(idx), cat(cov), cat(part), cat(b4), cat(m4), cat(ins)
+    if mode == "center" and target is not None:
+        fall = [falloff(pos, light_view.eye, target)[cat(part)]]
+    return cat(idx), cat(cov), cat(part), cat(b4), cat(m4), cat(ins), cat(fall)
 
 
 def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, order,
-          depth, fade_distance, mode, capacity) -> OverCache:
-    """The depth-sorted fragments of one frame (see OverCache), `capacity` slots."""
-    idx, cov, part, b4, m4, ins = _fragments(view, light_view, shadow_map, bias, width,
-                                             height, buckets, pos, radius, fade, depth,
-                                             fade_distance, mode)
+          depth, fade_distance, mode, capacity, target=None) -> OverCache:
+    """The depth-sorted fragments of one frame (see OverCache), `capacity` slots. shadow_map
+    None: nothing casts a shadow (lit = 1); target: the light's target [3] when falloff is
+    on."""
+    idx, cov, part, b4, m4, ins, fall = _fragments(view, light_view, shadow_map, bias, width,
+                                                   height, buckets, pos, radius, fade, depth,
+                                                   fade_distance, mode, target)
     hw = width * height
     rank = depth_rank(view, pos, order)
     live = cov > 0
@@ -125,12 +151,17 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
     index = jnp.where(keep, idx[perm], hw)
     c = jnp.where(keep, cov[perm], 0.0)
     front = exclusive_run_sums(c, index)
+    f = None if fall is None else jnp.where(keep, fall[perm], 0.0)
     if mode == "pixel":
         return OverCache(index, c, front, jnp.where(keep[:, None], b4[perm], 0.0),
-                         jnp.where(keep[:, None], m4[perm], 0.0), keep & ins[perm])
-    t = shadow_taps(light_view, shadow_map, pos)
-    return OverCache(index, c, front, t.weights, t.depths + bias - t.z[:, None], t.inside,
-                     part[perm])
+                         jnp.where(keep[:, None], m4[perm], 0.0), keep & ins[perm],
+                         falloff=f)
+    if shadow_map is None:
+        taps, margin, inside = _no_taps(pos.shape[:1], pos.dtype)
+    else:
+        t = shadow_taps(light_view, shadow_map, pos)
+        taps, margin, inside = t.weights, t.depths + bias - t.z[:, None], t.inside
+    return OverCache(index, c, front, taps, margin, inside, part[perm], f)
 
 
 def to_slabs(cache: OverCache, hw: int, size: int, slabs: int) -> OverCache:
@@ -148,16 +179,17 @@ def to_slabs(cache: OverCache, hw: int, size: int, slabs: int) -> OverCache:
     put = lambda a: jnp.zeros((slabs * size,) + a.shape[1:], a.dtype).at[dest].set(
         a, mode="drop").reshape((slabs, size) + a.shape[1:])
     pixel = jnp.full(slabs, hw, jnp.int32).at[dest // size].set(index, mode="drop")
+    f = None if cache.falloff is None else put(cache.falloff)
     if cache.particle is None:      # pixel mode: the taps are the fragments'
         return OverCache(pixel, put(cache.cov), put(cache.front), put(cache.taps),
-                         put(cache.margin), put(cache.inside))
+                         put(cache.margin), put(cache.inside), falloff=f)
     return cache._replace(index=pixel, cov=put(cache.cov), front=put(cache.front),
-                          particle=put(cache.particle))
+                          particle=put(cache.particle), falloff=f)
 
 
-def build_slabs(*args, capacity, slab=None) -> OverCache:
+def build_slabs(*args, capacity, slab=None, target=None) -> OverCache:
     """`build`, then the slab layout when `slab` = (L, S) is given."""
-    cache = build(*args, capacity=capacity)
+    cache = build(*args, capacity=capacity, target=target)
     width, height = args[4], args[5]
     return cache if slab is None else to_slabs(cache, width * height, *slab)
 
@@ -166,60 +198,75 @@ build_jit = jax.jit(build_slabs, static_argnums=(4, 5, 6, 13),
                     static_argnames=("capacity", "slab"))
 
 
-def bytes_per_fragment(mode: str) -> int:
-    # index, cov, front; pixel mode: 4 taps, 4 margins, inside; center mode: the particle
-    return 12 + (33 if mode == "pixel" else 4)
+def bytes_per_fragment(mode: str, falloff: bool = False) -> int:
+    # index, cov, front; pixel mode: 4 taps, 4 margins, inside; center mode: the particle;
+    # with falloff, F
+    return 12 + (33 if mode == "pixel" else 4) + (4 if falloff else 0)
 
 
-def slab_bytes(mode: str, size: int, slabs: int) -> int:
+def slab_bytes(mode: str, size: int, slabs: int, falloff: bool = False) -> int:
     """A slab-layout cache: a slot holds a fragment less its index; a slab its pixel."""
-    return slabs * ((bytes_per_fragment(mode) - 4) * size + 4)
+    return slabs * ((bytes_per_fragment(mode, falloff) - 4) * size + 4)
 
 
 def build_args(fr, cfg) -> tuple:
     """The arguments of `build` for one prepared item (a FrameData)."""
     sm = fr.smoke
     return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
-            cfg.buckets, sm.pos, sm.radius, sm.fade, sm.order, fr.mesh.depth,
+            cfg.buckets, sm.pos, sm.radius, sm.fade, sm.order, _scene_depth(fr, cfg),
             cfg.soft_fade_distance, cfg.shadow_mode)
+
+
+def _scene_depth(fr, cfg):
+    """The opaque scene's view depth [H, W]: the mesh's, or the camera's far without one."""
+    if fr.mesh is not None:
+        return fr.mesh.depth
+    return jnp.full((cfg.height, cfg.width), fr.view.far, fr.smoke.pos.dtype)
 
 
 def _count_args(fr, cfg) -> tuple:
     sm = fr.smoke
     return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
-            cfg.buckets, sm.pos, sm.radius, sm.fade, fr.mesh.depth, cfg.soft_fade_distance,
-            "center")
+            cfg.buckets, sm.pos, sm.radius, sm.fade, _scene_depth(fr, cfg),
+            cfg.soft_fade_distance, "center")
+
+
+def needs_fragments(cfg) -> bool:
+    """Whether the over rung's lit sum needs the fragments: a shadow caster (lit varies) or
+    falloff (F varies); else it is 1 - T, a function of the coverage image."""
+    return cfg.has_smoke and (cfg.has_shadow or cfg.falloff != "none")
 
 
 def with_over_fragments(items: list, cfg, budget_mb):
-    """prepare's stage for blend = over: with a shadow caster, the fragment capacity (into
-    cfg.over_capacity) and, when it fits the budget (MB or "auto", as the additive cache),
-    each item's OverCache (cfg.cached). Returns (items, cfg)."""
+    """prepare's stage for blend = over: with a shadow caster or falloff (`needs_fragments`),
+    the fragment capacity (into cfg.over_capacity) and, when it fits the budget (MB or
+    "auto", as the additive cache), each item's OverCache (cfg.cached). Returns (items,
+    cfg)."""
     from dataclasses import replace
 
-    if not (cfg.has_shadow and cfg.has_smoke):
+    if not needs_fragments(cfg):
         return items, cfg
     # the live count does not depend on the shadow mode; "center" skips the taps
     per_pixel = [np.asarray(_fragcache.count_jit(*_count_args(fr, cfg))) for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
     cfg = replace(cfg, over_capacity=capacity)
     slab = None
-    nbytes = capacity * bytes_per_fragment(cfg.shadow_mode)
+    target = target_of(cfg)
+    nbytes = capacity * bytes_per_fragment(cfg.shadow_mode, target is not None)
     if cfg.layout.lit_sum == "slabs":
         slab = _fragcache.slab_size(per_pixel)   # (L, S)
-        nbytes = slab_bytes(cfg.shadow_mode, *slab)
+        nbytes = slab_bytes(cfg.shadow_mode, *slab, falloff=target is not None)
     if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
         return items, cfg
-    out = [fr._replace(smoke=fr.smoke._replace(over=build_jit(*build_args(fr, cfg),
-                                                               capacity=capacity, slab=slab)))
-           for fr in items]
+    out = [fr._replace(smoke=fr.smoke._replace(over=build_jit(
+        *build_args(fr, cfg), capacity=capacity, slab=slab, target=target))) for fr in items]
     return out, replace(cfg, cached=True)
 
 
 # --- what a solver step evaluates ------------------------------------------------------------
 
 def _lit(cache: OverCache, softness):
-    """Per fragment lit_f and d lit_f / d softness, [C] each."""
+    """Per fragment lit_f (times F with falloff on) and its derivative in softness, [C]."""
     s = jnp.maximum(softness, SOFTNESS_FLOOR)
     sig = soft_step(cache.margin, softness)
     # d sigma(m / s) / ds = -sigma (1 - sigma) m / s^2; 0 below the floor, where s is clamped
@@ -228,6 +275,8 @@ def _lit(cache: OverCache, softness):
     dlit = jnp.where(cache.inside, jnp.sum(cache.taps * dsig, -1), 0.0)
     if cache.particle is not None:
         lit, dlit = lit[cache.particle], dlit[cache.particle]
+    if cache.falloff is not None:     # I_L F: the lit term's irradiance at the fragment
+        lit, dlit = lit * cache.falloff, dlit * cache.falloff
     return lit, dlit
 
 
@@ -287,20 +336,21 @@ def transmittance(params, frame):
 
 def smoke_layer(params, frame, cfg):
     """The smoke alone over a black background, sum_f T_f alpha_f c_f, [H, W, 3] linear RGB:
-    rho_s (A_s (1 - T) + I_L sum_f T_f alpha_f lit_f)."""
+    rho_s (A_s (1 - T) + g I_L sum_f T_f alpha_f F_f lit_f) (F = 1 without falloff)."""
     sm = frame.smoke
     opacity = -jnp.expm1(-params.density * sm.coverage_sum)        # 1 - T
-    if cfg.has_shadow:
+    if needs_fragments(cfg):
         cache = sm.over
         if cache is None:       # over the budget: sorted here, every call (same values)
-            cache = build(*build_args(frame, cfg), capacity=cfg.over_capacity)
+            cache = build(*build_args(frame, cfg), capacity=cfg.over_capacity,
+                          target=target_of(cfg))
         lit = lit_sum(cache, params.density, params.softness, cfg.width, cfg.height,
                       cfg.layout)
     else:
-        lit = opacity           # nothing casts a shadow: lit = 1
+        lit = opacity           # nothing casts a shadow, no falloff: lit = 1
     albedo = jnp.asarray(cfg.smoke_albedo, opacity.dtype)
     light = params.smoke_ambient * opacity[..., None] \
-        + lead(frame.light_intensity, 3) * lit[..., None]
+        + lead(params.lit_gain * frame.light_intensity, 3) * lit[..., None]
     return lead(albedo, 3) * light
 
 

@@ -14,7 +14,13 @@ if TYPE_CHECKING:
     import jax
 
 #: In the order of `Params`' fields (and of the fit's scale vector).
-PARAM_NAMES = ("density", "softness", "smoke_ambient", "scao_ambient", "scao_gain", "scao_ridge")
+#: `lit_gain` came last, so the earlier names keep their indices.
+PARAM_NAMES = ("density", "softness", "smoke_ambient", "scao_ambient", "scao_gain", "scao_ridge",
+               "lit_gain")
+
+#: Parameters that `Params.make` may be given without: their value on the thesis's rung,
+#: where they change nothing (a lit gain of 1: c = rho_s (A_s + I_L lit)).
+THESIS_VALUES = {"lit_gain": 1.0}
 
 
 class ParamError(ValueError):
@@ -77,19 +83,23 @@ class Params(NamedTuple):
 
     density: particle opacity (per unit of kernel x fade x soft-particle coverage);
     softness: width of the external shadow's soft weight (scene units, > 0); smoke_ambient:
-    A_s; scao_ambient: k_a; scao_gain: k_c (concavity); scao_ridge: k_r."""
+    A_s; scao_ambient: k_a; scao_gain: k_c (concavity); scao_ridge: k_r; lit_gain: g, the
+    lit term's gain, c = rho_s (A_s + g I_L lit) (MODEL.md 8.3; 1 on the thesis's rung)."""
     density: jax.Array
     softness: jax.Array
     smoke_ambient: jax.Array
     scao_ambient: jax.Array
     scao_gain: jax.Array
     scao_ridge: jax.Array
+    lit_gain: jax.Array
 
     @classmethod
     def make(cls, dtype=None, **values) -> Params:
-        """All six, by name, checked by `check_params` (ParamError); float32 by default."""
+        """All of PARAM_NAMES by name, checked by `check_params` (ParamError); those of
+        THESIS_VALUES may be left out (their thesis value). float32 by default."""
         import jax.numpy as jnp
 
+        values = {**THESIS_VALUES, **values}
         missing = [k for k in PARAM_NAMES if k not in values]
         if missing:
             raise ParamError(f"missing parameter(s): {', '.join(missing)}")

@@ -18,6 +18,7 @@ import numpy as np
 from . import _cache, _fragcache, _over
 from . import _particles as particles
 from ._buckets import assign_buckets, bucketed
+from ._falloff import falloff_sum_jit, target_of
 from ._frame import (
     FrameData,
     Layout,
@@ -133,10 +134,12 @@ def _mesh_arrays(mesh: SceneMesh) -> dict:
 
 def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_views, maps,
                 pairs) -> list[FrameData]:
-    """One FrameData per (frame, view): the mesh layer and the smoke's coverage."""
+    """One FrameData per (frame, view): the mesh layer and the smoke's coverage (and, with
+    falloff on, additive blending and no shadow caster, the lit sum `falloff_sum`)."""
     r = scene.render
     marr = _mesh_arrays(mesh) if mesh is not None else None
     intensity = jnp.asarray(scene.light.intensity, jnp.float32)
+    target = target_of(cfg)
     items = []
     for k, (f, v) in enumerate(pairs):
         cv = cams[v]
@@ -144,7 +147,8 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
         if mesh is not None:
             layer = _mesh_layer_jit(cv, r.width, r.height, gbuf[v], marr,
                                     jnp.asarray(light_pos[f], jnp.float32), intensity,
-                                    light_views[f], maps[f], cfg.bias, cfg.background)
+                                    light_views[f], maps[f], cfg.bias, cfg.background,
+                                    target)
         sm = None
         if smoke is not None:
             pos, rad, fade, order = bucketed(*(a[f] for a in smoke), classes[k], cfg.buckets,
@@ -153,7 +157,12 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
                 jnp.full((r.height, r.width), cv.far, jnp.float32)
             cov = splat_sum_jit(cv, r.width, r.height, cfg.buckets, pos, rad, fade, depth,
                                 cfg.soft_fade_distance)
-            sm = SmokeFrame(pos, rad, fade, order, cov)
+            lit = None
+            if target is not None and cfg.blend == "additive" and not cfg.has_shadow:
+                lit = falloff_sum_jit(cv, light_views[f], target, r.width, r.height,
+                                      cfg.buckets, pos, rad, fade, depth,
+                                      cfg.soft_fade_distance, cfg.shadow_mode)
+            sm = SmokeFrame(pos, rad, fade, order, cov, falloff_sum=lit)
         items.append(FrameData(cv, light_views[f], intensity, layer, maps[f], sm))
     return items
 
@@ -182,7 +191,8 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
         return items, cfg
     out = []
     for fr in items:
-        cache, lit_outside = _fragcache.build_jit(*args(fr), capacity=capacity, slab=slab)
+        cache, lit_outside = _fragcache.build_jit(*args(fr), capacity=capacity, slab=slab,
+                                                  target=target_of(cfg))
         out.append(fr._replace(smoke=fr.smoke._replace(cache=cache, lit_outside=lit_outside)))
     return out, replace(cfg, cached=True)
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from . import _fragcache, _over
 from ._camera import lead
+from ._falloff import falloff, target_of
 from ._frame import FrameData, Prepared, RenderConfig
 from ._params import Params, check_params
 from ._shading import mesh_color
@@ -22,8 +23,9 @@ from ._types import Image
 
 def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     """Sum over particles and fragments of alpha * c (alpha-additive), [H, W, 3] linear RGB:
-    density * rho_s * (A_s * sum(kappa f phi) + I_L * sum(kappa f phi lit)); for blend =
-    over, the smoke over black (`_over.smoke_layer`)."""
+    density * rho_s * (A_s * sum(kappa f phi) + g * I_L * sum(kappa f phi F lit)), g the lit
+    gain and F the light's falloff (1 when off); for blend = over, the smoke over black
+    (`_over.smoke_layer`)."""
     if cfg.blend == "over":
         return _over.smoke_layer(params, frame, cfg)
     sm = frame.smoke
@@ -33,18 +35,27 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
                                      cfg.height, cfg.layout)
     elif cfg.has_shadow:
         taps = lambda x: shadow_taps(frame.light_view, frame.shadow_map, x)
+        target, eye = target_of(cfg), frame.light_view.eye
         if cfg.shadow_mode == "pixel":
-            weight = lambda pt, sl: soft_lit(taps(pt.world), cfg.bias, params.softness)
+            if target is None:
+                weight = lambda pt, sl: soft_lit(taps(pt.world), cfg.bias, params.softness)
+            else:
+                weight = lambda pt, sl: soft_lit(taps(pt.world), cfg.bias, params.softness) \
+                    * falloff(pt.world, eye, target)
         else:  # one lookup per particle, at its centre
             lit_c = soft_lit(taps(sm.pos), cfg.bias, params.softness)
+            if target is not None:
+                lit_c = lit_c * falloff(sm.pos, eye, target)
             weight = lambda pt, sl: lit_c[sl][:, None, None]
         lit_sum = splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
                             sm.fade, frame.mesh.depth, cfg.soft_fade_distance, weight)
+    elif sm.falloff_sum is not None:
+        lit_sum = sm.falloff_sum  # lit = 1, F from prepare
     else:
         lit_sum = cov_sum  # nothing casts a shadow: lit = 1 everywhere
     albedo = jnp.asarray(cfg.smoke_albedo, cov_sum.dtype)
     light = params.smoke_ambient * cov_sum[..., None] \
-        + lead(frame.light_intensity, 3) * lit_sum[..., None]
+        + lead(params.lit_gain * frame.light_intensity, 3) * lit_sum[..., None]
     return params.density * lead(albedo, 3) * light
 
 

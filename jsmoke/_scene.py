@@ -31,6 +31,7 @@ except ModuleNotFoundError:   # a source checkout put on sys.path without instal
 DEFAULT_SCENE = DATA_DIR / "scenes" / "default.toml"
 
 PRIMITIVES = ("box", "sphere", "plane", "capsule", "cylinder", "torus")
+FALLOFFS = ("none", "inverse_square")
 
 
 class SceneError(ValueError):
@@ -135,6 +136,7 @@ class LightSettings:
     shadow_map_size: int = 256
     bias: float = 0.08   # scene units; smaller biases leave acne on slanted floors (README)
     orbit: Orbit | None = None
+    falloff: str = "none"   # none (the thesis: constant I_L) | inverse_square (MODEL.md 8.2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -320,6 +322,7 @@ class ParamSettings:
     scao_ambient: float = 0.3
     scao_gain: float = 2.0
     scao_ridge: float = 0.5
+    lit_gain: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -401,7 +404,7 @@ _KINDS: dict[type, dict[str, Any]] = {
     LightSettings: dict(
         position=V3(), target=V3(), up=V3(), intensity=V3(nonneg=True), fov_deg=F(positive=True),
         near=F(positive=True), far=F(positive=True), shadow_map_size=Int(positive=True),
-        bias=F(nonneg=True), orbit=None),
+        bias=F(nonneg=True), orbit=None, falloff=S(*FALLOFFS)),
     MeshSettings: dict(
         # vertices, faces, trimesh: checked together in _section (they become `arrays`)
         path=S(), primitive=S(*PRIMITIVES), vertices=None, faces=None, trimesh=None,

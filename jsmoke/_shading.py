@@ -14,6 +14,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from ._camera import View, lead, pixel_rays
+from ._falloff import falloff
 from ._scao import ambient_occlusion
 from ._shadow import hard_lit, shadow_taps
 from ._types import DepthImage, Image
@@ -40,12 +41,14 @@ def safe_normalize(v, eps=1e-12):
 
 
 def mesh_layer(view: View, width: int, height: int, frags, mesh, light_pos, light_intensity,
-               light_view: View | None, shadow_map, bias, background) -> MeshLayer:
+               light_view: View | None, shadow_map, bias, background,
+               falloff_target=None) -> MeshLayer:
     """Shade the camera G-buffer `frags` (face [H,W], bary [H,W,3], depth [H,W]).
 
     mesh: a dict of jnp arrays with the SceneMesh fields triangles, normals, albedo,
     specular, shininess, rim, scao_x (one row per face). shadow_map None means no occluder
-    casts a shadow (s = 1)."""
+    casts a shadow (s = 1). falloff_target: the light's target [3] when `[light] falloff`
+    is on (I_L becomes I_L F(x) at the mesh point x, `_falloff`), None for constant I_L."""
     hit = frags.face >= 0
     f = jnp.where(hit, frags.face, 0)
     b = frags.bary[..., :, None]                                      # [H, W, 3, 1]
@@ -64,7 +67,8 @@ def mesh_layer(view: View, width: int, height: int, frags, mesh, light_pos, ligh
     spec = mesh["specular"][f] * jnp.power(ndh, mesh["shininess"][f])
     rim = mesh["rim"][f] * jnp.power(jnp.clip(0.7 - jnp.sum(n * V, -1), 0.0, 1.0), 4)[..., None]
     li = lead(light_intensity, 3)                                     # [1, 1, 3]
-    direct = (rho * ndl[..., None] + spec[..., None]) * (li * s[..., None]) + rim
+    lit = s if falloff_target is None else s * falloff(x, light_pos, falloff_target)
+    direct = (rho * ndl[..., None] + spec[..., None]) * (li * lit[..., None]) + rim
     m = hit[..., None]
     bg = jnp.broadcast_to(jnp.asarray(background, x.dtype), direct.shape)
     return MeshLayer(

@@ -93,17 +93,9 @@ def parse_init(items: list) -> dict:
 
 
 def default_names(cfg) -> tuple:
-    """The parameters of the passes a scene builds (MODEL.md 5: model no more than the scene
-    needs); whether the images constrain them is the Jacobian's to say."""
-    names = []
-    if cfg.has_smoke:
-        names.append("density")
-        if cfg.has_shadow:
-            names.append("softness")
-        names.append("smoke_ambient")
-    if cfg.has_mesh:
-        names += ["scao_ambient", "scao_gain", "scao_ridge"]
-    return tuple(names)
+    """`jsmoke._fit.default_names` (kept here for the callers that import it from here)."""
+    from .._fit import default_names as names
+    return names(cfg)
 
 
 def start_values(scene, names, init: dict) -> dict:

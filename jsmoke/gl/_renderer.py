@@ -8,7 +8,8 @@
 3. mesh pass: GL_TRIANGLES_ADJACENCY with SCAO's curvature in the geometry shader,
    Blinn-Phong + PCF + rim + ambient k_a ao(x), colour and view depth as MRT;
 4. particle pass: points expanded to billboards in a geometry shader, soft particles,
-   external shadow, SRC_ALPHA/ONE blending into the mesh colour and into a zero layer
+   external shadow, light falloff and lit gain, SRC_ALPHA/ONE blending into the mesh colour
+   and into a zero layer
    (`[smoke] blend = "over"`: sorted back to front on the host, premultiplied, ONE /
    ONE_MINUS_SRC_ALPHA, the zero layer's alpha keeping the transmittance).
 
@@ -163,6 +164,13 @@ def back_to_front(cam: View, positions: np.ndarray) -> np.ndarray:
     z = (np.asarray(positions, np.float64) - np.asarray(cam.eye, np.float64)) \
         @ np.asarray(cam.forward, np.float64)
     return np.lexsort((np.arange(len(z)), z))[::-1].astype(np.int32)
+
+
+def falloff_d2(light: View, target) -> float:
+    """|target - p_L|^2 of falloff.glsl, formed in float32 from the light's float32 eye as
+    the JAX path forms it."""
+    d0 = f32(target) - f32(light.eye)
+    return float(np.sum(d0 * d0, dtype=np.float32))
 
 
 def _read_r(tex, w: int, h: int) -> np.ndarray:
@@ -362,6 +370,7 @@ class GLRenderer:
         w, h = r.width, r.height
         intensity = f32(scene.light.intensity)
         background = tuple(float(c) for c in f32(r.background))
+        falloff = scene.light.falloff != "none"
 
         kk = nframes * len(views)
         over = smoke is not None and smoke.blend == "over"
@@ -393,6 +402,7 @@ class GLRenderer:
                 if smoke is not None:
                     sim = ParticleSim(ctx, pool, self._step, self._splat, smoke, r, nframes)
                     lit_mode = (1 if r.shadow_mode == "pixel" else 2) if has_shadow else 0
+                    falloff_mode = 0 if not falloff else (1 if r.shadow_mode == "pixel" else 2)
                     set_uniforms(
                         self._splat, u_life_steps=sim.life_steps, u_dt=float(np.float32(r.dt)),
                         u_radius0=smoke.radius, u_growth=smoke.growth, u_fade_in=smoke.fade_in,
@@ -400,8 +410,10 @@ class GLRenderer:
                         u_fade_distance=smoke.soft_fade_distance, u_density=pv["density"],
                         u_smoke_ambient=pv["smoke_ambient"], u_smoke_albedo=f32(smoke.albedo),
                         u_light_intensity=intensity, u_softness=pv["softness"],
-                        u_lit_mode=lit_mode)
+                        u_lit_mode=lit_mode, u_falloff_mode=falloff_mode,
+                        u_lit_gain=pv["lit_gain"])
                 set_uniforms(self._mesh, u_light_intensity=intensity, u_has_shadow=has_shadow,
+                             u_falloff=falloff,
                              u_scao_ambient=pv["scao_ambient"], u_scao_gain=pv["scao_gain"],
                              u_scao_ridge=pv["scao_ridge"])
 
@@ -415,6 +427,8 @@ class GLRenderer:
                         out.particles[f] = sim.positions()
 
                 lu = light_uniforms(lviews[f], size, scene.light.bias)
+                if falloff:
+                    lu["u_falloff_d2"] = falloff_d2(lviews[f], scene.light.target)
                 set_uniforms(self._mesh, u_light_pos=f32(lpos[f]), **lu)
                 set_uniforms(self._splat, **lu)
                 if has_shadow and (f == 0 or not still):

@@ -4,6 +4,7 @@
 // MRT: linear RGB to attachment 0, view depth to attachment 1.
 
 #include "shadow_taps.glsl"
+#include "falloff.glsl"
 
 in vec3 g_world;
 in vec3 g_normal;
@@ -20,6 +21,7 @@ uniform float u_specular;
 uniform float u_shininess;
 uniform vec3 u_rim;
 uniform int u_has_shadow;
+uniform int u_falloff;          // [light] falloff = inverse_square: I_L F(x) at the mesh point
 uniform float u_bias;
 uniform float u_scao_ambient;   // k_a
 uniform float u_scao_gain;      // k_c
@@ -45,7 +47,8 @@ void main() {
     float spec = u_specular * pow(ndh, u_shininess);
     float rv = clamp(0.7 - dot(n, V), 0.0, 1.0);
     float rv2 = rv * rv;   // x^4 as jnp's integer_pow forms it: (x^2)^2
-    vec3 direct = (u_albedo * ndl + spec) * (u_light_intensity * s) + u_rim * (rv2 * rv2);
+    float lit = u_falloff != 0 ? s * falloff(g_world, u_light_pos) : s;
+    vec3 direct = (u_albedo * ndl + spec) * (u_light_intensity * lit) + u_rim * (rv2 * rv2);
     float x = g_scao_x;
     float ao = (1.0 + u_scao_ridge * max(x, 0.0)) / (1.0 + u_scao_gain * max(-x, 0.0));
     o_color = vec4(direct + u_albedo * (u_scao_ambient * ao), 1.0);

@@ -10,6 +10,7 @@ in vec3 v_pos[];
 in float v_radius[];
 in float v_fade[];
 in float v_lit[];
+in float v_falloff[];
 
 uniform mat4 u_clip;
 uniform vec3 u_eye;
@@ -24,6 +25,7 @@ out vec3 g_world;               // the fragment's world point w on the billboard
 flat out float g_depth;         // z_f
 flat out float g_fade;
 flat out float g_lit;
+flat out float g_falloff;       // F at the centre (center mode), else 1
 
 void main() {
     vec3 p = v_pos[0];
@@ -40,6 +42,7 @@ void main() {
         g_depth = z;
         g_fade = v_fade[0];
         g_lit = v_lit[0];
+        g_falloff = v_falloff[0];
         gl_Position = u_clip * vec4(w, 1.0);
         EmitVertex();
     }

@@ -1,9 +1,10 @@
 #version 330 core
 // Particle pass, per particle: age from the integer counter, billboard radius and life
-// fade (MODEL.md 2), and in center mode the external shadow at the particle's centre,
-// computed once for all its fragments.
+// fade (MODEL.md 2), and in center mode the external shadow and the light's falloff at the
+// particle's centre, computed once for all its fragments.
 
 #include "shadow_taps.glsl"
+#include "falloff.glsl"
 
 in vec3 in_pos;
 in int in_phase;
@@ -19,11 +20,13 @@ uniform float u_lifetime;
 uniform int u_lit_mode;         // 0: nothing casts a shadow (lit = 1); 1: pixel; 2: center
 uniform float u_bias;
 uniform float u_softness;
+uniform int u_falloff_mode;     // 0: off (F = 1); 1: F at the fragment's w; 2: at the centre
 
 out vec3 v_pos;
 out float v_radius;
 out float v_fade;
 out float v_lit;
+out float v_falloff;
 
 void main() {
     float a = float((in_phase + u_step) % u_life_steps) * u_dt;
@@ -31,4 +34,5 @@ void main() {
     v_radius = u_radius0 + u_growth * a;
     v_fade = clamp(a / u_fade_in, 0.0, 1.0) * clamp((u_lifetime - a) / u_fade_out, 0.0, 1.0);
     v_lit = u_lit_mode == 2 ? soft_lit(shadow_taps(in_pos), u_bias, u_softness) : 1.0;
+    v_falloff = u_falloff_mode == 2 ? falloff(in_pos, u_light_eye) : 1.0;
 }
