@@ -29,7 +29,10 @@ JAX_RTOL = 1e-3
 GL_RTOL = 1e-2
 MAX_STEPS = 50
 # Every parameter starts 50% off the truth, alternately high and low, and the other way.
-STARTS = ((1.5, 0.5, 1.5, 0.5, 1.5, 0.5), (0.5, 1.5, 0.5, 1.5, 0.5, 1.5))
+STARTS = ((1.5, 0.5, 1.5, 0.5, 1.5, 0.5, 1.5), (0.5, 1.5, 0.5, 1.5, 0.5, 1.5, 0.5))
+# The parameters these (additive) scenes fit: all but the lit gain, which the additive rung
+# cannot tell from density (density * A_s and density * g are what its images fix).
+FITTED = tuple(n for n in PARAM_NAMES if n != "lit_gain")
 
 # The default scene at test size. 96 px, not 48: at 48 x 48 two silhouette pixels (of 2304;
 # rows 33, columns 6 and 38: figure vs floor, torus vs floor) are covered by different
@@ -105,7 +108,7 @@ def smoke_only_case():
     return Case(SCENES / "fit_smoke_only.toml")
 
 
-def assert_recovered(res, rtol, names=PARAM_NAMES):
+def assert_recovered(res, rtol, names=FITTED):
     assert res.converged, res.failure
     assert res.num_steps <= MAX_STEPS
     err = res.relative_error
@@ -115,8 +118,8 @@ def assert_recovered(res, rtol, names=PARAM_NAMES):
 
 
 def fit_from(case, targets, factors, **kw):
-    init = perturbed(case.truth, PARAM_NAMES, factors)
-    return fit(case.prepared, targets, PARAM_NAMES, init, case.truth, max_steps=MAX_STEPS, **kw)
+    init = perturbed(case.truth, FITTED, factors)
+    return fit(case.prepared, targets, FITTED, init, case.truth, max_steps=MAX_STEPS, **kw)
 
 
 # --- recovery --------------------------------------------------------------------------------
@@ -138,7 +141,7 @@ def test_saturated_soft_weight_leaves_softness_unidentifiable():
     assert res.auto_frozen == ("softness",)
     assert "softness" in res.first_pass["unidentifiable"]
     assert res.identifiability["auto_frozen"] == ["softness"]
-    assert_recovered(res, JAX_RTOL, [n for n in PARAM_NAMES if n != "softness"])
+    assert_recovered(res, JAX_RTOL, [n for n in FITTED if n != "softness"])
 
 
 @pytest.mark.parametrize("case", ["softness_case", "orbit_case", "two_views_case"])
@@ -208,7 +211,7 @@ def test_auto_freeze_refits_with_unidentifiable_frozen(smoke_only_case):
     assert abs(res.params_fit["density"] / want - 1.0) < JAX_RTOL
     rep = res.to_report()
     assert rep["auto_frozen"] == list(res.auto_frozen)
-    assert rep["first_pass"]["fitted"] == list(PARAM_NAMES)
+    assert rep["first_pass"]["fitted"] == list(FITTED)
     # the refit started where the first pass ended, not at the user's start
     assert res.trajectory[0]["density"] == pytest.approx(
         res.first_pass["params_fit"]["density"], rel=1e-6)
@@ -246,13 +249,13 @@ def test_new_target_and_start_do_not_recompile(softness_case):
     before = dict(TRACE_COUNT)
     other = dict(c.truth, density=0.07, softness=0.1, scao_gain=2.0)
     targets = render_params(c.prepared, other)
-    init = perturbed(other, PARAM_NAMES, STARTS[1])
-    res = fit(c.prepared, targets, PARAM_NAMES, init, other, max_steps=MAX_STEPS)
+    init = perturbed(other, FITTED, STARTS[1])
+    res = fit(c.prepared, targets, FITTED, init, other, max_steps=MAX_STEPS)
     assert TRACE_COUNT == before
     assert res.seconds_compile == 0.0
     assert_recovered(res, JAX_RTOL)
     # max_steps is traced too: a short fit reuses the same executable
-    fit(c.prepared, targets, PARAM_NAMES, init, other, max_steps=3)
+    fit(c.prepared, targets, FITTED, init, other, max_steps=3)
     assert TRACE_COUNT == before
 
 
@@ -261,7 +264,7 @@ def test_new_target_and_start_do_not_recompile(softness_case):
 def test_max_steps_failure_says_how(softness_case):
     c = softness_case
     steps = []
-    res = fit(c.prepared, c.jax_targets, PARAM_NAMES, perturbed(c.truth, PARAM_NAMES, STARTS[0]),
+    res = fit(c.prepared, c.jax_targets, FITTED, perturbed(c.truth, FITTED, STARTS[0]),
               c.truth, max_steps=2, progress=lambda k, loss, du: steps.append((k, loss, du)))
     assert not res.converged
     assert res.result == "nonlinear_max_steps_reached"
@@ -274,7 +277,7 @@ def test_max_steps_failure_says_how(softness_case):
 def test_non_finite_start_fails_as_non_finite(softness_case):
     c = softness_case
     init = dict(c.truth, density=1e30)   # the loss overflows float32
-    res = fit(c.prepared, c.jax_targets, PARAM_NAMES, init, c.truth, max_steps=MAX_STEPS)
+    res = fit(c.prepared, c.jax_targets, FITTED, init, c.truth, max_steps=MAX_STEPS)
     assert not res.converged
     assert res.result == "nonfinite"
     assert "non-finite" in res.failure
@@ -408,11 +411,11 @@ def test_clipped_model_recovers_a_clipped_target(softness_case):
     img = render_params(c.prepared, brighter)
     assert (img > 1.0).mean() > 0.005          # the test needs clipped pixels
     clipped = np.clip(img, 0.0, 1.0)
-    init = perturbed(brighter, PARAM_NAMES, STARTS[0])
-    res = fit(c.prepared, clipped, PARAM_NAMES, init, brighter, max_steps=MAX_STEPS,
+    init = perturbed(brighter, FITTED, STARTS[0])
+    res = fit(c.prepared, clipped, FITTED, init, brighter, max_steps=MAX_STEPS,
               clip_model=True)
     assert_recovered(res, JAX_RTOL)
-    plain = fit(c.prepared, clipped, PARAM_NAMES, init, brighter, max_steps=MAX_STEPS)
+    plain = fit(c.prepared, clipped, FITTED, init, brighter, max_steps=MAX_STEPS)
     assert not (plain.converged and plain.max_relative_error < JAX_RTOL)
 
 
@@ -525,7 +528,7 @@ def test_no_fit_reports_convergence_with_wrong_values(softness_case, solver, fac
     c = softness_case
     targets = c.gl_targets()
     init = {k: v * factor for k, v in c.truth.items()}
-    res = fit(c.prepared, targets, PARAM_NAMES, init, c.truth, solver=solver)
+    res = fit(c.prepared, targets, FITTED, init, c.truth, solver=solver)
     every = dict(res.relative_error, **(res.frozen_error or {}))
     if res.converged:
         assert max(every.values()) < GL_RTOL, (res.summary(), every)

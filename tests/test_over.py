@@ -419,6 +419,7 @@ def fit_case():
 
 
 def _fit(prep, targets, truth, factors):
+    # every parameter, the lit gain too: under blend = over the transmittance fixes density
     init = perturbed(truth, PARAM_NAMES, factors)
     return fit(prep, targets, PARAM_NAMES, init, truth, max_steps=MAX_STEPS)
 
@@ -427,7 +428,7 @@ def test_fit_jax_targets(fit_case):
     scene, prep, truth = fit_case
     res = _fit(prep, render_params(prep, truth), truth, STARTS[0])
     assert not res.identifiability["unidentifiable"]
-    assert_recovered(res, JAX_RTOL)
+    assert_recovered(res, JAX_RTOL, PARAM_NAMES)
 
 
 @pytest.mark.gl
@@ -438,7 +439,7 @@ def test_fit_gl_targets(gl, fit_case):
     for factors in STARTS:
         res = _fit(prep, targets, truth, factors)
         assert not res.identifiability["unidentifiable"]
-        assert_recovered(res, GL_RTOL)
+        assert_recovered(res, GL_RTOL, PARAM_NAMES)
 
 
 # --- execution layouts ------------------------------------------------------------------------

@@ -503,6 +503,11 @@ DEFAULT_SMALL = ["render.width=96", "render.height=96", "smoke.per_slot=24",
 BASIN_RTOL = 1e-3     # JAX targets: a recovered start is exact to float32 rounding (~1e-6)
 
 
+# the additive rung's parameters: the lit gain is density's there (density * g is what the
+# images fix)
+FITTED = tuple(n for n in PARAM_NAMES if n != "lit_gain")
+
+
 def test_lm_succeeds_from_95_percent_of_starts_within_50_percent():
     scene = jsmoke.load_scene(None, DEFAULT_SMALL)
     prep = jsmoke.prepare(scene)
@@ -513,9 +518,9 @@ def test_lm_succeeds_from_95_percent_of_starts_within_50_percent():
     rng = np.random.default_rng(20)
     ok, traces = [], None
     for k in range(20):
-        factors = rng.uniform(0.5, 1.5, len(PARAM_NAMES))
-        init = {n: truth[n] * f for n, f in zip(PARAM_NAMES, factors)}
-        res = fit(prep, targets, PARAM_NAMES, init, truth, solver="lm", max_steps=50)
+        factors = rng.uniform(0.5, 1.5, len(FITTED))
+        init = {n: truth[n] * f for n, f in zip(FITTED, factors)}
+        res = fit(prep, targets, FITTED, init, truth, solver="lm", max_steps=50)
         ok.append(res.converged and res.max_relative_error < BASIN_RTOL)
         if k == 0:
             traces = dict(TRACE_COUNT)
