@@ -522,12 +522,12 @@ def test_a_step_within_the_noise_is_not_a_stall():
 
 @pytest.mark.parametrize("solver, factor", [("bfgs", 1.5), ("gn", 0.3)])
 def test_no_fit_reports_convergence_with_wrong_values(softness_case, solver, factor):
-    # GL targets (the back ends differ at silhouettes), all six parameters, auto-freeze on:
+    # GL targets (the back ends differ at silhouettes), the additive six, auto-freeze on:
     # BFGS from x1.5 and Gauss-Newton from x0.3 once "converged" with parameters 9-68% off
     # through the auto-freeze path. Whatever they end with now, a converged fit is right.
     c = softness_case
     targets = c.gl_targets()
-    init = {k: v * factor for k, v in c.truth.items()}
+    init = {k: c.truth[k] * factor for k in FITTED}
     res = fit(c.prepared, targets, FITTED, init, c.truth, solver=solver)
     every = dict(res.relative_error, **(res.frozen_error or {}))
     if res.converged:
