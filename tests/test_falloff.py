@@ -198,7 +198,7 @@ def test_mesh_direct_term_hand_computed(backend, request):
 
 GAIN = ["params.lit_gain=0.6"]
 PARITY = {
-    "additive_pixel": ("gl_box_sphere.toml", []),
+    "additive_pixel": ("gl_box_sphere.toml", ["render.shadow_mode=pixel"]),
     "additive_center": ("gl_box_sphere.toml", ["render.shadow_mode=center"]),
     "over_pixel": ("over_box_sphere.toml", []),
     "over_center": ("over_box_sphere.toml", ["render.shadow_mode=center"]),
