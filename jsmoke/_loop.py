@@ -21,8 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _particles as particles
+from ._falloff import falloff_sum, target_of
 from ._frame import FrameData, RenderConfig, SmokeFrame, render_config, resolve_layout
 from ._mesh import load_meshes
+from ._over import needs_fragments
 from ._params import Params
 from ._prepare import _mesh_arrays, footprint_classes, gbuffers
 from ._raster import shadow_map, tile_budget, tile_counts
@@ -122,7 +124,14 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
     bound, buckets, _ = footprint_classes(scene, (sim.pos, radius, fade), {view: cam},
                                           [(f, view) for f in range(nframes)])
     cfg = replace(cfg, splat_bound=bound, buckets=buckets)
+    if cfg.blend == "over" and needs_fragments(cfg):
+        # the sorted fragments are built in the step; their count is bounded by every
+        # patch pixel of every slot (prepare measures the frames instead: nothing is
+        # measured ahead here)
+        cfg = replace(cfg, over_capacity=-(-sum(b * b * cap for b, cap in buckets) // 1024)
+                      * 1024)
     sizes = tuple(b for b, _ in buckets)
+    target = target_of(cfg)
 
     warm = r.warmup_steps
     spf = r.steps_per_frame
@@ -169,12 +178,17 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
         layer = None
         if mesh is not None:
             layer = mesh_layer(cam, r.width, r.height, gbuf, marr, lpos, intensity, lview,
-                               smap, cfg.bias, cfg.background)
+                               smap, cfg.bias, cfg.background, target)
         depth = layer.depth if layer is not None else \
             jnp.full((r.height, r.width), cam.far, jnp.float32)
         cov = splat_sum(cam, r.width, r.height, buckets, pos, rr, ff, depth,
                         cfg.soft_fade_distance)
-        frame = FrameData(cam, lview, intensity, layer, smap, SmokeFrame(pos, rr, ff, order, cov))
+        lit = None
+        if target is not None and cfg.blend == "additive" and not cfg.has_shadow:
+            lit = falloff_sum(cam, lview, target, r.width, r.height, buckets, pos, rr, ff,
+                              depth, cfg.soft_fade_distance, cfg.shadow_mode)
+        frame = FrameData(cam, lview, intensity, layer, smap,
+                          SmokeFrame(pos, rr, ff, order, cov, falloff_sum=lit))
         img = render(params, frame, cfg)
         return LoopState(ps, f + 1), img
 

@@ -1,0 +1,78 @@
+"""The device frame loop (`_loop`): frame k of the compiled step is frame k of `prepare` +
+`render`, for a still and an orbiting light, both blends, falloff on and off, and the CLI's
+`render --loop` writes what the prepared path writes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jsmoke._loop import make_loop
+from jsmoke._params import Params
+from jsmoke._prepare import prepare
+from jsmoke._render import render_params
+from jsmoke._scene import load_scene
+
+ROOT = Path(__file__).resolve().parent.parent
+SMALL = ["render.width=40", "render.height=40", "smoke.per_slot=24"]
+
+CASES = {
+    "still light, additive": (ROOT / "data/scenes/default.toml", []),
+    "orbit, additive, centre mode": (ROOT / "data/scenes/orbit.toml",
+                                     ['render.shadow_mode="center"']),
+    "orbit, over, falloff": (ROOT / "data/scenes/orbit.toml",
+                             ['smoke.blend="over"', 'light.falloff="inverse_square"']),
+    "smoke only, falloff": (ROOT / "tests/scenes/gl_smoke_only.toml",
+                            ['light.falloff="inverse_square"']),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_loop_frames_are_the_prepared_frames(case):
+    path, sets = CASES[case]
+    scene = load_scene(path, SMALL + sets)
+    frames = 3
+    params = Params.from_scene(scene)
+    loop = make_loop(scene, frames)
+    got = np.stack([np.asarray(im) for im in loop.run(params)])
+    want = render_params(prepare(scene, frames=frames, views=(0,)), params.as_dict())
+    assert got.shape == want.shape == (frames, 40, 40, 3)
+    # the same formulas; the prepared frame sums some terms in another order (its cache)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=2e-5)
+    # and the frames differ from each other (the state advances)
+    assert np.abs(got[1] - got[0]).max() > 1e-4
+
+
+def test_loop_state_steps_one_frame_at_a_time():
+    scene = load_scene(ROOT / "data/scenes/default.toml", SMALL)
+    loop = make_loop(scene, 2)
+    params = Params.from_scene(scene)
+    s1, a = loop.step(params, loop.initial)
+    s2, b = loop.step(params, s1)
+    assert int(loop.initial.frame) == 0 and int(s1.frame) == 1 and int(s2.frame) == 2
+    # the step is pure: the same state in gives the same frame out
+    _, a2 = loop.step(params, loop.initial)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(a2))
+    assert not np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_render_loop_cli_matches_the_prepared_render(tmp_path):
+    base = [sys.executable, "-m", "jsmoke", "render", str(ROOT / "data/scenes/orbit.toml"),
+            "--frames", "2"] + [a for s in SMALL for a in ("--set", s)]
+    for name, extra in (("loop", ["--loop"]), ("prep", [])):
+        p = subprocess.run(base + extra + ["-o", str(tmp_path / f"{name}.gif"), "--raw",
+                                           str(tmp_path / f"{name}.npy")],
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr
+    np.testing.assert_allclose(np.load(tmp_path / "loop.npy"), np.load(tmp_path / "prep.npy"),
+                               rtol=1e-5, atol=2e-5)
+
+
+def test_render_loop_refuses_the_gl_backend():
+    p = subprocess.run([sys.executable, "-m", "jsmoke", "render", "--loop", "--backend", "gl"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "--loop" in p.stderr and p.stderr.count("\n") == 1
