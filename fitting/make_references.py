@@ -5,8 +5,9 @@
 
 Each reference is `jsmoke reference` with the settings below; it writes NAME.npy (the
 target), NAME.noise.npy (its per-pixel standard error) and NAME.json (spp, seed, seconds,
-noise RMS, what the export could not match). Tests and the README read these files, so they
-need no Mitsuba.
+noise RMS, what the export could not match), and NAME_plate.* the same view without smoke
+(density 0) at PLATE_FACTOR x the samples (no medium to track: cheap), the clean plate for
+`jsmoke fit --plate`. Tests and the README read these files, so they need no Mitsuba.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "data" / "references"
 SMALL = ["render.width=128", "render.height=128"]
+PLATE_FACTOR = 4
 
 #: name -> (scene, --set overrides, frames)
 REFERENCES = {
@@ -36,17 +38,22 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--spp", type=int, default=1024)
     ap.add_argument("--only", action="append", default=None, choices=sorted(REFERENCES))
+    ap.add_argument("--missing", action="store_true", help="render only files not there yet")
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     for name in args.only or REFERENCES:
         scene, sets, frames = REFERENCES[name]
-        cmd = [sys.executable, "-m", "jsmoke", "reference", str(ROOT / "data" / "scenes" / scene),
-               "-o", str(OUT / f"{name}.npy"), "--spp", str(args.spp), "--frames", str(frames),
-               "-q"]
-        for s in sets:
-            cmd += ["--set", s]
-        print(" ".join(cmd[2:]), flush=True)
-        subprocess.run(cmd, check=True)
+        for out, spp, extra in ((name, args.spp, []),
+                                (f"{name}_plate", PLATE_FACTOR * args.spp, ["params.density=0"])):
+            if args.missing and (OUT / f"{out}.npy").exists():
+                continue
+            cmd = [sys.executable, "-m", "jsmoke", "reference",
+                   str(ROOT / "data" / "scenes" / scene), "-o", str(OUT / f"{out}.npy"),
+                   "--spp", str(spp), "--frames", str(frames), "-q"]
+            for s in sets + extra:
+                cmd += ["--set", s]
+            print(" ".join(cmd[2:]), flush=True)
+            subprocess.run(cmd, check=True)
     return 0
 
 

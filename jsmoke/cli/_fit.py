@@ -43,6 +43,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "beside a target, as jsmoke reference writes); residuals are weighted by "
                    "its inverse variance and the report gives the noise floor; 'none' to "
                    "ignore it")
+    p.add_argument("--plate", default=None, metavar="PLATE.npy",
+                   help="a clean plate: the same view(s) without smoke (.npy, like the "
+                   "targets); the model's smoke is composited over it instead of over the "
+                   "model's meshes, whose parameters are then not fitted")
     p.add_argument("--params", default=None, metavar="NAME,NAME",
                    help="parameters to fit (default: those of the passes the scene builds)")
     p.add_argument("--init", dest="init", action="append", default=[], metavar="NAME=VALUE",
@@ -331,10 +335,15 @@ def cmd_fit(args) -> int:
             print(f"target: {line}")
         frames = targets.shape[0] // views
 
+    if args.plate and not args.targets:
+        raise UserError("--plate goes with --target (the plate is the targets' view without "
+                        "smoke)")
     # names the user gives are checked before the seconds of preparation
     names = parse_names(args.params, None) if args.params is not None else None
     prepared = prepare(scene, frames=frames)
     names = names or default_names(prepared.cfg)
+    if args.plate:
+        prepared, names = plated(args.plate, prepared, names)
     start = start_values(scene, names, init)
     truth = None
     if targets is None:
@@ -391,6 +400,23 @@ def cmd_fit(args) -> int:
         print(f"jsmoke: fit failed: {res.failure}", file=sys.stderr)
         return EXIT_FAILED
     return 0
+
+
+def plated(path, prepared, names):
+    """(prepared with the plate in place of the mesh colour, names without the mesh
+    parameters the plate makes inert)."""
+    from .._io import read_target
+    from .._plate import MESH_PARAMS, PlateError, with_plate
+    try:
+        prepared = with_plate(prepared, read_target(path).image)
+    except PlateError as e:
+        raise UserError(f"--plate {path}: {e}") from None
+    kept = tuple(n for n in names if n not in MESH_PARAMS)
+    if not kept:
+        raise UserError(f"--plate {path}: leaves no parameter to fit")
+    print(f"plate: {path} (the meshes' colour; not fitted: "
+          f"{', '.join(n for n in names if n in MESH_PARAMS) or 'none'})")
+    return prepared, kept
 
 
 def pixel_weights(args, prepared, weights):
@@ -520,8 +546,10 @@ def cmd_ladder(args, report_path, out_dir) -> int:
             skipped.append((rung.name, str(e)))
             continue
         prepared = prepare(scene, frames=frames)
-        weights, noise, mask = pixel_weights(args, prepared, weights0)
         names = default_names(prepared.cfg)
+        if args.plate:
+            prepared, names = plated(args.plate, prepared, names)
+        weights, noise, mask = pixel_weights(args, prepared, weights0)
         start = start_values(scene, names, init)
         print(f"rung {rung.name}: fit {', '.join(names)}", flush=True)
         try:
@@ -564,7 +592,7 @@ def cmd_ladder(args, report_path, out_dir) -> int:
         print(f"wrote {out_dir / 'ladder.png'} and one panel per rung")
     if report_path is not None:
         write_report(report_path, {
-            "targets": [str(t) for t in args.targets], "mask": args.mask,
+            "targets": [str(t) for t in args.targets], "mask": args.mask, "plate": args.plate,
             "rungs": [x.as_dict() for x in results],
             "skipped": [{"rung": n, "why": w} for n, w in skipped],
             "chosen": results[chosen].rung if chosen >= 0 else None, "why": why})
