@@ -29,7 +29,7 @@ import numpy as np
 
 from . import _litsum_gpu
 from ._falloff import falloff
-from ._shadow import SOFTNESS_FLOOR, shadow_taps, soft_step
+from ._shadow import SOFTNESS_FLOOR, one_sided_margin, shadow_taps, soft_step
 from ._splat import coverage, patches
 
 
@@ -152,17 +152,21 @@ def _to_slabs(index, weight, margin, hw: int, size: int, slabs: int) -> Fragment
 
 
 def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
-          fade_distance, mode, capacity, slab=None, target=None):
+          fade_distance, mode, capacity, slab=None, target=None, one_sided=False):
     """-> (FragmentCache with `capacity` slots, lit_outside [H, W]: the coverage of pixel-mode
     fragments outside the light's frustum, whose lit is 1 whatever the softness).
 
     slab: None (flat, sorted by pixel), or (L, S) for the slab layout (pixel mode only).
     target: the light's target [3] when falloff is on: F (`_falloff`) is multiplied into
     the weights and lit_outside, at the fragment's w (pixel mode) or at its particle's
-    centre (center mode)."""
+    centre (center mode). one_sided: the one-sided soft weight, stored as clamped margins
+    and doubled tap weights (`_shadow.one_sided_margin`)."""
     idx, cov, w4, m4, part, outside = _fragments(
         view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
         fade_distance, mode, target)
+    if one_sided and mode == "pixel":
+        m4, gain = one_sided_margin(m4)
+        w4 = gain * w4
     hw = width * height
     lit_outside = jnp.zeros(hw, cov.dtype)
     if mode == "pixel":
@@ -181,14 +185,18 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
         t = shadow_taps(light_view, shadow_map, pos)
         w = cov[order] if target is None else \
             cov[order] * falloff(pos, light_view.eye, target)[part[order]]
-        cache = FragmentCache(index, jnp.where(keep, w, 0.0), t.depths + bias -
-                              t.z[:, None], part[order], t.weights, t.inside)
+        margin, taps = t.depths + bias - t.z[:, None], t.weights
+        if one_sided:
+            margin, gain = one_sided_margin(margin)
+            taps = gain * taps
+        cache = FragmentCache(index, jnp.where(keep, w, 0.0), margin, part[order], taps,
+                              t.inside)
     return cache, lit_outside.reshape(height, width)
 
 
 _STATIC = ("width", "height", "buckets", "mode")
 count_jit = jax.jit(count, static_argnames=_STATIC)
-build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity", "slab"))
+build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided"))
 
 
 def _fragment_values(cache: FragmentCache, softness):

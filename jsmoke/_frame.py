@@ -94,6 +94,7 @@ class RenderConfig:
     cached: bool = False  # the smoke's fragments are cached (see _fragcache, or _over)
     blend: str = "additive"  # additive (the thesis) | over (absorbing; see _over)
     over_capacity: int = 0   # blend = over with a shadow: fragment slots a frame (see _over)
+    soft_weight: str = "centred"  # the external shadow's weight: centred | one_sided
     falloff: str = "none"    # none (constant I_L, the thesis) | inverse_square (see _falloff)
     light_target: tuple | None = None   # the light's target, when falloff is on
 
@@ -112,7 +113,8 @@ def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> Rende
         has_shadow=mesh is not None and bool(np.any(mesh.casts_shadow)), layout=layout,
         blend=sm.blend if sm else "additive", falloff=scene.light.falloff,
         light_target=(None if scene.light.falloff == "none"
-                      else tuple(float(c) for c in scene.light.target)))
+                      else tuple(float(c) for c in scene.light.target)),
+        soft_weight=r.soft_weight)
 
 
 class SmokeFrame(NamedTuple):

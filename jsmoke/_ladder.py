@@ -46,6 +46,13 @@ class RungResult:
     smoke_noise_rms: float | None
     unidentifiable: list = field(default_factory=list)
     failure: str | None = None
+    result: str = ""
+
+    @property
+    def usable(self) -> bool:
+        """The solver reached a minimum: converged, or converged with a parameter the images
+        do not pin (its value is arbitrary, the image is not)."""
+        return self.converged or self.result == "unidentifiable"
 
     @property
     def smoke_ratio(self) -> float | None:
@@ -57,14 +64,15 @@ class RungResult:
         d = dict(self.__dict__)
         d["names"] = list(self.names)
         d["smoke_ratio"] = self.smoke_ratio
+        d["usable"] = self.usable
         return d
 
 
 def choose(results: list[RungResult]) -> tuple[int, str]:
     """(index of the chosen rung, why), by the rule in the module's docstring."""
-    ok = [i for i, r in enumerate(results) if r.converged]
+    ok = [i for i, r in enumerate(results) if r.usable]
     if not ok:
-        return -1, "no rung's fit converged"
+        return -1, "no rung's fit reached a minimum"
     for i in ok:
         ratio = results[i].smoke_ratio
         if ratio is not None and ratio <= CHOICE_FACTOR:
@@ -92,7 +100,7 @@ def table(results: list[RungResult], chosen: int) -> str:
             f"{'' if r.smoke_rmse is None else f'{r.smoke_rmse:10.4f}':>10s} "
             f"{'' if ratio is None else f'{ratio:7.2f}':>7s}  "
             f"{r.params.get('density', float('nan')):.4g}"
-            + ("" if r.converged else f"  (failed: {r.failure})")
+            + ("" if r.usable else f"  (failed: {r.failure})")
             + (f"  unidentifiable: {', '.join(r.unidentifiable)}" if r.unidentifiable else ""))
     return "\n".join(lines)
 

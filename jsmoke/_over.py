@@ -37,7 +37,7 @@ import numpy as np
 from . import _fragcache
 from ._camera import lead, to_view_space
 from ._falloff import falloff, target_of
-from ._shadow import SOFTNESS_FLOOR, shadow_taps, soft_step
+from ._shadow import SOFTNESS_FLOOR, one_sided_margin, shadow_taps, soft_step
 from ._splat import coverage, patches
 
 
@@ -136,13 +136,17 @@ def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, 
 
 
 def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, order,
-          depth, fade_distance, mode, capacity, target=None) -> OverCache:
+          depth, fade_distance, mode, capacity, target=None, one_sided=False) -> OverCache:
     """The depth-sorted fragments of one frame (see OverCache), `capacity` slots. shadow_map
     None: nothing casts a shadow (lit = 1); target: the light's target [3] when falloff is
-    on."""
+    on; one_sided: the one-sided soft weight (clamped margins, doubled tap weights, as
+    `_shadow.one_sided_margin`)."""
     idx, cov, part, b4, m4, ins, fall = _fragments(view, light_view, shadow_map, bias, width,
                                                    height, buckets, pos, radius, fade, depth,
                                                    fade_distance, mode, target)
+    if one_sided and mode == "pixel" and shadow_map is not None:
+        m4, gain = one_sided_margin(m4)
+        b4 = gain * b4
     hw = width * height
     rank = depth_rank(view, pos, order)
     live = cov > 0
@@ -161,6 +165,9 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
     else:
         t = shadow_taps(light_view, shadow_map, pos)
         taps, margin, inside = t.weights, t.depths + bias - t.z[:, None], t.inside
+        if one_sided:
+            margin, gain = one_sided_margin(margin)
+            taps = gain * taps
     return OverCache(index, c, front, taps, margin, inside, part[perm], f)
 
 
@@ -187,15 +194,15 @@ def to_slabs(cache: OverCache, hw: int, size: int, slabs: int) -> OverCache:
                           particle=put(cache.particle), falloff=f)
 
 
-def build_slabs(*args, capacity, slab=None, target=None) -> OverCache:
+def build_slabs(*args, capacity, slab=None, target=None, one_sided=False) -> OverCache:
     """`build`, then the slab layout when `slab` = (L, S) is given."""
-    cache = build(*args, capacity=capacity, target=target)
+    cache = build(*args, capacity=capacity, target=target, one_sided=one_sided)
     width, height = args[4], args[5]
     return cache if slab is None else to_slabs(cache, width * height, *slab)
 
 
 build_jit = jax.jit(build_slabs, static_argnums=(4, 5, 6, 13),
-                    static_argnames=("capacity", "slab"))
+                    static_argnames=("capacity", "slab", "one_sided"))
 
 
 def bytes_per_fragment(mode: str, falloff: bool = False) -> int:
@@ -259,7 +266,8 @@ def with_over_fragments(items: list, cfg, budget_mb):
     if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
         return items, cfg
     out = [fr._replace(smoke=fr.smoke._replace(over=build_jit(
-        *build_args(fr, cfg), capacity=capacity, slab=slab, target=target))) for fr in items]
+        *build_args(fr, cfg), capacity=capacity, slab=slab, target=target,
+        one_sided=cfg.soft_weight == "one_sided"))) for fr in items]
     return out, replace(cfg, cached=True)
 
 
@@ -343,7 +351,7 @@ def smoke_layer(params, frame, cfg):
         cache = sm.over
         if cache is None:       # over the budget: sorted here, every call (same values)
             cache = build(*build_args(frame, cfg), capacity=cfg.over_capacity,
-                          target=target_of(cfg))
+                          target=target_of(cfg), one_sided=cfg.soft_weight == "one_sided")
         lit = lit_sum(cache, params.density, params.softness, cfg.width, cfg.height,
                       cfg.layout)
     else:

@@ -192,6 +192,7 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     out = []
     for fr in items:
         cache, lit_outside = _fragcache.build_jit(*args(fr), capacity=capacity, slab=slab,
+                                                  one_sided=cfg.soft_weight == "one_sided",
                                                   target=target_of(cfg))
         out.append(fr._replace(smoke=fr.smoke._replace(cache=cache, lit_outside=lit_outside)))
     return out, replace(cfg, cached=True)

@@ -36,14 +36,15 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     elif cfg.has_shadow:
         taps = lambda x: shadow_taps(frame.light_view, frame.shadow_map, x)
         target, eye = target_of(cfg), frame.light_view.eye
+        one_sided = cfg.soft_weight == "one_sided"
+        lit_at = lambda x: soft_lit(taps(x), cfg.bias, params.softness, one_sided)
         if cfg.shadow_mode == "pixel":
             if target is None:
-                weight = lambda pt, sl: soft_lit(taps(pt.world), cfg.bias, params.softness)
+                weight = lambda pt, sl: lit_at(pt.world)
             else:
-                weight = lambda pt, sl: soft_lit(taps(pt.world), cfg.bias, params.softness) \
-                    * falloff(pt.world, eye, target)
+                weight = lambda pt, sl: lit_at(pt.world) * falloff(pt.world, eye, target)
         else:  # one lookup per particle, at its centre
-            lit_c = soft_lit(taps(sm.pos), cfg.bias, params.softness)
+            lit_c = lit_at(sm.pos)
             if target is not None:
                 lit_c = lit_c * falloff(sm.pos, eye, target)
             weight = lambda pt, sl: lit_c[sl][:, None, None]

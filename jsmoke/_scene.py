@@ -95,6 +95,7 @@ class RenderSettings:
     background: tuple = (0.02, 0.02, 0.03)
     splat_bound: int | str = "auto"   # "auto": from the particles' largest footprint
     shadow_mode: str = "pixel"
+    soft_weight: str = "centred"  # centred (the thesis's sigmoid) | one_sided (MODEL.md 8.5)
     scao_mode: str = "flat"
     frames: int = 1
     dt: float = 1.0 / 30.0
@@ -393,7 +394,7 @@ _KINDS: dict[type, dict[str, Any]] = {
     RenderSettings: dict(
         width=Int(positive=True), height=Int(positive=True), background=V3(nonneg=True),
         splat_bound=lambda v, w: v if v == "auto" else _num(v, w, positive=True, integer=True),
-        shadow_mode=S("pixel", "center"),
+        shadow_mode=S("pixel", "center"), soft_weight=S("centred", "one_sided"),
         scao_mode=S("flat", "smooth"), frames=Int(positive=True), dt=F(positive=True),
         warmup_steps=Int(nonneg=True), seed=Int(nonneg=True), steps_per_frame=Int(positive=True),
         fragment_cache_mb=lambda v, w: v if v == "auto" else _num(v, w, nonneg=True),

@@ -78,17 +78,32 @@ def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
 SOFTNESS_FLOOR = 1e-12
 
 
-def soft_step(margin, softness):
+def soft_step(margin, softness, one_sided: bool = False):
     """sigma(margin / softness), margin = z_i + bias - z (scene units); finite value and
-    gradient for every softness > 0 (see SOFTNESS_FLOOR)."""
+    gradient for every softness > 0 (see SOFTNESS_FLOOR). one_sided (`render.soft_weight =
+    "one_sided"`, MODEL.md 8.5): 2 sigma(min(margin, 0) / softness), 1 in front of the
+    occluder (margin >= 0) and soft only into its shadow."""
+    if one_sided:
+        margin, gain = one_sided_margin(margin)
+        return gain * jax.nn.sigmoid(margin / jnp.maximum(softness, SOFTNESS_FLOOR))
     return jax.nn.sigmoid(margin / jnp.maximum(softness, SOFTNESS_FLOOR))
 
 
-def soft_lit(taps: Taps, bias, softness):
-    """lit = sum_i b_i sigma((z_i + bias - z) / softness); 1 outside the frustum.
+def one_sided_margin(margin):
+    """(min(margin, 0), 2): the one-sided weight written as the centred one, gain *
+    sigma(margin' / softness), so that the caches (which store margins and tap weights,
+    fixed per frame) give it by storing margin' and gain x their weights."""
+    return jnp.minimum(margin, 0.0), 2.0
 
-    0.5 exactly where z = z_i + bias on every tap; the hard test as softness -> 0."""
-    lit = jnp.sum(taps.weights * soft_step(taps.depths + bias - taps.z[..., None], softness), -1)
+
+def soft_lit(taps: Taps, bias, softness, one_sided: bool = False):
+    """lit = sum_i b_i sigma((z_i + bias - z) / softness); 1 outside the frustum (with
+    one_sided, `soft_step`'s one-sided weight).
+
+    0.5 exactly where z = z_i + bias on every tap (centred); the hard test as softness ->
+    0."""
+    lit = jnp.sum(taps.weights * soft_step(taps.depths + bias - taps.z[..., None], softness,
+                                           one_sided), -1)
     return jnp.where(taps.inside, lit, 1.0)
 
 

@@ -570,7 +570,7 @@ def cmd_ladder(args, report_path, out_dir) -> int:
             noise_rms=None if noise is None else noise_rms(noise, mask),
             smoke_noise_rms=None if noise is None or not has_sm else noise_rms(noise, sm),
             unidentifiable=list(res.identifiability.get("unidentifiable", [])),
-            failure=res.failure))
+            failure=res.failure, result=res.result))
         if out_dir is not None:
             start_img = render_params(prepared, res.params_init)
             slug = rung.name.replace(" + ", "_").replace(" ", "_")

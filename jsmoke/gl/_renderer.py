@@ -411,7 +411,8 @@ class GLRenderer:
                         u_smoke_ambient=pv["smoke_ambient"], u_smoke_albedo=f32(smoke.albedo),
                         u_light_intensity=intensity, u_softness=pv["softness"],
                         u_lit_mode=lit_mode, u_falloff_mode=falloff_mode,
-                        u_lit_gain=pv["lit_gain"])
+                        u_lit_gain=pv["lit_gain"],
+                        u_one_sided=r.soft_weight == "one_sided")
                 set_uniforms(self._mesh, u_light_intensity=intensity, u_has_shadow=has_shadow,
                              u_falloff=falloff,
                              u_scao_ambient=pv["scao_ambient"], u_scao_gain=pv["scao_gain"],

@@ -71,10 +71,16 @@ float sigmoid(float x) {
     return 1.0 / (1.0 + exp(-x));
 }
 
+// render.soft_weight = "one_sided" (MODEL.md 8.5): 2 sigma(min(m, 0) / softness), fully lit
+// in front of the occluder, soft only into its shadow
+uniform bool u_one_sided;
+
 // sum_i b_i sigma((z_i + bias - z) / softness); 1 outside the frustum.
 float soft_lit(Taps taps, float bias, float softness) {
     if (!taps.inside) return 1.0;
-    vec4 arg = (taps.depths + bias - taps.z) / softness;
+    vec4 m = taps.depths + bias - taps.z;
+    if (u_one_sided) m = min(m, vec4(0.0));
+    vec4 arg = m / softness;
     vec4 lit = vec4(sigmoid(arg.x), sigmoid(arg.y), sigmoid(arg.z), sigmoid(arg.w));
-    return dot(taps.weights, lit);
+    return u_one_sided ? 2.0 * dot(taps.weights, lit) : dot(taps.weights, lit);
 }
