@@ -22,15 +22,16 @@ OUT = ROOT / "data" / "references"
 SMALL = ["render.width=128", "render.height=128"]
 PLATE_FACTOR = 4
 
-#: name -> (scene, --set overrides, frames)
+#: name -> (scene, --set overrides, frames, plate: the clean plate's name)
 REFERENCES = {
-    # the default scene at its density, and at 4x (dense smoke that shadows itself)
-    "default_128": ("default.toml", SMALL, 1),
-    "default_128_x4": ("default.toml", SMALL + ["params.density=0.14"], 1),
+    # the default scene at its density, and at 4x (dense smoke that shadows itself); one
+    # plate serves both (without smoke they are the same image)
+    "default_128": ("default.toml", SMALL, 1, "default_128_plate"),
+    "default_128_x4": ("default.toml", SMALL + ["params.density=0.14"], 1, "default_128_plate"),
     # a box's shadow falls through dense smoke onto a wall (diffuse only, one ambient level)
-    "shadow_wall": ("shadow_wall.toml", [], 1),
+    "shadow_wall": ("shadow_wall.toml", [], 1, "shadow_wall_plate"),
     # the thesis's orbiting light, two frames a second apart
-    "orbit_128": ("orbit.toml", SMALL + ["render.steps_per_frame=30"], 2),
+    "orbit_128": ("orbit.toml", SMALL + ["render.steps_per_frame=30"], 2, "orbit_128_plate"),
 }
 
 
@@ -42,10 +43,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     for name in args.only or REFERENCES:
-        scene, sets, frames = REFERENCES[name]
+        scene, sets, frames, plate = REFERENCES[name]
         for out, spp, extra in ((name, args.spp, []),
-                                (f"{name}_plate", PLATE_FACTOR * args.spp, ["params.density=0"])):
-            if args.missing and (OUT / f"{out}.npy").exists():
+                                (plate, PLATE_FACTOR * args.spp, ["params.density=0"])):
+            if (args.missing or out == plate) and (OUT / f"{out}.npy").exists():
                 continue
             cmd = [sys.executable, "-m", "jsmoke", "reference",
                    str(ROOT / "data" / "scenes" / scene), "-o", str(OUT / f"{out}.npy"),
