@@ -152,7 +152,7 @@ def jax_buffers(scene, prep=None, params: Params | None = None) -> dict:
     """The JAX path's buffers, stacked over the K prepared frames (as the GL result)."""
     prep = prepare(scene) if prep is None else prep
     params = Params.from_scene(scene) if params is None else params
-    out = dict(frames=[], smoke=[], mesh=[], depth=[], shadow=[], transmittance=[])
+    out = dict(frames=[], smoke=[], mesh=[], depth=[], shadow=[], transmittance=[], opacity=[])
     for k in range(prep.count):
         fr = prep.frame(k)
         out["frames"].append(np.asarray(render_jit(params, fr, prep.cfg)))
@@ -162,12 +162,16 @@ def jax_buffers(scene, prep=None, params: Params | None = None) -> dict:
             out["transmittance"].append(np.asarray(_over.transmittance(params, fr)))
         if prep.cfg.has_mesh:
             out["mesh"].append(np.asarray(mesh_color(fr.mesh, params.scao_ambient,
-                                                     params.scao_gain, params.scao_ridge)))
+                                                     params.scao_gain, params.scao_ridge,
+                                                     params.density)))
             out["depth"].append(np.asarray(fr.mesh.depth))
     if prep.cfg.has_shadow:
         # one map per frame (camera views share it)
         first = [prep.frame_index.index(f) for f in sorted(set(prep.frame_index))]
         out["shadow"] = [np.asarray(prep.frame(k).shadow_map) for k in first]
+    if prep.cfg.has_opacity:   # [F, K, S, S], one stack of layers per frame
+        first = [prep.frame_index.index(f) for f in sorted(set(prep.frame_index))]
+        out["opacity"] = [np.asarray(prep.frame(k).opacity.layers) for k in first]
     out = {k: np.stack(v) for k, v in out.items() if len(v)}
     if prep.cfg.has_smoke:
         # the prepared particles, back in system order (prepare sorts them into footprint

@@ -94,6 +94,11 @@ class RenderConfig:
     cached: bool = False  # the smoke's fragments are cached (see _fragcache, or _over)
     blend: str = "additive"  # additive (the thesis) | over (absorbing; see _over)
     over_capacity: int = 0   # blend = over with a shadow: fragment slots a frame (see _over)
+    has_opacity: bool = False   # [smoke] shadows = "opacity" (see _opacity)
+    opacity_layers: int = 0     # K
+    opacity_size: int = 0       # S, texels a side
+    opacity_buckets: tuple = ()  # the light view's footprint classes ((B, capacity), ...)
+    opacity_capacity: int = 0   # smoke fragment slots a frame (see _opacity)
 
 
 def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> RenderConfig:
@@ -108,7 +113,10 @@ def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> Rende
         soft_fade_distance=sm.soft_fade_distance if sm else 1.0,
         has_mesh=mesh is not None, has_smoke=sm is not None,
         has_shadow=mesh is not None and bool(np.any(mesh.casts_shadow)), layout=layout,
-        blend=sm.blend if sm else "additive")
+        blend=sm.blend if sm else "additive",
+        has_opacity=sm is not None and sm.shadows == "opacity",
+        opacity_layers=sm.opacity_layers if sm else 0,
+        opacity_size=sm.opacity_map_size if sm else 0)
 
 
 class SmokeFrame(NamedTuple):
@@ -121,7 +129,8 @@ class SmokeFrame(NamedTuple):
     the smoke's colour needs and no parameter but density scales. cache, lit_outside: the
     fragment cache (see `_fragcache`), when `RenderConfig.cached`. over: the depth-sorted
     fragments of `blend = "over"` (`_over.OverCache`), when cached and the scene has a
-    shadow."""
+    shadow. opacity: the smoke's fragments with their opacity (`_opacity.OpacityFragments`),
+    when `RenderConfig.has_opacity` (None over the budget)."""
     pos: jax.Array
     radius: jax.Array
     fade: jax.Array
@@ -130,6 +139,7 @@ class SmokeFrame(NamedTuple):
     cache: tuple | None = None
     lit_outside: jax.Array | None = None
     over: tuple | None = None
+    opacity: tuple | None = None
 
 
 class FrameData(NamedTuple):
@@ -140,6 +150,7 @@ class FrameData(NamedTuple):
     mesh: MeshLayer | None
     shadow_map: jax.Array | None      # [S, S] linear light depth, row 0 at t = 0
     smoke: SmokeFrame | None
+    opacity: tuple | None = None      # `_opacity.OpacityMaps` of the frame (shadows = opacity)
 
 
 @dataclass(frozen=True, eq=False)

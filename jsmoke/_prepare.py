@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _cache, _fragcache, _over
+from . import _cache, _fragcache, _opacity, _over
 from . import _particles as particles
 from ._buckets import assign_buckets, bucketed
 from ._frame import (
@@ -34,7 +34,7 @@ from ._setup import camera_view, draw_noise, frame_steps, light_position, light_
 from ._shading import mesh_layer
 from ._splat import auto_bound, check_footprint, footprint_px_jit, splat_sum_jit
 
-_mesh_layer_jit = jax.jit(mesh_layer, static_argnames=("width", "height"))
+_mesh_layer_jit = jax.jit(mesh_layer, static_argnames=("width", "height", "split_direct"))
 
 
 @partial(jax.jit, static_argnums=2)
@@ -132,8 +132,10 @@ def _mesh_arrays(mesh: SceneMesh) -> dict:
 
 
 def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_views, maps,
-                pairs) -> list[FrameData]:
-    """One FrameData per (frame, view): the mesh layer and the smoke's coverage."""
+                pairs, opacity=None) -> list[FrameData]:
+    """One FrameData per (frame, view): the mesh layer and the smoke's coverage (and, with
+    opacity shadow maps, O at the mesh's pixels)."""
+    opacity = [None] * len(light_views) if opacity is None else opacity
     r = scene.render
     marr = _mesh_arrays(mesh) if mesh is not None else None
     intensity = jnp.asarray(scene.light.intensity, jnp.float32)
@@ -144,7 +146,11 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
         if mesh is not None:
             layer = _mesh_layer_jit(cv, r.width, r.height, gbuf[v], marr,
                                     jnp.asarray(light_pos[f], jnp.float32), intensity,
-                                    light_views[f], maps[f], cfg.bias, cfg.background)
+                                    light_views[f], maps[f], cfg.bias, cfg.background,
+                                    split_direct=cfg.has_opacity)
+            if cfg.has_opacity:
+                layer = _opacity.mesh_opacity(layer, gbuf[v], marr["triangles"],
+                                              light_views[f], opacity[f])
         sm = None
         if smoke is not None:
             pos, rad, fade, order = bucketed(*(a[f] for a in smoke), classes[k], cfg.buckets,
@@ -154,7 +160,7 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
             cov = splat_sum_jit(cv, r.width, r.height, cfg.buckets, pos, rad, fade, depth,
                                 cfg.soft_fade_distance)
             sm = SmokeFrame(pos, rad, fade, order, cov)
-        items.append(FrameData(cv, light_views[f], intensity, layer, maps[f], sm))
+        items.append(FrameData(cv, light_views[f], intensity, layer, maps[f], sm, opacity[f]))
     return items
 
 
@@ -216,15 +222,17 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
 
     smoke = simulate_smoke(scene, nframes)
     maps = shadow_maps(scene, mesh, light_views, cfg)
+    opacity, cfg = _opacity.opacity_maps(scene, smoke, light_views, cfg)
     gbuf = gbuffers(mesh, cams, cfg)
     classes = None
     if smoke is not None:
         bound, buckets, classes = footprint_classes(scene, smoke, cams, pairs)
         cfg = replace(cfg, splat_bound=bound, buckets=buckets)
     items = frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_views,
-                        maps, pairs)
-    items, cfg = (_over.with_over_fragments if cfg.blend == "over" else with_fragment_cache)(
-        items, cfg, r.fragment_cache_mb)
+                        maps, pairs, opacity)
+    stage = _opacity.with_opacity_fragments if cfg.has_opacity else \
+        _over.with_over_fragments if cfg.blend == "over" else with_fragment_cache
+    items, cfg = stage(items, cfg, r.fragment_cache_mb)
 
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *items)
     return Prepared(scene, cfg, stacked, tuple(f for f, _ in pairs), tuple(v for _, v in pairs),

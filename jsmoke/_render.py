@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _fragcache, _over
+from . import _fragcache, _opacity, _over
 from ._camera import lead
 from ._frame import FrameData, Prepared, RenderConfig
 from ._params import Params, check_params
@@ -24,6 +24,8 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     """Sum over particles and fragments of alpha * c (alpha-additive), [H, W, 3] linear RGB:
     density * rho_s * (A_s * sum(kappa f phi) + I_L * sum(kappa f phi lit)); for blend =
     over, the smoke over black (`_over.smoke_layer`)."""
+    if cfg.has_opacity:   # the smoke shadows itself (MODEL.md 8.4)
+        return _opacity.smoke_layer(params, frame, cfg)
     if cfg.blend == "over":
         return _over.smoke_layer(params, frame, cfg)
     sm = frame.smoke
@@ -52,12 +54,14 @@ def render(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     """One frame [H, W, 3], linear RGB, unclamped: C_mesh_or_background + smoke (additive),
     or smoke + T * C_mesh_or_background (over)."""
     if cfg.has_mesh:
-        img = mesh_color(frame.mesh, params.scao_ambient, params.scao_gain, params.scao_ridge)
+        img = mesh_color(frame.mesh, params.scao_ambient, params.scao_gain, params.scao_ridge,
+                         params.density)
     else:
         img = jnp.broadcast_to(jnp.asarray(cfg.background, jnp.float32),
                                (cfg.height, cfg.width, 3))
     if cfg.has_smoke and cfg.blend == "over":
-        img = _over.composite(params, frame, cfg, img)   # seen through the smoke
+        # seen through the smoke
+        img = smoke_layer(params, frame, cfg) + img * _over.transmittance(params, frame)[..., None]
     elif cfg.has_smoke:
         img = img + smoke_layer(params, frame, cfg)
     return img

@@ -39,7 +39,7 @@ class SceneError(ValueError):
 
 # --- value kinds -----------------------------------------------------------------------
 
-def _num(v, where, *, positive=False, nonneg=False, integer=False):
+def _num(v, where, *, positive=False, nonneg=False, integer=False, at_most=None):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise SceneError(f"{where}: expected a number, got {_show(v)}")
     if integer and not isinstance(v, int):
@@ -50,6 +50,8 @@ def _num(v, where, *, positive=False, nonneg=False, integer=False):
         raise SceneError(f"{where}: must be > 0, got {v}")
     if nonneg and not v >= 0:
         raise SceneError(f"{where}: must be >= 0, got {v}")
+    if at_most is not None and not v <= at_most:
+        raise SceneError(f"{where}: must be <= {at_most}, got {v}")
     return int(v) if integer else float(v)
 
 
@@ -306,6 +308,9 @@ class SmokeSettings:
     albedo: tuple = (0.8, 0.8, 0.82)
     soft_fade_distance: float = 0.3
     blend: str = "additive"      # additive (the thesis) | over (absorbing, MODEL.md 8.1)
+    shadows: str = "none"        # none | opacity (the smoke shadows itself, MODEL.md 8.4)
+    opacity_layers: int = 8      # K, 1..32
+    opacity_map_size: int = 128  # texels, square
 
     @property
     def count(self) -> int:
@@ -414,7 +419,9 @@ _KINDS: dict[type, dict[str, Any]] = {
         lifetime=F(positive=True), rise_speed=F(), buoyancy=F(), drag=F(nonneg=True),
         jitter=F(nonneg=True), spawn_jitter=F(nonneg=True), radius=F(positive=True),
         growth=F(), fade_in=F(positive=True), fade_out=F(positive=True), albedo=V3(nonneg=True),
-        soft_fade_distance=F(positive=True), blend=S("additive", "over")),
+        soft_fade_distance=F(positive=True), blend=S("additive", "over"),
+        shadows=S("none", "opacity"), opacity_layers=Int(positive=True, at_most=32),
+        opacity_map_size=Int(positive=True)),
     # the parameters' own rule (_params.value_problem), so that a value the fit or Params
     # would refuse is refused here, with the file and key, before anything is prepared
     ParamSettings: {k: (lambda name: lambda v, w: _param(name, v, w))(k) for k in PARAM_NAMES},

@@ -111,3 +111,35 @@ def draw_noise(smoke: SmokeSettings, render: RenderSettings,
     n_last = int(frame_steps(render, frames)[-1])
     rng = np.random.default_rng(render.seed)
     return rng.standard_normal((n_last, smoke.count, 3), dtype=np.float32)
+
+
+# --- opacity shadow maps (MODEL.md 8.4) -------------------------------------------------------
+
+def particle_radius_fade(smoke: SmokeSettings, dt: float, step: int):
+    """(radius [N], fade [N]) float32 at step n, from the integer age counter (MODEL.md 2),
+    in the order the particle pass's vertex shader forms them: for a back end that holds
+    the positions but not the ages on the host."""
+    a = ((phases(smoke, dt) + int(step)) % life_steps(smoke, dt)).astype(np.float32) \
+        * np.float32(dt)
+    f32 = np.float32
+    r = f32(smoke.radius) + f32(smoke.growth) * a
+    f = np.clip(a / f32(smoke.fade_in), 0, 1) * np.clip((f32(smoke.lifetime) - a)
+                                                          / f32(smoke.fade_out), 0, 1)
+    return r.astype(np.float32), f.astype(np.float32)
+
+
+def opacity_depths(light: View, pos, radius, fade, layers: int) -> tuple[float, float]:
+    """(d_0, Delta) of the opacity layers d_k = d_0 + k Delta, k = 1..K: d_0 the least
+    z_p - r_p and d_K the largest z_p + r_p over the live particles (fade > 0, light depth
+    z_p inside (near, far)), z_p in float64 from the given (float32) positions; rounded to
+    float32, the values both back ends then use. (0, 1) when no particle is live (every
+    layer is then empty)."""
+    eye, fwd = (np.asarray(v, np.float64) for v in (light.eye, light.forward))
+    z = (np.asarray(pos, np.float64) - eye) @ fwd
+    r = np.asarray(radius, np.float64)
+    live = (np.asarray(fade) > 0) & (z > float(light.near)) & (z < float(light.far))
+    if not live.any():
+        return 0.0, 1.0
+    d0 = float(np.min((z - r)[live]))
+    dk = float(np.max((z + r)[live]))
+    return float(np.float32(d0)), float(np.float32((dk - d0) / int(layers)))

@@ -24,12 +24,17 @@ class MeshLayer(NamedTuple):
     background colour where no mesh is hit; albedo [H, W, 3] rho (0 off the mesh);
     scao_x [H, W] interpolated curvature x = lambda*H (0 off the mesh); depth [H, W] view
     depth of the opaque scene (scene units, `far` where empty); shadow [H, W] the PCF
-    factor s (1 off the mesh), kept for inspection and parity tests."""
+    factor s (1 off the mesh), kept for inspection and parity tests. With `[smoke] shadows
+    = "opacity"` (MODEL.md 8.4) base holds the rim (or background) only, direct [H, W, 3]
+    the diffuse + specular term (0 off the mesh) and opacity [H, W] the smoke's O at the
+    pixel (`_opacity.mesh_opacity`): the direct term is multiplied by exp(-density O)."""
     base: Image
     albedo: Image
     scao_x: DepthImage
     depth: DepthImage
     shadow: DepthImage
+    direct: Image | None = None
+    opacity: DepthImage | None = None
 
 
 def safe_normalize(v, eps=1e-12):
@@ -40,7 +45,8 @@ def safe_normalize(v, eps=1e-12):
 
 
 def mesh_layer(view: View, width: int, height: int, frags, mesh, light_pos, light_intensity,
-               light_view: View | None, shadow_map, bias, background) -> MeshLayer:
+               light_view: View | None, shadow_map, bias, background,
+               split_direct: bool = False) -> MeshLayer:
     """Shade the camera G-buffer `frags` (face [H,W], bary [H,W,3], depth [H,W]).
 
     mesh: a dict of jnp arrays with the SceneMesh fields triangles, normals, albedo,
@@ -64,19 +70,29 @@ def mesh_layer(view: View, width: int, height: int, frags, mesh, light_pos, ligh
     spec = mesh["specular"][f] * jnp.power(ndh, mesh["shininess"][f])
     rim = mesh["rim"][f] * jnp.power(jnp.clip(0.7 - jnp.sum(n * V, -1), 0.0, 1.0), 4)[..., None]
     li = lead(light_intensity, 3)                                     # [1, 1, 3]
-    direct = (rho * ndl[..., None] + spec[..., None]) * (li * s[..., None]) + rim
+    lit = (rho * ndl[..., None] + spec[..., None]) * (li * s[..., None])
+    direct = lit + rim
     m = hit[..., None]
     bg = jnp.broadcast_to(jnp.asarray(background, x.dtype), direct.shape)
+    split = {}
+    if split_direct:   # shadows = opacity: the smoke's shadow scales `lit` (MODEL.md 8.4)
+        direct = rim
+        split = dict(direct=jnp.where(m, lit, 0.0), opacity=jnp.zeros(hit.shape, x.dtype))
     return MeshLayer(
         base=jnp.where(m, direct, bg),
         albedo=jnp.where(m, rho, 0.0),
         scao_x=jnp.where(hit, jnp.sum(mesh["scao_x"][f] * frags.bary, -1), 0.0),
         depth=frags.depth,
         shadow=jnp.where(hit, s, 1.0),
+        **split,
     )
 
 
-def mesh_color(layer: MeshLayer, scao_ambient, scao_gain, scao_ridge) -> Image:
-    """C_mesh = base + rho * k_a * ao(x; k_c, k_r): the part of the mesh that the fit moves."""
+def mesh_color(layer: MeshLayer, scao_ambient, scao_gain, scao_ridge, density=None) -> Image:
+    """C_mesh = base + rho * k_a * ao(x; k_c, k_r): the part of the mesh that the fit moves;
+    with the smoke's opacity (MODEL.md 8.4) base + direct exp(-density O) + the same."""
     ao = ambient_occlusion(layer.scao_x, scao_gain, scao_ridge)
-    return layer.base + layer.albedo * (scao_ambient * ao)[..., None]
+    base = layer.base
+    if layer.opacity is not None:
+        base = base + layer.direct * jnp.exp(-density * layer.opacity)[..., None]
+    return base + layer.albedo * (scao_ambient * ao)[..., None]

@@ -1,0 +1,297 @@
+"""Opacity shadow maps, `[smoke] shadows = "opacity"` (MODEL.md 8.4; Kim & Neumann 2001):
+the smoke shadows itself and the meshes.
+
+From the light every particle is a billboard facing the light, with the camera splat's
+kernel kappa and life fade f. K layers at linear light depths d_k = d_0 + k Delta (k =
+1..K, d_0 and d_K bounding the live particles' depth extents, `_setup.opacity_depths`)
+hold, per texel of an S x S map,
+
+    O_k = sum_p kappa_p f_p w_pk,   w_pk = sat((d_k - (z_p - r_p)) / (2 r_p)),
+
+the share of particle p in front of d_k (each particle spread evenly over its depth extent
+[z_p - r_p, z_p + r_p]). At a point x of light depth z, O(x) interpolates O_0 = 0, O_1, ..,
+O_K linearly in depth (0 in front of d_0, O_K behind d_K) and bilinearly over the 4 texels
+around x (the shadow map's texel centres and edge clamp, `_shadow.texel_coords`); 0
+outside the light's frustum. The smoke lets through S(x) = exp(-density O(x)).
+
+Nothing of O depends on a fitted parameter: the layers, O at every mesh pixel and O at
+every smoke fragment are computed once per frame (`prepare`); a solver step evaluates
+exp(-density O) and one sum (`smoke_layer`), differentiated by plain autodiff.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _fragcache, _over
+from ._buckets import assign_buckets, bucketed
+from ._camera import lead
+from ._setup import opacity_depths
+from ._shadow import shadow_taps, soft_step, texel_coords
+from ._splat import accumulate, auto_bound, coverage, footprint_px_jit, patches
+
+
+class OpacityMaps(NamedTuple):
+    """layers [K, S, S] O_1..O_K (kappa f units, summed), row 0 at t = 0 (as the shadow
+    map); d0 [] the light depth of O_0 = 0 and step [] Delta (scene units)."""
+    layers: jax.Array
+    d0: jax.Array
+    step: jax.Array
+
+
+# --- the layers, from the light ----------------------------------------------------------------
+
+def layers(light, size: int, count: int, buckets: tuple, pos, radius, fade, d0, step):
+    """O_k [K, S, S] for k = 1..K of particles pos [M, 3], radius [M], fade [M], sorted into
+    the light view's footprint classes `buckets`. A texel's billboard coordinate is where
+    its centre ray meets the light-facing billboard's plane (`_splat.patches` in the light's
+    view, whose rows run top-down: flipped to t order at the end)."""
+    d = d0 + jnp.arange(1, count + 1, dtype=pos.dtype) * step              # [K]
+    total = jnp.zeros((size, size, count), pos.dtype)
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(light, size, size, bound, pos[sl], radius[sl])
+        r = radius[sl]
+        w = jnp.clip((d[None, :] - (pt.depth - r)[:, None]) / (2.0 * r)[:, None], 0.0, 1.0)
+        val = (pt.kernel * fade[sl][:, None, None])[..., None] * w[:, None, None, :]
+        total = total + accumulate(val, pt.index, size, size)
+        start += cap
+    return jnp.transpose(total[::-1], (2, 0, 1))
+
+
+layers_jit = jax.jit(layers, static_argnames=("size", "count", "buckets"))
+
+
+def opacity_at(light, maps: OpacityMaps, points):
+    """O(x) at world points (..., 3): linear in depth between the layers around x's light
+    depth (O_0 = 0 at d_0, O_K beyond d_K), bilinear over the 4 texels around x, 0
+    outside the light's frustum. Units of kappa f."""
+    count, size = maps.layers.shape[0], maps.layers.shape[1]
+    i0, j0, fu, fv, z, inside = texel_coords(light, size, points)
+    ci = lambda i: jnp.clip(i, 0, size - 1)
+    ia, ib, ja, jb = ci(i0), ci(i0 + 1), ci(j0), ci(j0 + 1)
+    weights = jnp.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], -1)
+    u = jnp.clip((z - maps.d0) / maps.step, 0.0, float(count))
+    k0 = jnp.minimum(jnp.floor(u), count - 1.0)
+    frac = u - k0
+    k0 = k0.astype(jnp.int32)
+    padded = jnp.concatenate([jnp.zeros((1, size, size), maps.layers.dtype), maps.layers])
+
+    def level(k):
+        taps = jnp.stack([padded[k, ja, ia], padded[k, ja, ib], padded[k, jb, ia],
+                          padded[k, jb, ib]], -1)
+        return jnp.sum(weights * taps, -1)
+
+    o = (1.0 - frac) * level(k0) + frac * level(k0 + 1)
+    return jnp.where(inside, o, 0.0)
+
+
+def light_buckets(scene, smoke, light_views: list):
+    """(buckets, classes [F, N]): the particles' footprint classes in the light's view (its
+    own splat bound, "auto" over all frames), as the camera's are (`_buckets`)."""
+    size = scene.smoke.opacity_map_size
+    fps = np.stack([np.asarray(footprint_px_jit(light_views[f], size, smoke[0][f],
+                                                smoke[1][f])) for f in range(len(light_views))])
+    return assign_buckets(fps, auto_bound(fps))
+
+
+def opacity_maps(scene, smoke, light_views: list, cfg):
+    """prepare's stage: (one OpacityMaps per frame, or Nones when the scene does not ask
+    for them; cfg with the light's footprint classes)."""
+    n = len(light_views)
+    if not cfg.has_opacity:
+        return [None] * n, cfg
+    buckets, classes = light_buckets(scene, smoke, light_views)
+    cfg = replace(cfg, opacity_buckets=buckets)
+    out = []
+    for f in range(n):
+        lv = light_views[f]
+        pos, rad, fade, _ = bucketed(*(a[f] for a in smoke), classes[f], buckets, lv.eye)
+        d0, step = opacity_depths(lv, np.asarray(smoke[0][f]), np.asarray(smoke[1][f]),
+                                  np.asarray(smoke[2][f]), cfg.opacity_layers)
+        d0, step = jnp.asarray(d0, jnp.float32), jnp.asarray(step, jnp.float32)
+        out.append(OpacityMaps(layers_jit(lv, cfg.opacity_size, cfg.opacity_layers, buckets,
+                                          pos, rad, fade, d0, step), d0, step))
+    return out, cfg
+
+
+# --- the meshes --------------------------------------------------------------------------------
+
+def _mesh_opacity(frags, triangles, light, maps):
+    hit = frags.face >= 0
+    f = jnp.where(hit, frags.face, 0)
+    x = jnp.sum(triangles[f] * frags.bary[..., :, None], -2)     # as `mesh_layer` forms it
+    return jnp.where(hit, opacity_at(light, maps, x), 0.0)
+
+
+_mesh_opacity_jit = jax.jit(_mesh_opacity)
+
+
+def mesh_opacity(layer, frags, triangles, light, maps):
+    """The mesh layer (split with `mesh_layer(..., split_direct=True)`) with `opacity` [H, W]
+    = O at each pixel's world point (0 off the mesh): `mesh_color` multiplies the direct
+    term by exp(-density O)."""
+    return layer._replace(opacity=_mesh_opacity_jit(frags, triangles, light, maps))
+
+
+# --- the smoke's fragments ---------------------------------------------------------------------
+
+class OpacityFragments(NamedTuple):
+    """C live smoke fragments of one frame seen from one camera (padded to a static
+    capacity with index = H*W, cov 0), sorted by pixel and, for blend = over, front to back.
+
+    index [C] int32 flat pixel; cov [C] kappa f phi; opacity [C] O at the fragment's
+    shadow point (w in shadow_mode pixel, the particle centre in center); front [C] P_f,
+    the coverage in front of f at its pixel (blend = over; else None); with a shadow
+    caster taps [C, 4] bilinear weights b_i, margin [C, 4] z_i + bias - z (scene units),
+    inside [C] bool (lit = 1 outside the light's frustum), else None."""
+    index: jax.Array
+    cov: jax.Array
+    opacity: jax.Array
+    front: jax.Array | None = None
+    taps: jax.Array | None = None
+    margin: jax.Array | None = None
+    inside: jax.Array | None = None
+
+
+def build(view, light, shadow_map, maps, bias, width, height, buckets, pos, radius, fade,
+          order, depth, fade_distance, mode, blend, capacity) -> OpacityFragments:
+    """Every live fragment of one frame (see OpacityFragments), `capacity` slots."""
+    idx, cov, part, opac, b4, m4, ins = [], [], [], [], [], [], []
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(view, width, height, bound, pos[sl], radius[sl])
+        c = coverage(pt, fade[sl], depth, fade_distance)
+        at = pt.world if mode == "pixel" else pos[sl]
+        wide = (lambda a: a) if mode == "pixel" else \
+            (lambda a: jnp.broadcast_to(a.reshape(a.shape[:1] + (1, 1) + a.shape[1:]),
+                                        c.shape + a.shape[1:]))
+        idx.append(pt.index.reshape(-1))
+        cov.append(c.reshape(-1))
+        part.append(jnp.broadcast_to(jnp.arange(start, start + cap, dtype=jnp.int32)
+                                     [:, None, None], c.shape).reshape(-1))
+        opac.append(wide(opacity_at(light, maps, at)).reshape(-1))
+        if shadow_map is not None:
+            t = shadow_taps(light, shadow_map, at)
+            b4.append(wide(t.weights).reshape(-1, 4))
+            m4.append(wide(t.depths + bias - t.z[..., None]).reshape(-1, 4))
+            ins.append(wide(t.inside).reshape(-1))
+        start += cap
+    cat = lambda xs: jnp.concatenate(xs) if xs else None
+    idx, cov, part, opac, b4, m4, ins = map(cat, (idx, cov, part, opac, b4, m4, ins))
+    hw = width * height
+    live = cov > 0
+    key = jnp.where(live, idx, hw)
+    if blend == "over":
+        rank = _over.depth_rank(view, pos, order)
+        perm = jnp.lexsort((rank[part], key))[:capacity]
+    else:
+        perm = jnp.argsort(key, stable=True)[:capacity]
+    keep = live[perm]
+    index = jnp.where(keep, idx[perm], hw)
+    c = jnp.where(keep, cov[perm], 0.0)
+    front = _over.exclusive_run_sums(c, index) if blend == "over" else None
+    out = OpacityFragments(index, c, jnp.where(keep, opac[perm], 0.0), front)
+    if shadow_map is not None:
+        out = out._replace(taps=jnp.where(keep[:, None], b4[perm], 0.0),
+                           margin=jnp.where(keep[:, None], m4[perm], 0.0),
+                           inside=keep & ins[perm])
+    return out
+
+
+build_jit = jax.jit(build, static_argnames=("width", "height", "buckets", "mode", "blend",
+                                            "capacity"))
+
+def bytes_per_fragment(blend: str, shadow: bool) -> int:
+    """index, cov, opacity; + front for over; + 4 taps, 4 margins, inside with a shadow."""
+    return 12 + (4 if blend == "over" else 0) + (33 if shadow else 0)
+
+
+def build_args(fr, cfg) -> tuple:
+    """The positional arguments of `build` for one prepared item (a FrameData)."""
+    sm = fr.smoke
+    depth = fr.mesh.depth if fr.mesh is not None else \
+        jnp.full((cfg.height, cfg.width), fr.view.far, jnp.float32)
+    return (fr.view, fr.light_view, fr.shadow_map, fr.opacity, cfg.bias, cfg.width,
+            cfg.height, cfg.buckets, sm.pos, sm.radius, sm.fade, sm.order, depth,
+            cfg.soft_fade_distance, cfg.shadow_mode, cfg.blend)
+
+
+def with_opacity_fragments(items: list, cfg, budget_mb):
+    """prepare's stage for shadows = opacity (in place of the fragment caches of the other
+    rungs): the live-fragment capacity (cfg.opacity_capacity) and, when every item's
+    fragments fit the budget (MB or "auto", as `render.fragment_cache_mb`), each item's
+    OpacityFragments; over the budget `smoke_layer` builds them at every call (the same
+    values). Returns (items, cfg)."""
+    if not cfg.has_smoke:
+        return items, cfg
+
+    counts = [_live_count(fr, cfg) for fr in items]
+    capacity = max(-(-max(counts) // 1024) * 1024, 1024)
+    cfg = replace(cfg, opacity_capacity=capacity)
+    nbytes = capacity * bytes_per_fragment(cfg.blend, cfg.has_shadow)
+    if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
+        return items, cfg
+    out = [fr._replace(smoke=fr.smoke._replace(
+        opacity=build_jit(*build_args(fr, cfg), capacity=capacity))) for fr in items]
+    return out, cfg
+
+
+def _live_count(fr, cfg) -> int:
+    """Live fragments (coverage > 0) of one item."""
+    sm = fr.smoke
+    depth = build_args(fr, cfg)[12]
+    return int(_live_jit(fr.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
+                         sm.fade, depth, cfg.soft_fade_distance))
+
+
+def _live(view, width, height, buckets, pos, radius, fade, depth, fade_distance):
+    n = jnp.zeros((), jnp.int32)
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(view, width, height, bound, pos[sl], radius[sl])
+        n = n + jnp.sum(coverage(pt, fade[sl], depth, fade_distance) > 0)
+        start += cap
+    return n
+
+
+_live_jit = jax.jit(_live, static_argnames=("width", "height", "buckets"))
+
+
+# --- what a solver step evaluates --------------------------------------------------------------
+
+def smoke_layer(params, frame, cfg):
+    """The smoke layer [H, W, 3] with the smoke's own shadow: the lit term of every fragment
+    times S = exp(-density O). Additive: density rho_s (A_s sum kappa f phi + I_L sum kappa
+    f phi lit S); over: rho_s (A_s (1 - T) + I_L sum_f T_f alpha_f lit_f S_f)."""
+    sm = frame.smoke
+    frags = sm.opacity
+    if frags is None:       # over the budget: built here, every call (same values)
+        frags = build(*build_args(frame, cfg), capacity=cfg.opacity_capacity)
+    val = jnp.exp(-params.density * frags.opacity)
+    if frags.taps is not None:
+        lit = jnp.sum(frags.taps * soft_step(frags.margin, params.softness), -1)
+        val = val * jnp.where(frags.inside, lit, 1.0)
+    if cfg.blend == "over":
+        val = val * jnp.exp(-params.density * frags.front) * -jnp.expm1(-params.density
+                                                                        * frags.cov)
+    else:
+        val = val * frags.cov
+    hw = cfg.width * cfg.height
+    lit_sum = jnp.zeros(hw, val.dtype).at[frags.index].add(val, mode="drop").reshape(
+        cfg.height, cfg.width)
+    albedo = lead(jnp.asarray(cfg.smoke_albedo, val.dtype), 3)
+    li = lead(frame.light_intensity, 3)
+    if cfg.blend == "over":
+        opacity = -jnp.expm1(-params.density * sm.coverage_sum)        # 1 - T
+        return albedo * (params.smoke_ambient * opacity[..., None] + li * lit_sum[..., None])
+    light = params.smoke_ambient * sm.coverage_sum[..., None] + li * lit_sum[..., None]
+    return params.density * albedo * light
