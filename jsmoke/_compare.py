@@ -2,8 +2,8 @@
 parity tests assert.
 
 Buffers: particle positions at each frame (scene units), shadow map (linear light depth),
-opaque view depth, mesh shading (the opaque pass alone), smoke layer alone, final frame; and
-for blend = over the smoke's transmittance.
+opaque view depth, mesh shading (the opaque pass alone), smoke layer alone, final frame; for
+blend = over the smoke's transmittance; for shadows = opacity the opacity layers.
 """
 
 from __future__ import annotations
@@ -126,8 +126,35 @@ FINAL_FRAME = MESH_SHADING
 #: default scene at 256 px), so the smoke layer's bar.
 TRANSMITTANCE = SMOKE_LAYER
 
+
+
+@dataclass(frozen=True)
+class PeakBar:
+    """max |GL - JAX| <= rtol * max |JAX| over a frame's whole buffer (for sums of kappa f
+    that have no natural unit)."""
+    rtol: float
+    fraction: float = 1.0     # every entry
+
+    def share(self, a, b) -> float:
+        b = np.asarray(b, np.float64)
+        tol = self.rtol * max(float(np.abs(b).max()), 1e-30)
+        return float(np.mean(np.abs(np.asarray(a, np.float64) - b) <= tol))
+
+    def describe(self) -> str:
+        return f"max <= {self.rtol:g} x peak"
+
+
+#: Opacity shadow maps (shadows = opacity, [F, K, S, S] sums of kappa f w): light-facing
+#: billboards with the same per-fragment float32 formulas, summed in another order, and no
+#: rasterised edge (kappa is 0 on the quad's border). Reached: max |GL - JAX| 6.4e-7 of
+#: the peak (tests/test_opacity.py's scenes, 64^2 maps, 8 layers); 1e-5 is 15x that, while
+#: a formula error (the nearest layer, a particle counted whole in front of its centre)
+#: moves texels by a tenth of the peak or more.
+OPACITY_MAP = PeakBar(rtol=1e-5)
+
 BARS = {"shadow map": SHADOW_MAP, "mesh depth": MESH_DEPTH, "mesh shading": MESH_SHADING,
-        "smoke layer": SMOKE_LAYER, "transmittance": TRANSMITTANCE, "final frame": FINAL_FRAME}
+        "opacity maps": OPACITY_MAP, "smoke layer": SMOKE_LAYER, "transmittance": TRANSMITTANCE,
+        "final frame": FINAL_FRAME}
 
 
 def psnr(a, b) -> float:
@@ -208,7 +235,8 @@ def compare(gl_result, jx: dict) -> list[Row]:
         rows.append(Row("particles", float(d.max()), float(d.mean()), None, w,
                         f"max <= {PARTICLE_ATOL:g}", float(d.max()) <= PARTICLE_ATOL))
     for name, a, b in (("shadow map", gl_result.shadow_maps, jx.get("shadow")),
-                       ("mesh depth", gl_result.depth, jx.get("depth"))):
+                       ("mesh depth", gl_result.depth, jx.get("depth")),
+                       ("opacity maps", gl_result.opacity_maps, jx.get("opacity"))):
         if a is None or b is None:
             continue
         bar = BARS[name]

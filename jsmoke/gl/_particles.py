@@ -60,6 +60,7 @@ class ParticleSim:
             (s, "3f 12x", "in_pos"), (phase_buf, "i", "in_phase")], self.draw_order, 4))
             for s in self.state]
         self._prog = step_prog
+        self._ctx, self._pool, self._phase_buf, self._extra = ctx, pool, phase_buf, {}
         self._cur = 0
         self.step = 0
         set_uniforms(step_prog, u_life_steps=self.life_steps, u_dt=float(np.float32(dt)),
@@ -85,6 +86,17 @@ class ParticleSim:
     @property
     def splat_vao(self):
         return self._splat_vao[self._cur]
+
+    def draw_points(self, prog):
+        """Draw the current state as points (pos, phase) through another program `prog` (the
+        opacity pass); its vertex arrays are made on first use."""
+        import moderngl
+
+        if id(prog) not in self._extra:
+            self._extra[id(prog)] = [self._pool(self._ctx.vertex_array(prog, [
+                (s, "3f 12x", "in_pos"), (self._phase_buf, "i", "in_phase")]))
+                for s in self.state]
+        self._extra[id(prog)][self._cur].render(moderngl.POINTS, vertices=self.n)
 
     def draw_sorted(self, order: np.ndarray):
         """Draw the current state as points in the order of `order` [N] (particle indices,

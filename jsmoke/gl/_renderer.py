@@ -35,6 +35,7 @@ from .._setup import area_tolerance, camera_view, frame_steps, light_position, l
 from ._buffer_texture import BufferTexture, set_sampler_unit
 from ._context import create_context
 from ._glutil import Pool, clip_matrix, f32, light_uniforms, set_uniforms, view_uniforms
+from ._opacity import OpacityPass, sampler_units
 from ._particles import ParticleSim
 from ._shaders import program
 
@@ -76,6 +77,7 @@ class GLResult:
     steps: tuple
     transmittance: np.ndarray | None = None
     seconds: dict = field(default_factory=dict)
+    opacity_maps: np.ndarray | None = None   # [F, K, S, S] shadows = opacity (gl/_opacity)
 
 
 def param_values(scene: Scene, params=None) -> dict[str, float]:
@@ -209,6 +211,9 @@ class GLRenderer:
             set_uniforms(self._mesh, u_shadow_map=_SHADOW_UNIT)
             set_sampler_unit(self._mesh, "u_corners", _CORNER_UNIT)
             set_uniforms(self._splat, u_shadow_map=_SHADOW_UNIT, u_scene_depth=_DEPTH_UNIT)
+            self._opacity = program(ctx, "opacity.vert", "opacity.frag", "opacity.geom")
+            set_uniforms(self._mesh, **sampler_units())
+            set_uniforms(self._splat, **sampler_units())
             # Draw calls, transform feedback included, need a complete framebuffer bound;
             # a standalone EGL context has none of its own.
             self._idle_fbo = ctx.framebuffer([ctx.renderbuffer((1, 1))])
@@ -337,8 +342,8 @@ class GLRenderer:
         params: jsmoke.Params, a dict of (some of) PARAM_NAMES, or None for the scene's
         [params]. mesh: the scene's SceneMesh if already loaded (else loaded here)."""
         t_start = time.perf_counter()
-        clock = _Clock(self.ctx, ("load", "upload", "particles", "shadow", "mesh", "smoke",
-                                  "readback"))
+        clock = _Clock(self.ctx, ("load", "upload", "particles", "shadow", "opacity", "mesh",
+                                  "smoke", "readback"))
         ctx = self.ctx
         r = scene.render
         nframes = r.frames if frames is None else int(frames)
@@ -389,7 +394,15 @@ class GLRenderer:
                     tbo = pool(BufferTexture(ctx, corners))
                     parts = [_PartDraw(ctx, pool, p, r.scao_mode, self._mesh, self._shadow)
                              for p in mesh.parts]
-                sim = None
+                sim = opac = None
+                if smoke is not None and smoke.shadows == "opacity":   # MODEL.md 8.4
+                    opac = OpacityPass(ctx, pool, self._opacity, smoke, r.dt,
+                                       smoke.opacity_map_size, smoke.opacity_layers)
+                    out.opacity_maps = np.empty((nframes, smoke.opacity_layers,
+                                                 smoke.opacity_map_size,
+                                                 smoke.opacity_map_size), np.float32)
+                mode = {"pixel": 1, "center": 2}[r.shadow_mode] if opac else 0
+                set_uniforms(self._mesh, u_has_opacity=opac is not None, u_density=pv["density"])
                 if smoke is not None:
                     sim = ParticleSim(ctx, pool, self._step, self._splat, smoke, r, nframes)
                     lit_mode = (1 if r.shadow_mode == "pixel" else 2) if has_shadow else 0
@@ -400,7 +413,7 @@ class GLRenderer:
                         u_fade_distance=smoke.soft_fade_distance, u_density=pv["density"],
                         u_smoke_ambient=pv["smoke_ambient"], u_smoke_albedo=f32(smoke.albedo),
                         u_light_intensity=intensity, u_softness=pv["softness"],
-                        u_lit_mode=lit_mode)
+                        u_lit_mode=lit_mode, u_opacity_mode=mode)
                 set_uniforms(self._mesh, u_light_intensity=intensity, u_has_shadow=has_shadow,
                              u_scao_ambient=pv["scao_ambient"], u_scao_gain=pv["scao_gain"],
                              u_scao_ridge=pv["scao_ridge"])
@@ -425,6 +438,13 @@ class GLRenderer:
                             tg.shadow.read(), np.float32).reshape(size, size)
                 elif has_shadow:
                     out.shadow_maps[f] = out.shadow_maps[0]
+                if opac is not None:
+                    with clock("opacity"):
+                        out.opacity_maps[f] = opac.render(sim, lviews[f], steps[f],
+                                                          out.particles[f])
+                        set_uniforms(self._mesh, **opac.uniforms)
+                        set_uniforms(self._splat, **opac.uniforms)
+                        opac.use()
 
                 for v in views:
                     with clock("mesh"):

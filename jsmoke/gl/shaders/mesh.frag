@@ -4,6 +4,7 @@
 // MRT: linear RGB to attachment 0, view depth to attachment 1.
 
 #include "shadow_taps.glsl"
+#include "opacity_taps.glsl"
 
 in vec3 g_world;
 in vec3 g_normal;
@@ -24,6 +25,8 @@ uniform float u_bias;
 uniform float u_scao_ambient;   // k_a
 uniform float u_scao_gain;      // k_c
 uniform float u_scao_ridge;     // k_r
+uniform int u_has_opacity;      // [smoke] shadows = "opacity" (MODEL.md 8.4)
+uniform float u_density;
 
 layout(location = 0) out vec4 o_color;
 layout(location = 1) out float o_depth;
@@ -45,7 +48,9 @@ void main() {
     float spec = u_specular * pow(ndh, u_shininess);
     float rv = clamp(0.7 - dot(n, V), 0.0, 1.0);
     float rv2 = rv * rv;   // x^4 as jnp's integer_pow forms it: (x^2)^2
-    vec3 direct = (u_albedo * ndl + spec) * (u_light_intensity * s) + u_rim * (rv2 * rv2);
+    // the smoke's shadow on the direct term, exp(-density O) (MODEL.md 8.4)
+    float sm = u_has_opacity != 0 ? exp(-u_density * opacity_at(g_world)) : 1.0;
+    vec3 direct = (u_albedo * ndl + spec) * (u_light_intensity * s) * sm + u_rim * (rv2 * rv2);
     float x = g_scao_x;
     float ao = (1.0 + u_scao_ridge * max(x, 0.0)) / (1.0 + u_scao_gain * max(-x, 0.0));
     o_color = vec4(direct + u_albedo * (u_scao_ambient * ao), 1.0);

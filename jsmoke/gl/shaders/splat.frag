@@ -8,6 +8,7 @@
 // is the transmittance.
 
 #include "shadow_taps.glsl"
+#include "opacity_taps.glsl"
 
 in vec2 g_q;
 in vec3 g_world;
@@ -25,6 +26,7 @@ uniform int u_lit_mode;            // 0: lit = 1; 1: pixel (here, at w); 2: cent
 uniform float u_bias;
 uniform float u_softness;
 uniform bool u_over;               // blend = over
+uniform int u_opacity_mode;        // MODEL.md 8.4: 0 off; 1 pixel (here, at w); 2 center (VS)
 
 layout(location = 0) out vec4 o_final;
 layout(location = 1) out vec4 o_smoke;
@@ -41,6 +43,7 @@ void main() {
     float phi = x <= 0.5 ? 0.5 * (lo * lo) : 1.0 - 0.5 * (hi * hi);   // Lorach's C(x, 2)
     float alpha = u_density * kappa * g_fade * phi;
     float lit = u_lit_mode == 1 ? soft_lit(shadow_taps(g_world), u_bias, u_softness) : g_lit;
+    if (u_opacity_mode == 1) lit *= exp(-u_density * opacity_at(g_world));   // the smoke's shadow
     vec3 c = u_smoke_albedo * (u_smoke_ambient + u_light_intensity * lit);
     vec4 o = u_over ? vec4((1.0 - exp(-alpha)) * c, 1.0 - exp(-alpha)) : vec4(c, alpha);
     o_final = o;

@@ -4,6 +4,7 @@
 // computed once for all its fragments.
 
 #include "shadow_taps.glsl"
+#include "opacity_taps.glsl"
 
 in vec3 in_pos;
 in int in_phase;
@@ -19,6 +20,8 @@ uniform float u_lifetime;
 uniform int u_lit_mode;         // 0: nothing casts a shadow (lit = 1); 1: pixel; 2: center
 uniform float u_bias;
 uniform float u_softness;
+uniform int u_opacity_mode;     // MODEL.md 8.4: 0 off; 1 pixel (in the FS); 2 center (here)
+uniform float u_density;
 
 out vec3 v_pos;
 out float v_radius;
@@ -31,4 +34,5 @@ void main() {
     v_radius = u_radius0 + u_growth * a;
     v_fade = clamp(a / u_fade_in, 0.0, 1.0) * clamp((u_lifetime - a) / u_fade_out, 0.0, 1.0);
     v_lit = u_lit_mode == 2 ? soft_lit(shadow_taps(in_pos), u_bias, u_softness) : 1.0;
+    if (u_opacity_mode == 2) v_lit *= exp(-u_density * opacity_at(in_pos));
 }
