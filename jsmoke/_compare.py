@@ -146,10 +146,10 @@ class PeakBar:
 
 #: Opacity shadow maps (shadows = opacity, [F, K, S, S] sums of kappa f w): light-facing
 #: billboards with the same per-fragment float32 formulas, summed in another order, and no
-#: rasterised edge (kappa is 0 on the quad's border). Reached: max |GL - JAX| 6.4e-7 of
-#: the peak (tests/test_opacity.py's scenes, 64^2 maps, 8 layers); 1e-5 is 15x that, while
+#: rasterised edge (kappa is 0 on the quad's border). Reached: max |GL - JAX| 8.1e-7 of
+#: the peak (tests/test_opacity.py's scenes, 48^2 and 64^2 maps); 1e-5 is 12x that, while
 #: a formula error (the nearest layer, a particle counted whole in front of its centre)
-#: moves texels by a tenth of the peak or more.
+#: moves texels by orders of magnitude more (tests/test_opacity.py).
 OPACITY_MAP = PeakBar(rtol=1e-5)
 
 BARS = {"shadow map": SHADOW_MAP, "mesh depth": MESH_DEPTH, "mesh shading": MESH_SHADING,
