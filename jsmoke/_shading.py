@@ -70,14 +70,14 @@ def mesh_layer(view: View, width: int, height: int, frags, mesh, light_pos, ligh
     spec = mesh["specular"][f] * jnp.power(ndh, mesh["shininess"][f])
     rim = mesh["rim"][f] * jnp.power(jnp.clip(0.7 - jnp.sum(n * V, -1), 0.0, 1.0), 4)[..., None]
     li = lead(light_intensity, 3)                                     # [1, 1, 3]
-    lit = (rho * ndl[..., None] + spec[..., None]) * (li * s[..., None])
-    direct = lit + rim
+    shaded = (rho * ndl[..., None] + spec[..., None]) * (li * s[..., None])
+    direct = shaded + rim
     m = hit[..., None]
     bg = jnp.broadcast_to(jnp.asarray(background, x.dtype), direct.shape)
     split = {}
-    if split_direct:   # shadows = opacity: the smoke's shadow scales `lit` (MODEL.md 8.4)
+    if split_direct:   # shadows = opacity: the smoke's shadow scales `shaded` (MODEL.md 8.4)
         direct = rim
-        split = dict(direct=jnp.where(m, lit, 0.0), opacity=jnp.zeros(hit.shape, x.dtype))
+        split = dict(direct=jnp.where(m, shaded, 0.0), opacity=jnp.zeros(hit.shape, x.dtype))
     return MeshLayer(
         base=jnp.where(m, direct, bg),
         albedo=jnp.where(m, rho, 0.0),
