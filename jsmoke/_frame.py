@@ -97,6 +97,11 @@ class RenderConfig:
     soft_weight: str = "centred"  # the external shadow's weight: centred | one_sided
     falloff: str = "none"    # none (constant I_L, the thesis) | inverse_square (see _falloff)
     light_target: tuple | None = None   # the light's target, when falloff is on
+    has_opacity: bool = False   # [smoke] shadows = "opacity" (see _opacity)
+    opacity_layers: int = 0     # K
+    opacity_size: int = 0       # S, texels a side
+    opacity_buckets: tuple = ()  # the light view's footprint classes ((B, capacity), ...)
+    opacity_capacity: int = 0   # smoke fragment slots a frame (see _opacity)
 
 
 def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> RenderConfig:
@@ -114,7 +119,10 @@ def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> Rende
         blend=sm.blend if sm else "additive", falloff=scene.light.falloff,
         light_target=(None if scene.light.falloff == "none"
                       else tuple(float(c) for c in scene.light.target)),
-        soft_weight=r.soft_weight)
+        soft_weight=r.soft_weight,
+        has_opacity=sm is not None and sm.shadows == "opacity",
+        opacity_layers=sm.opacity_layers if sm else 0,
+        opacity_size=sm.opacity_map_size if sm else 0)
 
 
 class SmokeFrame(NamedTuple):
@@ -129,7 +137,8 @@ class SmokeFrame(NamedTuple):
     fragments of `blend = "over"` (`_over.OverCache`), when cached and the scene has a
     shadow, or when falloff is on (see `_falloff`). falloff_sum [H, W]: with falloff on,
     additive blending and no shadow caster, the sum over fragments of kappa f phi F (the
-    lit sum, lit being 1), else None."""
+    lit sum, lit being 1), else None. opacity: the smoke's fragments with their opacity
+    (`_opacity.OpacityFragments`), when `RenderConfig.has_opacity` (None over the budget)."""
     pos: jax.Array
     radius: jax.Array
     fade: jax.Array
@@ -139,6 +148,7 @@ class SmokeFrame(NamedTuple):
     lit_outside: jax.Array | None = None
     over: tuple | None = None
     falloff_sum: jax.Array | None = None
+    opacity: tuple | None = None
 
 
 class FrameData(NamedTuple):
@@ -149,6 +159,7 @@ class FrameData(NamedTuple):
     mesh: MeshLayer | None
     shadow_map: jax.Array | None      # [S, S] linear light depth, row 0 at t = 0
     smoke: SmokeFrame | None
+    opacity: tuple | None = None      # `_opacity.OpacityMaps` of the frame (shadows = opacity)
 
 
 @dataclass(frozen=True, eq=False)

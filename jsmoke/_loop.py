@@ -114,6 +114,9 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
         raise SceneError(f"{scene.path}: the frame loop draws smoke; this scene has none "
                          "(render it with jsmoke render)")
     sm = scene.smoke
+    if cfg.has_opacity:
+        raise SceneError(f"{scene.path}: the frame loop does not build opacity shadow maps "
+                         "(smoke.shadows = \"opacity\"); render without --loop")
     consts = particles.make_consts(sm, r.dt)
     last = int(steps[-1])
     noise = jnp.asarray(draw_noise(sm, r, nframes)) if last > 0 else \

@@ -5,6 +5,7 @@
 
 #include "shadow_taps.glsl"
 #include "falloff.glsl"
+#include "opacity_taps.glsl"
 
 in vec3 g_world;
 in vec3 g_normal;
@@ -26,6 +27,8 @@ uniform float u_bias;
 uniform float u_scao_ambient;   // k_a
 uniform float u_scao_gain;      // k_c
 uniform float u_scao_ridge;     // k_r
+uniform int u_has_opacity;      // [smoke] shadows = "opacity" (MODEL.md 8.4)
+uniform float u_density;
 
 layout(location = 0) out vec4 o_color;
 layout(location = 1) out float o_depth;
@@ -48,7 +51,9 @@ void main() {
     float rv = clamp(0.7 - dot(n, V), 0.0, 1.0);
     float rv2 = rv * rv;   // x^4 as jnp's integer_pow forms it: (x^2)^2
     float lit = u_falloff != 0 ? s * falloff(g_world, u_light_pos) : s;
-    vec3 direct = (u_albedo * ndl + spec) * (u_light_intensity * lit) + u_rim * (rv2 * rv2);
+    // the smoke's shadow on the direct term, exp(-density O) (MODEL.md 8.4)
+    float sm = u_has_opacity != 0 ? exp(-u_density * opacity_at(g_world)) : 1.0;
+    vec3 direct = (u_albedo * ndl + spec) * (u_light_intensity * lit) * sm + u_rim * (rv2 * rv2);
     float x = g_scao_x;
     float ao = (1.0 + u_scao_ridge * max(x, 0.0)) / (1.0 + u_scao_gain * max(-x, 0.0));
     o_color = vec4(direct + u_albedo * (u_scao_ambient * ao), 1.0);

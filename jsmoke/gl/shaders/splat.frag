@@ -10,6 +10,7 @@
 
 #include "shadow_taps.glsl"
 #include "falloff.glsl"
+#include "opacity_taps.glsl"
 
 in vec2 g_q;
 in vec3 g_world;
@@ -30,6 +31,7 @@ uniform float u_softness;
 uniform int u_falloff_mode;        // 0: off; 1: F at w (here); 2: at the centre (from the VS)
 uniform float u_lit_gain;          // g (MODEL.md 8.3)
 uniform bool u_over;               // blend = over
+uniform int u_opacity_mode;        // MODEL.md 8.4: 0 off; 1 pixel (here, at w); 2 center (VS)
 
 layout(location = 0) out vec4 o_final;
 layout(location = 1) out vec4 o_smoke;
@@ -47,6 +49,7 @@ void main() {
     float alpha = u_density * kappa * g_fade * phi;
     float lit = u_lit_mode == 1 ? soft_lit(shadow_taps(g_world), u_bias, u_softness) : g_lit;
     float f = u_falloff_mode == 1 ? falloff(g_world, u_light_eye) : g_falloff;
+    if (u_opacity_mode == 1) lit *= exp(-u_density * opacity_at(g_world));   // the smoke's shadow
     vec3 c = u_smoke_albedo * (u_smoke_ambient + u_lit_gain * u_light_intensity * (lit * f));
     vec4 o = u_over ? vec4((1.0 - exp(-alpha)) * c, 1.0 - exp(-alpha)) : vec4(c, alpha);
     o_final = o;

@@ -5,6 +5,7 @@
 
 #include "shadow_taps.glsl"
 #include "falloff.glsl"
+#include "opacity_taps.glsl"
 
 in vec3 in_pos;
 in int in_phase;
@@ -21,6 +22,8 @@ uniform int u_lit_mode;         // 0: nothing casts a shadow (lit = 1); 1: pixel
 uniform float u_bias;
 uniform float u_softness;
 uniform int u_falloff_mode;     // 0: off (F = 1); 1: F at the fragment's w; 2: at the centre
+uniform int u_opacity_mode;     // MODEL.md 8.4: 0 off; 1 pixel (in the FS); 2 center (here)
+uniform float u_density;
 
 out vec3 v_pos;
 out float v_radius;
@@ -35,4 +38,5 @@ void main() {
     v_fade = clamp(a / u_fade_in, 0.0, 1.0) * clamp((u_lifetime - a) / u_fade_out, 0.0, 1.0);
     v_lit = u_lit_mode == 2 ? soft_lit(shadow_taps(in_pos), u_bias, u_softness) : 1.0;
     v_falloff = u_falloff_mode == 2 ? falloff(in_pos, u_light_eye) : 1.0;
+    if (u_opacity_mode == 2) v_lit *= exp(-u_density * opacity_at(in_pos));
 }
