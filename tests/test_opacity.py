@@ -350,5 +350,6 @@ def test_gl_targets_recovered(gl):
         res = fit(prep, targets, PARAM_NAMES, perturbed(truth, PARAM_NAMES, factors), truth,
                   max_steps=50)
         assert not res.identifiability["unidentifiable"]
-        assert_recovered(res, GL_RTOL)
-        print(factors, res.relative_error)
+        # the smoke's shadow on the mesh fixes density apart from the lit term, so the lit
+        # gain is recovered too, even on the additive rung
+        assert_recovered(res, GL_RTOL, PARAM_NAMES)
