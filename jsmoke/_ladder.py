@@ -3,7 +3,9 @@ that explains it.
 
 Rungs (docs/MODEL.md section 8), smallest first: the thesis's additive smoke; the same with
 inverse-square light falloff; sorted "over" compositing (smoke that absorbs); over with
-falloff. A rung is a set of scene overrides; its fitted parameters are the passes' defaults
+falloff; over with opacity shadow maps (the smoke shadows itself and the meshes), without
+and with falloff. The scene's other settings (the soft weight, the shadow mode) are kept.
+A rung is a set of scene overrides; its fitted parameters are the passes' defaults
 (over adds the lit gain). The choice: the first rung whose smoke-pixel RMSE is within
 `CHOICE_FACTOR` x the target's noise RMS there, else the rung of least smoke-pixel RMSE.
 """
@@ -23,11 +25,18 @@ class Rung:
     needs: tuple = ()         # scene keys the rung needs ("light.falloff")
 
 
+def _rung(name, blend, falloff, shadows):
+    return Rung(name, (f'smoke.blend="{blend}"', f'light.falloff="{falloff}"',
+                       f'smoke.shadows="{shadows}"'))
+
+
 RUNGS = (
-    Rung("additive", ('smoke.blend="additive"', 'light.falloff="none"')),
-    Rung("additive + falloff", ('smoke.blend="additive"', 'light.falloff="inverse_square"')),
-    Rung("over", ('smoke.blend="over"', 'light.falloff="none"')),
-    Rung("over + falloff", ('smoke.blend="over"', 'light.falloff="inverse_square"')),
+    _rung("additive", "additive", "none", "none"),
+    _rung("additive + falloff", "additive", "inverse_square", "none"),
+    _rung("over", "over", "none", "none"),
+    _rung("over + falloff", "over", "inverse_square", "none"),
+    _rung("over + opacity", "over", "none", "opacity"),
+    _rung("over + opacity + falloff", "over", "inverse_square", "opacity"),
 )
 
 
@@ -89,13 +98,13 @@ def choose(results: list[RungResult]) -> tuple[int, str]:
 
 def table(results: list[RungResult], chosen: int) -> str:
     """One line per rung: parameters, steps, time per step, RMSEs and their noise ratio."""
-    head = (f"  {'rung':20s} {'params':>6s} {'steps':>5s} {'ms/step':>8s} {'RMSE':>8s} "
+    head = (f"  {'rung':26s} {'params':>6s} {'steps':>5s} {'ms/step':>8s} {'RMSE':>8s} "
             f"{'smoke RMSE':>10s} {'/ noise':>7s}  density")
     lines = [head]
     for i, r in enumerate(results):
         ratio = r.smoke_ratio
         lines.append(
-            f"{'*' if i == chosen else ' '} {r.rung:20s} {len(r.names):6d} {r.steps:5d} "
+            f"{'*' if i == chosen else ' '} {r.rung:26s} {len(r.names):6d} {r.steps:5d} "
             f"{1e3 * r.seconds_per_step:8.1f} {r.rmse:8.4f} "
             f"{'' if r.smoke_rmse is None else f'{r.smoke_rmse:10.4f}':>10s} "
             f"{'' if ratio is None else f'{ratio:7.2f}':>7s}  "

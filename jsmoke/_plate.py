@@ -6,7 +6,8 @@ light, specular models). With a plate, an image of the same view without the smo
 reference, `jsmoke reference --set params.density=0`), the frame is the model's smoke over the
 plate: additive, plate + smoke; over, smoke + T * plate. The meshes still cast their shadow
 and bound the soft particles (their depth stays); only their colour is the plate's, so the
-mesh parameters have no effect and are not fitted.
+mesh parameters have no effect and are not fitted. With opacity shadow maps the smoke's
+shadow on the meshes is the model's: the plate less the model's direct light times 1 - S.
 """
 
 from __future__ import annotations
@@ -42,5 +43,11 @@ def with_plate(prepared: Prepared, plate) -> Prepared:
         raise PlateError("plate: the scene has no mesh; the background is the plate's only "
                          "content, set render.background instead")
     mesh = prepared.frames.mesh
-    layer = mesh._replace(base=jnp.asarray(p), albedo=jnp.zeros_like(mesh.albedo))
+    base = jnp.asarray(p)
+    if getattr(mesh, "direct", None) is not None:
+        # opacity shadow maps: the smoke's shadow darkens the mesh's direct light, which the
+        # plate holds unshadowed: the frame's mesh is plate - direct (1 - S), with the
+        # model's direct term (mesh_color adds direct S to the base)
+        base = base - mesh.direct
+    layer = mesh._replace(base=base, albedo=jnp.zeros_like(mesh.albedo))
     return replace(prepared, frames=prepared.frames._replace(mesh=layer))
