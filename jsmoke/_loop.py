@@ -26,7 +26,7 @@ from ._frame import FrameData, RenderConfig, SmokeFrame, render_config, resolve_
 from ._mesh import load_meshes
 from ._over import needs_fragments
 from ._params import Params
-from ._prepare import _mesh_arrays, footprint_classes, gbuffers
+from ._prepare import footprint_classes, gbuffers, mesh_arrays
 from ._raster import shadow_map, tile_budget, tile_counts
 from ._render import render
 from ._scene import Scene, SceneError
@@ -89,7 +89,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
     still = scene.light.orbit is None
     light_pos = np.stack([light_position(scene, int(n)) for n in steps])
     gbuf = gbuffers(mesh, {view: cam}, cfg).get(view)
-    marr = _mesh_arrays(mesh) if mesh is not None else None
+    marr = mesh_arrays(mesh) if mesh is not None else None
     intensity = jnp.asarray(scene.light.intensity, jnp.float32)
 
     # the shadow map: once for a still light; for a moving one, drawn every frame with a

@@ -127,7 +127,7 @@ def footprint_classes(scene: Scene, smoke, cams: dict, pairs: list):
     return bound, buckets, classes
 
 
-def _mesh_arrays(mesh: SceneMesh) -> dict:
+def mesh_arrays(mesh: SceneMesh) -> dict:
     return {k: jnp.asarray(getattr(mesh, k)) for k in
             ("triangles", "normals", "albedo", "specular", "shininess", "rim", "scao_x")}
 
@@ -139,7 +139,7 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
     opacity shadow maps, O at the mesh's pixels)."""
     opacity = [None] * len(light_views) if opacity is None else opacity
     r = scene.render
-    marr = _mesh_arrays(mesh) if mesh is not None else None
+    marr = mesh_arrays(mesh) if mesh is not None else None
     intensity = jnp.asarray(scene.light.intensity, jnp.float32)
     target = target_of(cfg)
     items = []

@@ -5,11 +5,25 @@ import pytest
 
 
 def pytest_configure(config):
+    # A compilation cache of the run's own (here and in the CLI subprocesses): programs
+    # compiled by other runs, or left half written by a process that was killed, are never
+    # read, so a test's outcome does not depend on what ran before it on the machine.
+    if "JSMOKE_CACHE_DIR" not in os.environ:
+        import tempfile
+        os.environ["JSMOKE_CACHE_DIR"] = tempfile.mkdtemp(prefix="jsmoke-test-cache-")
+        config._jsmoke_cache = os.environ["JSMOKE_CACHE_DIR"]
     # Strict numerics, as optimistix's tests run: an implicit rank promotion (a [3] vector
     # broadcast against [H, W, 3] without saying so) is an error, here and in the `jsmoke`
     # subprocesses the CLI tests start (they read the environment variable).
     os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
     jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def pytest_unconfigure(config):
+    path = getattr(config, "_jsmoke_cache", None)
+    if path:
+        import shutil
+        shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.fixture
@@ -20,3 +34,17 @@ def x64():
         yield
     finally:
         jax.config.update("jax_enable_x64", False)
+
+
+@pytest.fixture(scope="module")
+def gl():
+    """A GL renderer for a module's tests (a module may define its own); skipped with the
+    reason where no OpenGL context can be made, failed under CI=true, where GL must run."""
+    from jsmoke.gl import GLRenderer, gl_available
+    ok, why = gl_available()
+    if not ok:
+        in_ci = os.environ.get("CI", "").lower() == "true"
+        (pytest.fail if in_ci else pytest.skip)(f"no OpenGL context: {why}")
+    r = GLRenderer()
+    yield r
+    r.release()

@@ -23,7 +23,11 @@ import numpy as np
 import pytest
 import reference_formulas as ref
 from test_fit import GL_RTOL, MAX_STEPS, assert_recovered
-from test_gradients import as_float64, check_gradient, weights
+from test_gradients import (
+    as_float64,
+    check_frame_gradient,
+    prepare_float32,
+)
 from test_over import COVERED, smoke_problems
 
 import jsmoke
@@ -32,23 +36,14 @@ from jsmoke._compare import FINAL_FRAME, MESH_SHADING, SMOKE_LAYER, TRANSMITTANC
 from jsmoke._falloff import DIST2_FLOOR, falloff
 from jsmoke._fit import default_names, fit
 from jsmoke._params import PARAM_NAMES, ParamError, Params, perturbed
-from jsmoke._render import render, render_jit, render_params, smoke_layer_jit
+from jsmoke._render import render_jit, render_params, smoke_layer_jit
 from jsmoke._scene import SceneError
-from jsmoke.gl import GLRenderer, gl_available
+from jsmoke.gl import gl_available
 
 SCENES = Path(__file__).resolve().parent / "scenes"
 GL_OK, GL_WHY = gl_available()
 IN_CI = os.environ.get("CI", "").lower() == "true"
 ON = ["light.falloff=inverse_square"]
-
-
-@pytest.fixture(scope="module")
-def gl():
-    if not GL_OK:
-        (pytest.fail if IN_CI else pytest.skip)(f"no OpenGL context: {GL_WHY}")
-    r = GLRenderer()
-    yield r
-    r.release()
 
 
 # --- the scene keys ---------------------------------------------------------------------------
@@ -255,23 +250,10 @@ GRAD_CASES = {
 @pytest.mark.parametrize("case", list(GRAD_CASES))
 def test_gradient_density_softness_lit_gain(x64, case):
     scene = jsmoke.load_scene(GRAD_SCENE, GRAD_SMALL + GRAD_CASES[case])
-    jax.config.update("jax_enable_x64", False)
-    try:
-        prep = jsmoke.prepare(scene)
-    finally:
-        jax.config.update("jax_enable_x64", True)
+    prep = prepare_float32(scene)
     assert prep.cfg.cached == ("uncached" not in case) and prep.cfg.falloff != "none"
     fr, cfg = as_float64(prep.frame(0)), prep.cfg
-    th0 = np.array([getattr(scene.params, k) for k in PARAM_NAMES])
-    names = ("density", "softness", "lit_gain")
-    idx = jnp.asarray([PARAM_NAMES.index(n) for n in names])
-    w = weights((cfg.height, cfg.width, 3), 11)
-
-    def f(x):
-        return jnp.sum(w * render(Params(*jnp.asarray(th0).at[idx].set(x)), fr, cfg))
-
-    g = check_gradient(f, th0[np.asarray(idx)], list(names))
-    assert np.all(np.abs(g) > 1e-5 * np.abs(g).max()), dict(zip(names, g))
+    check_frame_gradient(scene, fr, cfg, ("density", "softness", "lit_gain"), 11)
 
 
 # --- a fit from GL targets --------------------------------------------------------------------

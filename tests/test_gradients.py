@@ -73,6 +73,37 @@ def _jitted(f):
     return jax.jit(f), jax.jit(jax.grad(f)), jax.jit(jax.jacfwd(f))
 
 
+def prepare_float32(scene):
+    """`prepare` in float32 (what the fit caches), inside a float64 test: the prepared
+    frames are then cast with `as_float64` for the gradient check."""
+    import jsmoke
+    x64 = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", False)
+    try:
+        return jsmoke.prepare(scene)
+    finally:
+        jax.config.update("jax_enable_x64", x64)
+
+
+def check_frame_gradient(scene, fr, cfg, names, seed):
+    """check_gradient of sum(w * render(params)) in the parameters `names` (the others at
+    the scene's values), w standard normal weights of `seed`, at the float64 frame `fr`;
+    also that no partial vanishes (each parameter reaches the image). Returns the
+    gradient."""
+    from jsmoke._params import PARAM_NAMES, Params
+    from jsmoke._render import render
+    th0 = np.array([getattr(scene.params, k) for k in PARAM_NAMES])
+    idx = jnp.asarray([PARAM_NAMES.index(n) for n in names])
+    w = weights((cfg.height, cfg.width, 3), seed)
+
+    def f(x):
+        return jnp.sum(w * render(Params(*jnp.asarray(th0).at[idx].set(x)), fr, cfg))
+
+    g = check_gradient(f, th0[np.asarray(idx)], list(names))
+    assert np.all(np.abs(g) > 1e-5 * np.abs(g).max()), dict(zip(names, g))
+    return g
+
+
 def check_gradient(f, x, names=None, fd_rtol=FD_RTOL, fd_floor=FD_FLOOR, ad_rtol=AD_RTOL,
                    h_rel=H_REL, scale=None):
     """f: R^n -> R. Asserts jax.grad == jax.jacfwd (to ad_rtol) == central differences (to

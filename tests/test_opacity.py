@@ -23,7 +23,11 @@ import numpy as np
 import pytest
 import reference_formulas as ref
 from test_fit import GL_RTOL, STARTS, assert_recovered
-from test_gradients import as_float64, check_gradient, weights
+from test_gradients import (
+    as_float64,
+    check_frame_gradient,
+    prepare_float32,
+)
 
 import jsmoke
 from jsmoke import _opacity
@@ -37,23 +41,14 @@ from jsmoke._compare import (
 )
 from jsmoke._fit import fit
 from jsmoke._params import PARAM_NAMES, Params, perturbed
-from jsmoke._render import render, render_jit
+from jsmoke._render import render_jit
 from jsmoke._scene import SceneError
-from jsmoke.gl import GLRenderer, gl_available
+from jsmoke.gl import gl_available
 
 SCENES = Path(__file__).resolve().parent / "scenes"
 GL_OK, GL_WHY = gl_available()
 IN_CI = os.environ.get("CI", "").lower() == "true"
 PLANE = SCENES / "opacity_plane.toml"
-
-
-@pytest.fixture(scope="module")
-def gl():
-    if not GL_OK:
-        (pytest.fail if IN_CI else pytest.skip)(f"no OpenGL context: {GL_WHY}")
-    r = GLRenderer()
-    yield r
-    r.release()
 
 
 # --- the scene keys ------------------------------------------------------------------------------
@@ -299,28 +294,15 @@ GRAD_SMALL = ["render.width=32", "render.height=32", "smoke.per_slot=12",
 
 @pytest.mark.parametrize("blend, shadow_mode", [("additive", "pixel"), ("over", "center")])
 def test_gradient_with_opacity_shadows(x64, blend, shadow_mode):
-    import jax
 
     ov = GRAD_SMALL + [f"smoke.blend={blend}", f"render.shadow_mode={shadow_mode}"]
     scene = jsmoke.load_scene(SCENES / "fit_softness.toml", ov)
-    jax.config.update("jax_enable_x64", False)
-    try:
-        prep = jsmoke.prepare(scene)
-    finally:
-        jax.config.update("jax_enable_x64", True)
+    prep = prepare_float32(scene)
     fr, cfg = as_float64(prep.frame(0)), prep.cfg
     assert cfg.has_opacity and cfg.has_shadow
     assert float(jnp.max(fr.opacity.layers)) * scene.params.density > 1.0   # the shade shows
-    th0 = np.array([getattr(scene.params, k) for k in PARAM_NAMES])
-    names = ("density", "softness", "smoke_ambient", "scao_ambient")
-    idx = jnp.asarray([PARAM_NAMES.index(n) for n in names])
-    w = weights((cfg.height, cfg.width, 3), 11)
-
-    def f(x):
-        return jnp.sum(w * render(Params(*jnp.asarray(th0).at[idx].set(x)), fr, cfg))
-
-    g = check_gradient(f, th0[np.asarray(idx)], list(names))
-    assert np.all(np.abs(g) > 1e-5 * np.abs(g).max()), dict(zip(names, g))
+    check_frame_gradient(scene, fr, cfg,
+                         ("density", "softness", "smoke_ambient", "scao_ambient"), 11)
 
 
 def test_uncached_is_the_same_function():

@@ -24,7 +24,12 @@ import numpy as np
 import pytest
 import reference_formulas as ref
 from test_fit import GL_RTOL, JAX_RTOL, MAX_STEPS, STARTS, assert_recovered
-from test_gradients import as_float64, check_gradient, weights
+from test_gradients import (
+    as_float64,
+    check_frame_gradient,
+    check_gradient,
+    weights,
+)
 
 import jsmoke
 from jsmoke import _over
@@ -33,21 +38,12 @@ from jsmoke._fit import fit
 from jsmoke._params import PARAM_NAMES, Params, perturbed
 from jsmoke._render import render, render_jit, render_params, smoke_layer
 from jsmoke._scene import SceneError
-from jsmoke.gl import GLRenderer, gl_available
+from jsmoke.gl import gl_available
 
 SCENES = Path(__file__).resolve().parent / "scenes"
 GL_OK, GL_WHY = gl_available()
 IN_CI = os.environ.get("CI", "").lower() == "true"
 OVER = ["smoke.blend=over"]
-
-
-@pytest.fixture(scope="module")
-def gl():
-    if not GL_OK:
-        (pytest.fail if IN_CI else pytest.skip)(f"no OpenGL context: {GL_WHY}")
-    r = GLRenderer()
-    yield r
-    r.release()
 
 
 # --- the reference -----------------------------------------------------------------------------
@@ -372,16 +368,7 @@ def test_over_gradient_density_softness_ambient(x64, shadow_mode, cache):
     assert prep.cfg.cached == cache and prep.cfg.blend == "over"
     fr, cfg = as_float64(prep.frame(0)), prep.cfg
     assert float(jnp.min(_over.transmittance(Params.from_scene(scene), fr))) < 0.3
-    th0 = np.array([getattr(scene.params, k) for k in PARAM_NAMES])
-    names = ("density", "softness", "smoke_ambient")
-    idx = jnp.asarray([PARAM_NAMES.index(n) for n in names])
-    w = weights((cfg.height, cfg.width, 3), 7)
-
-    def f(x):
-        return jnp.sum(w * render(Params(*jnp.asarray(th0).at[idx].set(x)), fr, cfg))
-
-    g = check_gradient(f, th0[np.asarray(idx)], list(names))
-    assert np.all(np.abs(g) > 1e-5 * np.abs(g).max()), dict(zip(names, g))
+    check_frame_gradient(scene, fr, cfg, ("density", "softness", "smoke_ambient"), 7)
 
 
 def test_over_gradient_every_parameter(x64):

@@ -3,7 +3,9 @@ checked by hand in numpy, the export against jsmoke's own formulas where the two
 (the light's irradiance at its target, the smoke's transmittance), and the command.
 
 The Mitsuba tests need `pip install -e '.[mitsuba]'` and the system's libLLVM; elsewhere they
-skip with the reason, except under CI=true, where a missing Mitsuba fails them.
+skip with the reason, except under CI=true, where a missing Mitsuba fails them. Mitsuba runs
+in `jsmoke reference` subprocesses only: Dr.Jit's LLVM and XLA's in one long-lived process
+(the test run's) crashed XLA's compilation-cache writes later in the run.
 """
 
 from __future__ import annotations
@@ -26,11 +28,14 @@ SCENES = Path(__file__).parent / "scenes"
 PLANE = SCENES / "reference_plane.toml"
 IN_CI = os.environ.get("CI", "").lower() == "true"
 
-try:
-    ref.mitsuba()
-    MI_OK, MI_WHY = True, ""
-except ref.ReferenceError as e:
-    MI_OK, MI_WHY = False, str(e)
+def _probe() -> tuple[bool, str]:
+    p = subprocess.run([sys.executable, "-c", "from jsmoke._reference import mitsuba; mitsuba()"],
+                       capture_output=True, text=True, timeout=120)
+    lines = [s for s in p.stderr.strip().splitlines() if s.strip()]
+    return p.returncode == 0, (lines[-1] if lines else f"exit {p.returncode}")
+
+
+MI_OK, MI_WHY = _probe()
 
 needs_mitsuba = pytest.mark.skipif(not MI_OK and not IN_CI, reason=MI_WHY)
 
@@ -97,12 +102,27 @@ def test_medium_box_takes_in_the_meshes_that_reach_into_it():
 
 # --- Mitsuba -------------------------------------------------------------------------------
 
-def _render(scene, spp=64, batches=4):
-    return ref.render(scene, 1, spp=spp, seed=1, batches=batches, max_depth=8)
+class _Out:
+    def __init__(self, target, noise, meta):
+        self.target, self.noise, self.meta = target, noise, meta
+
+
+def _render(tmp_path, sets=(), spp=64, batches=4):
+    """`jsmoke reference` of the plane scene (seed 1, max depth 8): target [1, H, W, 3],
+    noise [1, H, W, 3] and the metadata."""
+    out = tmp_path / f"ref{abs(hash(tuple(sets))) % 10**8}.npy"
+    cmd = [sys.executable, "-m", "jsmoke", "reference", str(PLANE), "-o", str(out), "--spp",
+           str(spp), "--batches", str(batches), "--seed", "1", "--max-depth", "8", "-q"]
+    for x in sets:
+        cmd += ["--set", x]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    return _Out(np.load(out)[None], np.load(out.with_name(out.stem + ".noise.npy"))[None],
+                json.loads(out.with_suffix(".json").read_text()))
 
 
 @needs_mitsuba
-def test_irradiance_matches_at_the_light_target():
+def test_irradiance_matches_at_the_light_target(tmp_path):
     # no smoke, no ambient, a plane facing the light: at the pixel looking at the light's
     # target Mitsuba's diffuse plane gives jsmoke's rho I_L (N.L = 1), the intensity export
     # pi I_L d0^2 undone by the BSDF's 1/pi and the 1/d0^2 falloff
@@ -110,7 +130,7 @@ def test_irradiance_matches_at_the_light_target():
     from jsmoke._camera import pixel_rays
     from jsmoke._setup import camera_view
     scene = load_scene(PLANE, ["params.density=0.0"])
-    out = _render(scene, spp=128)
+    out = _render(tmp_path, ["params.density=0.0"], spp=128)
     # the expected radiance of each pixel centre's point x on the plane z = -0.5:
     # rho I_L (d0 / |x - p_L|)^2 cos(theta), d0 = |target - p_L|
     view = camera_view(scene)
@@ -130,7 +150,7 @@ def test_irradiance_matches_at_the_light_target():
 
 
 @needs_mitsuba
-def test_transmittance_matches_the_over_rung():
+def test_transmittance_matches_the_over_rung(tmp_path):
     # black smoke (albedo 0) in front of the lit plane: Mitsuba's image over the smoke-free
     # one is the medium's transmittance; jsmoke's over rung says exp(-density sum kappa f)
     # (the plane lies beyond the soft-particle fade distance, and the puff's shadow misses
@@ -138,8 +158,8 @@ def test_transmittance_matches_the_over_rung():
     _require()
     from jsmoke._prepare import prepare
     scene = load_scene(PLANE)
-    clear = _render(load_scene(PLANE, ["params.density=0.0"]))
-    smoky = _render(scene)
+    clear = _render(tmp_path, ["params.density=0.0"])
+    smoky = _render(tmp_path)
     # Mitsuba's pixels are area means, jsmoke's centre samples: the model's transmittance is
     # averaged over 4 x 4 samples of each pixel (a 128 x 128 render), as exp is not linear
     big = load_scene(PLANE, ["render.width=128", "render.height=128"])

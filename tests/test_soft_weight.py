@@ -17,33 +17,25 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_gradients import as_float64, check_gradient, weights
+from test_gradients import (
+    as_float64,
+    check_frame_gradient,
+    prepare_float32,
+)
 
 import jsmoke
 from jsmoke._compare import FINAL_FRAME, MESH_SHADING, SMOKE_LAYER, TRANSMITTANCE, jax_buffers
-from jsmoke._params import PARAM_NAMES, Params
-from jsmoke._render import render
 from jsmoke._scene import SceneError
 from jsmoke._shadow import Taps, soft_lit
-from jsmoke.gl import GLRenderer, gl_available
+from jsmoke.gl import gl_available
 
 SCENES = Path(__file__).resolve().parent / "scenes"
 GL_OK, GL_WHY = gl_available()
 IN_CI = os.environ.get("CI", "").lower() == "true"
 ONE = ["render.soft_weight=one_sided"]
-
-
-@pytest.fixture(scope="module")
-def gl():
-    if not GL_OK:
-        (pytest.fail if IN_CI else pytest.skip)(f"no OpenGL context: {GL_WHY}")
-    r = GLRenderer()
-    yield r
-    r.release()
 
 
 def _taps(z, depths, w=(0.1, 0.2, 0.3, 0.4)):
@@ -142,20 +134,7 @@ GRAD_CASES = {
 @pytest.mark.parametrize("case", list(GRAD_CASES))
 def test_gradient_density_softness(x64, case):
     scene = jsmoke.load_scene(GRAD_SCENE, GRAD_SMALL + GRAD_CASES[case])
-    jax.config.update("jax_enable_x64", False)
-    try:
-        prep = jsmoke.prepare(scene)
-    finally:
-        jax.config.update("jax_enable_x64", True)
+    prep = prepare_float32(scene)
     assert prep.cfg.cached == ("uncached" not in case)
     fr, cfg = as_float64(prep.frame(0)), prep.cfg
-    th0 = np.array([getattr(scene.params, k) for k in PARAM_NAMES])
-    names = ("density", "softness")
-    idx = jnp.asarray([PARAM_NAMES.index(n) for n in names])
-    w = weights((cfg.height, cfg.width, 3), 5)
-
-    def f(x):
-        return jnp.sum(w * render(Params(*jnp.asarray(th0).at[idx].set(x)), fr, cfg))
-
-    g = check_gradient(f, th0[np.asarray(idx)], list(names))
-    assert np.all(np.abs(g) > 1e-6 * np.abs(g).max()), dict(zip(names, g))
+    check_frame_gradient(scene, fr, cfg, ("density", "softness"), 5)
