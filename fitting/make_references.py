@@ -21,8 +21,12 @@ ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "data" / "references"
 SMALL = ["render.width=128", "render.height=128"]
 PLATE_FACTOR = 4
+#: dense smoke lit through a gap scatters many times: 1024 spp left a noise RMS of 0.050
+#: (0.11 on smoke pixels), 4096 spp gives 0.015
+SPP = {"shadow_wall": 4096}
 
-#: name -> (scene, --set overrides, frames, plate: the clean plate's name)
+#: name -> (scene, --set overrides, frames, plate: the clean plate's name); SPP below
+#: overrides --spp for a reference that needs more samples
 REFERENCES = {
     # the default scene at its density, and at 4x (dense smoke that shadows itself); one
     # plate serves both (without smoke they are the same image)
@@ -44,7 +48,8 @@ def main(argv=None) -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     for name in args.only or REFERENCES:
         scene, sets, frames, plate = REFERENCES[name]
-        for out, spp, extra in ((name, args.spp, []),
+        spp_ref = SPP.get(name, args.spp) if args.spp == 1024 else args.spp
+        for out, spp, extra in ((name, spp_ref, []),
                                 (plate, PLATE_FACTOR * args.spp, ["params.density=0"])):
             if (args.missing or out == plate) and (OUT / f"{out}.npy").exists():
                 continue
