@@ -26,6 +26,16 @@ def pytest_unconfigure(config):
         shutil.rmtree(path, ignore_errors=True)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module. XLA:CPU maps each executable's
+    code and data as three memory mappings, and the whole suite compiles thousands of
+    programs: kept to the end, they pass Linux's default vm.max_map_count (65530) and a
+    later compile fails inside XLA (a segfault or an abort), far from its cause."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture
 def x64():
     """Run a test in float64 (gradient checks), restoring the setting afterwards."""
