@@ -72,7 +72,8 @@ def read_mask(path: str | Path, shape: tuple) -> np.ndarray:
 
 def read_noise(path: str | Path, shape: tuple) -> np.ndarray:
     """A target's per-pixel standard error (what `jsmoke reference` writes beside it), as
-    float32 [K, H, W, 3]; (H, W, 3) or (K, H, W, 3) on file."""
+    float32 [K, H, W, 3]; (H, W, 3) or (K, H, W, 3) on file. shape: (K, H, W), K None for
+    any number of images."""
     p = Path(path)
     try:
         a = np.load(p, allow_pickle=False).astype(np.float32)
@@ -81,9 +82,9 @@ def read_noise(path: str | Path, shape: tuple) -> np.ndarray:
     k, h, w = shape
     if a.shape == (h, w, 3):
         a = a[None]
-    if a.shape != (k, h, w, 3):
-        raise MaskError(f"--noise {p}: expected shape ({h}, {w}, 3) or ({k}, {h}, {w}, 3), "
-                        f"got {tuple(a.shape)}")
+    if a.ndim != 4 or a.shape[1:] != (h, w, 3) or (k is not None and a.shape[0] != k):
+        want = f"({h}, {w}, 3) or ({'K' if k is None else k}, {h}, {w}, 3)"
+        raise MaskError(f"--noise {p}: expected shape {want}, got {tuple(a.shape)}")
     if not np.all(np.isfinite(a)) or a.min() < 0:
         raise MaskError(f"--noise {p}: standard errors must be finite and >= 0")
     return a

@@ -76,3 +76,23 @@ def test_opacity_shadows_lower_the_residual(ladder):
     ratio = {r["rung"]: r["smoke_ratio"] for r in rep["rungs"]}
     assert ratio["over + opacity + falloff"] < ratio["over + falloff"]
     assert ratio["over + opacity"] < ratio["over"]
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--noise", str(REFS / "orbit_128.noise.npy")], "expected shape (128, 128, 3) or (1,"),
+    (["--mask", str(REFS / "default_128.json")], "use a .npy, .png or .jpg file"),
+    (["--plate", str(REFS / "orbit_128_plate.npy")], "plate: expected shape"),
+])
+def test_bad_noise_mask_plate_are_one_line_errors(args, words):
+    p = subprocess.run([sys.executable, "-m", "jsmoke", "fit", *BASE[:4], "--target",
+                        str(REFS / "default_128.npy"), "--max-steps", "1", "-q", *args],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2, p.stderr
+    assert words in p.stderr and p.stderr.count("\n") == 1, p.stderr
+
+
+def test_plate_needs_a_target():
+    p = subprocess.run([sys.executable, "-m", "jsmoke", "fit", "--plate",
+                        str(REFS / "default_128_plate.npy")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "--plate goes with --target" in p.stderr, p.stderr

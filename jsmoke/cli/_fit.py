@@ -447,7 +447,7 @@ def pixel_weights(args, prepared, weights):
         elif args.noise is None and args.targets:
             found = [noise_sidecar(t) for t in args.targets]
             if all(found):
-                noise = np.concatenate([_noise_of(f, shape[1:]) for f in found], 0)
+                noise = np.concatenate([read_noise(f, (None,) + shape[1:]) for f in found], 0)
                 if noise.shape[0] != shape[0]:
                     raise UserError(f"noise beside the targets: {noise.shape[0]} image(s) for "
                                     f"{shape[0]} target image(s)")
@@ -463,17 +463,6 @@ def pixel_weights(args, prepared, weights):
     if not np.any(w > 0):
         raise UserError("every pixel has weight 0 (mask x target alpha)")
     return (None if weights is None and mask is None and noise is None else w), noise, mask
-
-
-def _noise_of(path, hw):
-    from .._weights import MaskError
-    a = np.load(path, allow_pickle=False).astype(np.float32)
-    a = a[None] if a.ndim == 3 else a
-    if a.shape[1:] != (*hw, 3) or not np.all(np.isfinite(a)) or a.min() < 0:
-        raise MaskError(f"{path}: expected finite standard errors >= 0 of shape "
-                        f"({hw[0]}, {hw[1]}, 3) or (F, {hw[0]}, {hw[1]}, 3), got "
-                        f"{tuple(a.shape)}")
-    return a
 
 
 def noise_floor(prepared, targets, res, noise, mask) -> dict:
