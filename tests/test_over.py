@@ -28,6 +28,7 @@ from test_gradients import (
     as_float64,
     check_frame_gradient,
     check_gradient,
+    prepare_float32,
     weights,
 )
 
@@ -352,12 +353,7 @@ def grad_prepared(shadow_mode, cache=True):
         if not cache:
             ov.append("render.fragment_cache_mb=0")
         scene = jsmoke.load_scene(GRAD_SCENE, ov)
-        x64 = jax.config.jax_enable_x64
-        jax.config.update("jax_enable_x64", False)
-        try:
-            _GRAD[key] = (scene, jsmoke.prepare(scene))
-        finally:
-            jax.config.update("jax_enable_x64", x64)
+        _GRAD[key] = (scene, prepare_float32(scene))
     return _GRAD[key]
 
 
