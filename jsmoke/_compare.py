@@ -3,7 +3,8 @@ parity tests assert.
 
 Buffers: particle positions at each frame (scene units), shadow map (linear light depth),
 opaque view depth, mesh shading (the opaque pass alone), smoke layer alone, final frame; for
-blend = over the smoke's transmittance; for shadows = opacity the opacity layers.
+blend = over the smoke's transmittance; for blend = wboit the accumulation (sum c a w, and A)
+and the revealage; for shadows = opacity the opacity layers.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _over
+from . import _over, _wboit
 from ._params import Params
 from ._prepare import prepare
 from ._render import render_jit, smoke_layer_jit
@@ -88,27 +89,26 @@ def _atol(x: float) -> str:
     return f"{k:.0f}/255" if abs(k - round(k)) < 1e-9 and k >= 1 else f"{x:g}"
 
 
-#: Shadow map (linear light depth): the same perspective-correct depth, so every texel but
-#: those whose centre lies within ~1/256 px of a silhouette agrees to float32 rounding
-#: (llvmpipe snaps vertices to 8 sub-pixel bits and applies the top-left rule; the JAX
-#: rasteriser tests the exact centre with a 2^-20 tolerance, see _raster.py). Reached: 100%
-#: within 1e-4 on the test scenes (64^2 maps), 99.9969% on the default scene's 512^2 map
-#: (8 silhouette texels of 262144); interior texels within ~1e-6. 99.9% allows 4 texels of
-#: a 64^2 map to sit on an edge, where 0 do.
-SHADOW_MAP = DepthBar(rtol=1e-4, fraction=0.999)
-#: Opaque view depth: as the shadow map. Reached: 100% within 1e-4 at 64 px, 99.9985% at
-#: 256 px (1 pixel); 99.95-100% within 1e-5.
-MESH_DEPTH = DepthBar(rtol=1e-4, fraction=0.999)
-#: Mesh shading (the opaque pass alone): inside a face the same float32 formulas agree to
-#: ~1e-6 (box_sphere reaches 135.5 dB); a silhouette pixel that takes the other face (or
-#: the background) differs by up to ~0.7 and sets the PSNR: worst 51.0 dB (default scene,
-#: 256 px), 61.6 dB at 64 px, 98.8 dB on the torus. 45 dB is 6 dB (4x the squared error)
-#: below the worst. Within 2/255: worst 99.951% (default scene at 64 px: 2 of 4096 pixels
-#: off; 99.9% allows 4); this is the bar llvmpipe's edge rule sets: on a GPU's rasteriser
-#: other pixels flip, in about the same number. Within 1e-4 (every float32 formula error
-#: is far below it, any formula error far above): worst 99.83% (torus: its SCAO x from
-#: the geometry shader's atan, see tests/test_gl.py's SCAO_X_ATOL), so >= 99% of pixels.
-MESH_SHADING = ImageBar(psnr_db=45.0, atol=2.0 / 255.0, fraction=0.999,
+#: Shadow map (linear light depth): the same perspective-correct depth, and the same
+#: coverage: the JAX rasteriser follows llvmpipe's rules (vertices snapped to 1/256 px,
+#: exact edge functions, the tie rule; docs/MODEL.md section 1), so every texel is covered
+#: by the same triangle and its depth agrees to float32 rounding. Reached: 100% within
+#: 1e-5 on every scene (99.98-100% within 1e-6). 99.97% within 1e-5 allows one texel of a
+#: 64^2 map; a GPU driver that rounds or breaks ties its own way may need more.
+SHADOW_MAP = DepthBar(rtol=1e-5, fraction=0.9997)
+#: Opaque view depth: as the shadow map. Reached: 100% within 1e-5 on every scene
+#: (99.93-100% within 1e-6).
+MESH_DEPTH = DepthBar(rtol=1e-5, fraction=0.9997)
+#: Mesh shading (the opaque pass alone): with coverage alike, only float32 formula
+#: rounding is left. Reached: worst 102.5 dB (default scene at 64 px; max |GL - JAX|
+#: 6.8e-4 at one pixel), 107.4 dB on the torus, 121.7 dB on the default scene at 256 px,
+#: 135.9 dB on box_sphere; 100% of pixels within 2/255. 90 dB is 12 dB below the worst; a
+#: single pixel that sees another surface (up to ~0.7 off) costs the PSNR 40-50 dB and
+#: fails it, as does any formula error. Within 2/255: >= 99.97% (one pixel of 64^2). Within
+#: 1e-4 (every float32 formula error is far below it, any formula error far above): worst
+#: 99.95% (the torus: its SCAO x from the geometry shader's atan, see tests/test_gl.py's
+#: SCAO_X_ATOL), so >= 99% of pixels.
+MESH_SHADING = ImageBar(psnr_db=90.0, atol=2.0 / 255.0, fraction=0.9997,
                         tight_atol=1e-4, tight_fraction=0.99)
 #: Smoke layer alone: no rasterised edges, the same per-fragment float32 formulas and a
 #: sum in another order (GL blends in draw order, XLA scatters). Reached: 132.3 dB and max
@@ -116,9 +116,9 @@ MESH_SHADING = ImageBar(psnr_db=45.0, atol=2.0 / 255.0, fraction=0.999,
 #: edges), >= 146.9 dB and <= 1.3e-6 at 64 px. 120 dB is 12 dB below the worst; every
 #: pixel within 1e-4 is 4x the worst. A formula error moves it by orders of magnitude more.
 SMOKE_LAYER = ImageBar(psnr_db=120.0, atol=1e-4, fraction=1.0)
-#: Final frame = mesh (or background) + smoke: its differences are the mesh's silhouettes
-#: (measured equal to the mesh shading's to 3 digits), so the mesh's bar; where there is no
-#: mesh (smoke_only: 146.8 dB) the smoke layer's bar is the tight one.
+#: Final frame = mesh (or background) + smoke: its differences are the mesh's (measured
+#: equal to the mesh shading's to 3 digits), so the mesh's bar; where there is no mesh
+#: (smoke_only: 146.8 dB) the smoke layer's bar is the tight one.
 FINAL_FRAME = MESH_SHADING
 
 #: Transmittance (blend = over): a product over the same fragments' coverage, no
@@ -152,9 +152,19 @@ class PeakBar:
 #: moves texels by orders of magnitude more (tests/test_opacity.py).
 OPACITY_MAP = PeakBar(rtol=1e-5)
 
+#: Accumulation (blend = wboit, [H, W, 4]: sum c a w and A = sum a w): sums of weighted
+#: colour with no natural unit (the weight g(z) runs to 3e3), so relative to the frame's
+#: peak, as the opacity maps. The same per-fragment float32 formulas summed in another
+#: order, no rasterised edge. Reached: max |GL - JAX| 1.5e-6 of the peak (tests/test_wboit.py's
+#: scenes); 1e-5 is 6x that.
+ACCUMULATION = PeakBar(rtol=1e-5)
+#: Revealage (blend = wboit): prod (1 - a), the over rung's transmittance, blended the same
+#: way in GL: its bar.
+REVEALAGE = TRANSMITTANCE
+
 BARS = {"shadow map": SHADOW_MAP, "mesh depth": MESH_DEPTH, "mesh shading": MESH_SHADING,
-        "opacity maps": OPACITY_MAP, "smoke layer": SMOKE_LAYER, "transmittance": TRANSMITTANCE,
-        "final frame": FINAL_FRAME}
+        "opacity maps": OPACITY_MAP, "accumulation": ACCUMULATION, "smoke layer": SMOKE_LAYER,
+        "transmittance": TRANSMITTANCE, "revealage": REVEALAGE, "final frame": FINAL_FRAME}
 
 
 def psnr(a, b) -> float:
@@ -179,7 +189,8 @@ def jax_buffers(scene, prep=None, params: Params | None = None) -> dict:
     """The JAX path's buffers, stacked over the K prepared frames (as the GL result)."""
     prep = prepare(scene) if prep is None else prep
     params = Params.from_scene(scene) if params is None else params
-    out = dict(frames=[], smoke=[], mesh=[], depth=[], shadow=[], transmittance=[], opacity=[])
+    out = dict(frames=[], smoke=[], mesh=[], depth=[], shadow=[], transmittance=[], opacity=[],
+               accumulation=[], revealage=[])
     for k in range(prep.count):
         fr = prep.frame(k)
         out["frames"].append(np.asarray(render_jit(params, fr, prep.cfg)))
@@ -187,6 +198,9 @@ def jax_buffers(scene, prep=None, params: Params | None = None) -> dict:
             out["smoke"].append(np.asarray(smoke_layer_jit(params, fr, prep.cfg)))
         if prep.cfg.has_smoke and prep.cfg.blend == "over":
             out["transmittance"].append(np.asarray(_over.transmittance(params, fr)))
+        if prep.cfg.has_smoke and prep.cfg.blend == "wboit":
+            out["accumulation"].append(np.asarray(_wboit.accumulation_jit(params, fr, prep.cfg)))
+            out["revealage"].append(np.asarray(_wboit.revealage(params, fr)))
         if prep.cfg.has_mesh:
             out["mesh"].append(np.asarray(mesh_color(fr.mesh, params.scao_ambient,
                                                      params.scao_gain, params.scao_ridge,
@@ -236,7 +250,8 @@ def compare(gl_result, jx: dict) -> list[Row]:
                         f"max <= {PARTICLE_ATOL:g}", float(d.max()) <= PARTICLE_ATOL))
     for name, a, b in (("shadow map", gl_result.shadow_maps, jx.get("shadow")),
                        ("mesh depth", gl_result.depth, jx.get("depth")),
-                       ("opacity maps", gl_result.opacity_maps, jx.get("opacity"))):
+                       ("opacity maps", gl_result.opacity_maps, jx.get("opacity")),
+                       ("accumulation", gl_result.accumulation, jx.get("accumulation"))):
         if a is None or b is None:
             continue
         bar = BARS[name]
@@ -247,6 +262,7 @@ def compare(gl_result, jx: dict) -> list[Row]:
     for name, a, b in (("mesh shading", gl_result.mesh, jx.get("mesh")),
                        ("smoke layer", gl_result.smoke, jx.get("smoke")),
                        ("transmittance", gl_result.transmittance, jx.get("transmittance")),
+                       ("revealage", gl_result.revealage, jx.get("revealage")),
                        ("final frame", gl_result.frames, jx.get("frames"))):
         if a is None or b is None:
             continue

@@ -7,7 +7,8 @@ parameter, nor does its coverage kappa f phi. So `build` keeps, for every fragme
 contribute (coverage > 0; the square patches are mostly empty corners and padding), its
 pixel and, in `pixel` mode, (cov * b_i, z_i + bias - z_w) for the 4 taps; fragments outside
 the light's frustum (lit = 1) go into a fixed image instead. In `center` mode each particle
-keeps its 4 taps and each fragment its coverage and particle.
+keeps its 4 taps and each fragment its coverage and particle. `blend` mode is stored as
+`pixel` mode, its taps and z_w taken at the fragment's shadow point w_beta instead of w.
 
 Fragments are sorted by pixel, which the sum exploits, as the execution layout says
 (`_frame.Layout.lit_sum`): "kernel", one Pallas kernel sums each pixel's run of fragments
@@ -29,15 +30,23 @@ import numpy as np
 
 from . import _litsum_gpu
 from ._falloff import falloff
-from ._shadow import SOFTNESS_FLOOR, one_sided_margin, shadow_taps, soft_step
+from ._shadow import (
+    SOFTNESS_FLOOR,
+    one_sided_margin,
+    per_fragment,
+    shadow_point,
+    shadow_taps,
+    soft_step,
+)
 from ._splat import coverage, patches
 
 
 class FragmentCache(NamedTuple):
     """C live fragments (padded to a static capacity with index = H*W, weight 0).
 
-    index [C] int32 flat pixel, sorted. pixel mode: weight [C, 4] cov*b_i (cov*F*b_i with
-    falloff on), margin [C, 4] z_i + bias - z_w (scene units); particle, taps, inside None.
+    index [C] int32 flat pixel, sorted. pixel (and blend) mode: weight [C, 4] cov*b_i
+    (cov*F*b_i with falloff on), margin [C, 4] z_i + bias - z_w (scene units); particle,
+    taps, inside None.
     center mode: weight [C] cov (cov*F of the particle's centre with falloff on); particle
     [C] int32; margin [M, 4], taps [M, 4] b_i and inside [M] bool per particle (a particle
     outside the light's frustum is lit).
@@ -70,7 +79,7 @@ def budget_mb(setting) -> float:
 
 
 def bytes_per_fragment(mode: str) -> int:
-    return 4 + (32 if mode == "pixel" else 8)
+    return 4 + (32 if per_fragment(mode) else 8)
 
 
 def slab_bytes(size: int, slabs: int) -> int:
@@ -101,9 +110,11 @@ def slab_size(pixel_counts) -> tuple[int, int]:
 
 
 def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
-               depth, fade_distance, mode, target=None):
+               depth, fade_distance, mode, target=None, beta=None):
     """All patch fragments, flat: (index, cov, weight4, margin4, particle, outside). With
-    the light's `target` (falloff on), pixel mode's weight4 and outside carry F(w)."""
+    the light's `target` (falloff on), pixel mode's weight4 and outside carry F(w). Blend
+    mode is pixel mode's layout with every tap (and F) at w_beta (`_shadow.shadow_point`):
+    the cache holds geometry only, so where the lookup happens costs a step nothing."""
     idx, cov, w4, m4, part, outside = [], [], [], [], [], []
     start = 0
     for bound, cap in buckets:
@@ -114,10 +125,11 @@ def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, 
         cov.append(c.reshape(-1))
         part.append(jnp.broadcast_to(jnp.arange(start, start + cap, dtype=jnp.int32)
                                      [:, None, None], c.shape).reshape(-1))
-        if mode == "pixel":
-            t = shadow_taps(light_view, shadow_map, pt.world)
+        if per_fragment(mode):
+            x = shadow_point(pt.world, pos[sl], mode, beta)
+            t = shadow_taps(light_view, shadow_map, x)
             ins = t.inside[..., None]
-            cl = c if target is None else c * falloff(pt.world, light_view.eye, target)
+            cl = c if target is None else c * falloff(x, light_view.eye, target)
             w4.append(jnp.where(ins, cl[..., None] * t.weights, 0.0).reshape(-1, 4))
             m4.append(jnp.where(ins, t.depths + bias - t.z[..., None], 0.0).reshape(-1, 4))
             outside.append(jnp.where(t.inside, 0.0, cl).reshape(-1))
@@ -128,9 +140,10 @@ def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, 
 
 def count(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
           fade_distance, mode):
-    """Live fragments (coverage > 0) of one frame per pixel, [H*W] int32."""
+    """Live fragments (coverage > 0) of one frame per pixel, [H*W] int32 (the coverage
+    alone: the same in every shadow mode, so the taps are skipped as in "center")."""
     idx, cov, *_ = _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos,
-                              radius, fade, depth, fade_distance, mode)
+                              radius, fade, depth, fade_distance, "center")
     hw = width * height
     return jnp.zeros(hw, jnp.int32).at[jnp.where(cov > 0, idx, hw)].add(1, mode="drop")
 
@@ -152,31 +165,32 @@ def _to_slabs(index, weight, margin, hw: int, size: int, slabs: int) -> Fragment
 
 
 def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
-          fade_distance, mode, capacity, slab=None, target=None, one_sided=False):
+          fade_distance, mode, capacity, slab=None, target=None, one_sided=False, beta=None):
     """-> (FragmentCache with `capacity` slots, lit_outside [H, W]: the coverage of pixel-mode
     fragments outside the light's frustum, whose lit is 1 whatever the softness).
 
-    slab: None (flat, sorted by pixel), or (L, S) for the slab layout (pixel mode only).
+    slab: None (flat, sorted by pixel), or (L, S) for the slab layout (pixel and blend
+    modes only). beta: `render.shadow_blend` in blend mode (taps and F at w_beta).
     target: the light's target [3] when falloff is on: F (`_falloff`) is multiplied into
     the weights and lit_outside, at the fragment's w (pixel mode) or at its particle's
     centre (center mode). one_sided: the one-sided soft weight, stored as clamped margins
     and doubled tap weights (`_shadow.one_sided_margin`)."""
     idx, cov, w4, m4, part, outside = _fragments(
         view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
-        fade_distance, mode, target)
-    if one_sided and mode == "pixel":
+        fade_distance, mode, target, beta)
+    if one_sided and per_fragment(mode):
         m4, gain = one_sided_margin(m4)
         w4 = gain * w4
     hw = width * height
     lit_outside = jnp.zeros(hw, cov.dtype)
-    if mode == "pixel":
+    if per_fragment(mode):
         lit_outside = lit_outside.at[idx].add(outside, mode="drop")
     live = cov > 0
     key = jnp.where(live, idx, hw)
     order = jnp.argsort(key, stable=True)[:capacity]
     keep = live[order]
     index = jnp.where(keep, idx[order], hw)
-    if mode == "pixel":
+    if per_fragment(mode):
         cache = FragmentCache(index, jnp.where(keep[:, None], w4[order], 0.0),
                               jnp.where(keep[:, None], m4[order], 0.0))
         if slab is not None:
@@ -196,7 +210,7 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
 
 _STATIC = ("width", "height", "buckets", "mode")
 count_jit = jax.jit(count, static_argnames=_STATIC)
-build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided"))
+build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"))
 
 
 def _fragment_values(cache: FragmentCache, softness):

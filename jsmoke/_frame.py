@@ -92,16 +92,20 @@ class RenderConfig:
     layout: Layout
     buckets: tuple = ()   # ((B, capacity), ...): splat patch size and particle slots per class
     cached: bool = False  # the smoke's fragments are cached (see _fragcache, or _over)
-    blend: str = "additive"  # additive (the thesis) | over (absorbing; see _over)
-    over_capacity: int = 0   # blend = over with a shadow: fragment slots a frame (see _over)
+    blend: str = "additive"  # additive (the thesis) | over (absorbing; see _over) | wboit
+    over_capacity: int = 0   # blend = over with a shadow, or wboit: fragment slots a frame
     soft_weight: str = "centred"  # the external shadow's weight: centred | one_sided
     falloff: str = "none"    # none (constant I_L, the thesis) | inverse_square (see _falloff)
-    light_target: tuple | None = None   # the light's target, when falloff is on
+    light_target: tuple | None = None   # the light's target, when F is formed (see _falloff)
+    spot: tuple | None = None   # (cutoff, beam) degrees of the light's spot cone, else None
     has_opacity: bool = False   # [smoke] shadows = "opacity" (see _opacity)
     opacity_layers: int = 0     # K
     opacity_size: int = 0       # S, texels a side
     opacity_buckets: tuple = ()  # the light view's footprint classes ((B, capacity), ...)
     opacity_capacity: int = 0   # smoke fragment slots a frame (see _opacity)
+    # beta of shadow_mode = blend (`_shadow.shadow_point`); None in the other modes, which
+    # ignore it, so that a beta they don't use never recompiles them
+    shadow_blend: float | None = None
 
 
 def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> RenderConfig:
@@ -117,9 +121,11 @@ def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> Rende
         has_mesh=mesh is not None, has_smoke=sm is not None,
         has_shadow=mesh is not None and bool(np.any(mesh.casts_shadow)), layout=layout,
         blend=sm.blend if sm else "additive", falloff=scene.light.falloff,
-        light_target=(None if scene.light.falloff == "none"
-                      else tuple(float(c) for c in scene.light.target)),
+        light_target=(tuple(float(c) for c in scene.light.target)
+                      if scene.light.forms_factor else None),
+        spot=scene.light.spot_angles(),
         soft_weight=r.soft_weight,
+        shadow_blend=r.shadow_blend if r.shadow_mode == "blend" else None,
         has_opacity=sm is not None and sm.shadows == "opacity",
         opacity_layers=sm.opacity_layers if sm else 0,
         opacity_size=sm.opacity_map_size if sm else 0)
@@ -135,10 +141,12 @@ class SmokeFrame(NamedTuple):
     the smoke's colour needs and no parameter but density scales. cache, lit_outside: the
     fragment cache (see `_fragcache`), when `RenderConfig.cached`. over: the depth-sorted
     fragments of `blend = "over"` (`_over.OverCache`), when cached and the scene has a
-    shadow, or when falloff is on (see `_falloff`). falloff_sum [H, W]: with falloff on,
-    additive blending and no shadow caster, the sum over fragments of kappa f phi F (the
-    lit sum, lit being 1), else None. opacity: the smoke's fragments with their opacity
-    (`_opacity.OpacityFragments`), when `RenderConfig.has_opacity` (None over the budget)."""
+    shadow, or when falloff is on (see `_falloff`); for `blend = "wboit"` the same cache
+    grouped by pixel with each fragment's depth weight (`_wboit`), whenever cached.
+    falloff_sum [H, W]: with falloff on, additive blending and no shadow caster, the sum
+    over fragments of kappa f phi F (the lit sum, lit being 1), else None. opacity: the
+    smoke's fragments with their opacity (`_opacity.OpacityFragments`), when
+    `RenderConfig.has_opacity` (None over the budget)."""
     pos: jax.Array
     radius: jax.Array
     fade: jax.Array
@@ -180,4 +188,13 @@ class Prepared:
         return len(self.frame_index)
 
     def frame(self, k: int) -> FrameData:
-        return jax.tree.map(lambda a: a[k], self.frames)
+        if not 0 <= k < self.count:   # a traced index would be clamped, not refused
+            raise IndexError(f"frame {k} of a prepared scene of {self.count}")
+        return _item(self.frames, k)
+
+
+@jax.jit
+def _item(frames, k):
+    # one program for all the arrays of a frame: indexed one by one, each shape and dtype
+    # would compile a program of its own (a few dozen, ~1 s on a 2-core CPU)
+    return jax.tree.map(lambda a: a[k], frames)

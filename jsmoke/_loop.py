@@ -127,7 +127,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
     bound, buckets, _ = footprint_classes(scene, (sim.pos, radius, fade), {view: cam},
                                           [(f, view) for f in range(nframes)])
     cfg = replace(cfg, splat_bound=bound, buckets=buckets)
-    if cfg.blend == "over" and needs_fragments(cfg):
+    if cfg.blend in ("over", "wboit") and needs_fragments(cfg):
         # the sorted fragments are built in the step; their count is bounded by every
         # patch pixel of every slot (prepare measures the frames instead: nothing is
         # measured ahead here)
@@ -189,7 +189,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
         lit = None
         if target is not None and cfg.blend == "additive" and not cfg.has_shadow:
             lit = falloff_sum(cam, lview, target, r.width, r.height, buckets, pos, rr, ff,
-                              depth, cfg.soft_fade_distance, cfg.shadow_mode)
+                              depth, cfg.soft_fade_distance, cfg.shadow_mode, cfg.shadow_blend)
         frame = FrameData(cam, lview, intensity, layer, smap,
                           SmokeFrame(pos, rr, ff, order, cov, falloff_sum=lit))
         img = render(params, frame, cfg)

@@ -34,10 +34,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _fragcache
+from . import _fragcache, _oit_weight
 from ._camera import lead, to_view_space
-from ._falloff import falloff, target_of
-from ._shadow import SOFTNESS_FLOOR, one_sided_margin, shadow_taps, soft_step
+from ._falloff import factor_on, falloff, target_of
+from ._shadow import (
+    SOFTNESS_FLOOR,
+    one_sided_margin,
+    per_fragment,
+    shadow_point,
+    shadow_taps,
+    soft_step,
+)
 from ._splat import coverage, patches
 
 
@@ -48,8 +55,9 @@ class OverCache(NamedTuple):
     index [C] int32 flat pixel; cov [C] kappa f phi; front [C] P_f, the sum of cov over the
     fragments in front of f at its pixel (0 for the frontmost). pixel mode: taps [C, 4]
     bilinear weights b_i, margin [C, 4] z_i + bias - z_w (scene units), inside [C] bool (in
-    the light's frustum; lit = 1 outside); particle None. center mode: particle [C] int32
-    slot, and taps, margin [M, 4], inside [M] of each particle's centre.
+    the light's frustum; lit = 1 outside); particle None (blend mode likewise, at w_beta).
+    center mode: particle [C] int32 slot, and taps, margin [M, 4], inside [M] of each
+    particle's centre.
 
     Slab layout (`Layout.lit_sum == "slabs"`, as `_fragcache`'s): index [S] the pixel of
     each slab, and every per-fragment field [S, L, ...]: a pixel's fragments, in order,
@@ -59,7 +67,11 @@ class OverCache(NamedTuple):
     falloff [C] (slabs: [S, L]): F of each fragment (`_falloff`; at w in pixel mode, at its
     particle's centre in center mode) when `[light] falloff` is on, else None. Without a
     shadow caster (a cache built for falloff alone) taps and margin are 0 and inside False:
-    lit = 1."""
+    lit = 1.
+
+    blend = wboit (`_wboit`, MODEL.md 8.6) caches the same fragments sorted by pixel alone
+    (no depth order within a pixel), with front None and depth_weight [C] (slabs: [S, L])
+    the weight function's depth factor g(z_p) of each fragment's particle."""
     index: jax.Array
     cov: jax.Array
     front: jax.Array
@@ -68,6 +80,7 @@ class OverCache(NamedTuple):
     inside: jax.Array
     particle: jax.Array | None = None
     falloff: jax.Array | None = None
+    depth_weight: jax.Array | None = None
 
 
 def depth_rank(view, pos, order):
@@ -103,9 +116,10 @@ def _no_taps(shape, dtype):
 
 
 def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
-               depth, fade_distance, mode, target=None):
+               depth, fade_distance, mode, target=None, beta=None):
     """All patch fragments, flat: (index, cov, particle slot, taps4, margin4, inside, F)
-    (F None without a `target`; taps4, margin4, inside None in center mode)."""
+    (F None without a `target`; taps4, margin4, inside None in center mode). Pixel mode
+    looks up at w, blend mode at w_beta (`_shadow.shadow_point`, beta its static β)."""
     idx, cov, part, b4, m4, ins, fall = [], [], [], [], [], [], []
     start = 0
     for bound, cap in buckets:
@@ -116,18 +130,19 @@ def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, 
         cov.append(c.reshape(-1))
         part.append(jnp.broadcast_to(jnp.arange(start, start + cap, dtype=jnp.int32)
                                      [:, None, None], c.shape).reshape(-1))
-        if mode == "pixel" and shadow_map is None:
+        x = shadow_point(pt.world, pos[sl], mode, beta) if per_fragment(mode) else None
+        if x is not None and shadow_map is None:
             b, m, i = _no_taps(c.shape, c.dtype)
             b4.append(b.reshape(-1, 4))
             m4.append(m.reshape(-1, 4))
             ins.append(i.reshape(-1))
-        elif mode == "pixel":
-            t = shadow_taps(light_view, shadow_map, pt.world)
+        elif x is not None:
+            t = shadow_taps(light_view, shadow_map, x)
             b4.append(t.weights.reshape(-1, 4))
             m4.append((t.depths + bias - t.z[..., None]).reshape(-1, 4))
             ins.append(t.inside.reshape(-1))
-        if mode == "pixel" and target is not None:
-            fall.append(falloff(pt.world, light_view.eye, target).reshape(-1))
+        if x is not None and target is not None:
+            fall.append(falloff(x, light_view.eye, target).reshape(-1))
         start += cap
     cat = lambda xs: jnp.concatenate(xs) if xs else None
     if mode == "center" and target is not None:
@@ -136,30 +151,41 @@ def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, 
 
 
 def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, order,
-          depth, fade_distance, mode, capacity, target=None, one_sided=False) -> OverCache:
+          depth, fade_distance, mode, capacity, target=None, one_sided=False,
+          blend="over", beta=None) -> OverCache:
     """The depth-sorted fragments of one frame (see OverCache), `capacity` slots. shadow_map
     None: nothing casts a shadow (lit = 1); target: the light's target [3] when falloff is
     on; one_sided: the one-sided soft weight (clamped margins, doubled tap weights, as
-    `_shadow.one_sided_margin`)."""
+    `_shadow.one_sided_margin`); blend "wboit": sorted by pixel only, with each fragment's
+    depth weight in place of what lies in front of it; beta: `render.shadow_blend` in blend
+    mode (stored as pixel mode, at w_beta)."""
     idx, cov, part, b4, m4, ins, fall = _fragments(view, light_view, shadow_map, bias, width,
                                                    height, buckets, pos, radius, fade, depth,
-                                                   fade_distance, mode, target)
-    if one_sided and mode == "pixel" and shadow_map is not None:
+                                                   fade_distance, mode, target, beta)
+    if one_sided and per_fragment(mode) and shadow_map is not None:
         m4, gain = one_sided_margin(m4)
         b4 = gain * b4
     hw = width * height
-    rank = depth_rank(view, pos, order)
     live = cov > 0
-    perm = jnp.lexsort((rank[part], jnp.where(live, idx, hw)))[:capacity]
+    key = jnp.where(live, idx, hw)
+    if blend == "over":
+        rank = depth_rank(view, pos, order)
+        perm = jnp.lexsort((rank[part], key))[:capacity]
+    else:   # order-independent: grouped by pixel only, for the sums' layouts
+        perm = jnp.argsort(key, stable=True)[:capacity]
     keep = live[perm]
     index = jnp.where(keep, idx[perm], hw)
     c = jnp.where(keep, cov[perm], 0.0)
-    front = exclusive_run_sums(c, index)
+    front, dw = None, None
+    if blend == "over":
+        front = exclusive_run_sums(c, index)
+    else:
+        dw = jnp.where(keep, _oit_weight.particle_depth_weight(view, pos)[part[perm]], 0.0)
     f = None if fall is None else jnp.where(keep, fall[perm], 0.0)
-    if mode == "pixel":
+    if per_fragment(mode):
         return OverCache(index, c, front, jnp.where(keep[:, None], b4[perm], 0.0),
                          jnp.where(keep[:, None], m4[perm], 0.0), keep & ins[perm],
-                         falloff=f)
+                         falloff=f, depth_weight=dw)
     if shadow_map is None:
         taps, margin, inside = _no_taps(pos.shape[:1], pos.dtype)
     else:
@@ -168,7 +194,7 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
         if one_sided:
             margin, gain = one_sided_margin(margin)
             taps = gain * taps
-    return OverCache(index, c, front, taps, margin, inside, part[perm], f)
+    return OverCache(index, c, front, taps, margin, inside, part[perm], f, dw)
 
 
 def to_slabs(cache: OverCache, hw: int, size: int, slabs: int) -> OverCache:
@@ -186,29 +212,32 @@ def to_slabs(cache: OverCache, hw: int, size: int, slabs: int) -> OverCache:
     put = lambda a: jnp.zeros((slabs * size,) + a.shape[1:], a.dtype).at[dest].set(
         a, mode="drop").reshape((slabs, size) + a.shape[1:])
     pixel = jnp.full(slabs, hw, jnp.int32).at[dest // size].set(index, mode="drop")
-    f = None if cache.falloff is None else put(cache.falloff)
+    opt = lambda a: None if a is None else put(a)
+    f, dw = opt(cache.falloff), opt(cache.depth_weight)
     if cache.particle is None:      # pixel mode: the taps are the fragments'
-        return OverCache(pixel, put(cache.cov), put(cache.front), put(cache.taps),
-                         put(cache.margin), put(cache.inside), falloff=f)
-    return cache._replace(index=pixel, cov=put(cache.cov), front=put(cache.front),
-                          particle=put(cache.particle), falloff=f)
+        return OverCache(pixel, put(cache.cov), opt(cache.front), put(cache.taps),
+                         put(cache.margin), put(cache.inside), falloff=f, depth_weight=dw)
+    return cache._replace(index=pixel, cov=put(cache.cov), front=opt(cache.front),
+                          particle=put(cache.particle), falloff=f, depth_weight=dw)
 
 
-def build_slabs(*args, capacity, slab=None, target=None, one_sided=False) -> OverCache:
+def build_slabs(*args, capacity, slab=None, target=None, one_sided=False,
+                blend="over", beta=None) -> OverCache:
     """`build`, then the slab layout when `slab` = (L, S) is given."""
-    cache = build(*args, capacity=capacity, target=target, one_sided=one_sided)
+    cache = build(*args, capacity=capacity, target=target, one_sided=one_sided, blend=blend,
+                  beta=beta)
     width, height = args[4], args[5]
     return cache if slab is None else to_slabs(cache, width * height, *slab)
 
 
 build_jit = jax.jit(build_slabs, static_argnums=(4, 5, 6, 13),
-                    static_argnames=("capacity", "slab", "one_sided"))
+                    static_argnames=("capacity", "slab", "one_sided", "blend", "beta"))
 
 
 def bytes_per_fragment(mode: str, falloff: bool = False) -> int:
-    # index, cov, front; pixel mode: 4 taps, 4 margins, inside; center mode: the particle;
-    # with falloff, F
-    return 12 + (33 if mode == "pixel" else 4) + (4 if falloff else 0)
+    # index, cov, front (wboit: the depth weight); pixel mode: 4 taps, 4 margins, inside;
+    # center mode: the particle; with falloff, F
+    return 12 + (33 if per_fragment(mode) else 4) + (4 if falloff else 0)
 
 
 def slab_bytes(mode: str, size: int, slabs: int, falloff: bool = False) -> int:
@@ -240,15 +269,17 @@ def _count_args(fr, cfg) -> tuple:
 
 def needs_fragments(cfg) -> bool:
     """Whether the over rung's lit sum needs the fragments: a shadow caster (lit varies) or
-    falloff (F varies); else it is 1 - T, a function of the coverage image."""
-    return cfg.has_smoke and (cfg.has_shadow or cfg.falloff != "none")
+    the light's factor (F varies: falloff, a spot cone); else it is 1 - T, a function of
+    the coverage image. The wboit rung always does: its weight sum is not a function of the
+    coverage image (MODEL.md 8.6)."""
+    return cfg.has_smoke and (cfg.blend == "wboit" or cfg.has_shadow or factor_on(cfg))
 
 
 def with_over_fragments(items: list, cfg, budget_mb):
-    """prepare's stage for blend = over: with a shadow caster or falloff (`needs_fragments`),
-    the fragment capacity (into cfg.over_capacity) and, when it fits the budget (MB or
-    "auto", as the additive cache), each item's OverCache (cfg.cached). Returns (items,
-    cfg)."""
+    """prepare's stage for blend = over or wboit: where the fragments are needed
+    (`needs_fragments`), the fragment capacity (into cfg.over_capacity) and, when it fits
+    the budget (MB or "auto", as the additive cache), each item's OverCache (cfg.cached).
+    Returns (items, cfg)."""
     from dataclasses import replace
 
     if not needs_fragments(cfg):
@@ -267,7 +298,8 @@ def with_over_fragments(items: list, cfg, budget_mb):
         return items, cfg
     out = [fr._replace(smoke=fr.smoke._replace(over=build_jit(
         *build_args(fr, cfg), capacity=capacity, slab=slab, target=target,
-        one_sided=cfg.soft_weight == "one_sided"))) for fr in items]
+        one_sided=cfg.soft_weight == "one_sided", blend=cfg.blend, beta=cfg.shadow_blend)))
+        for fr in items]
     return out, replace(cfg, cached=True)
 
 
@@ -351,7 +383,8 @@ def smoke_layer(params, frame, cfg):
         cache = sm.over
         if cache is None:       # over the budget: sorted here, every call (same values)
             cache = build(*build_args(frame, cfg), capacity=cfg.over_capacity,
-                          target=target_of(cfg), one_sided=cfg.soft_weight == "one_sided")
+                          target=target_of(cfg), one_sided=cfg.soft_weight == "one_sided",
+                          beta=cfg.shadow_blend)
         lit = lit_sum(cache, params.density, params.softness, cfg.width, cfg.height,
                       cfg.layout)
     else:

@@ -1,6 +1,6 @@
 """The device frame loop (`_loop`): frame k of the compiled step is frame k of `prepare` +
-`render`, for a still and an orbiting light, both blends, falloff on and off, and the CLI's
-`render --loop` writes what the prepared path writes."""
+`render`, for a still and an orbiting light, the three blends, falloff on and off, and the
+CLI's `render --loop` writes what the prepared path writes."""
 
 from __future__ import annotations
 
@@ -28,6 +28,9 @@ CASES = {
                              ['smoke.blend="over"', 'light.falloff="inverse_square"']),
     "smoke only, falloff": (ROOT / "tests/scenes/gl_smoke_only.toml",
                             ['light.falloff="inverse_square"']),
+    # weighted blended OIT: its fragments built in the step, as the over rung's
+    "orbit, wboit, centre mode": (ROOT / "data/scenes/orbit.toml",
+                                  ['smoke.blend="wboit"', 'render.shadow_mode="center"']),
 }
 
 

@@ -11,7 +11,8 @@
    external shadow, light falloff and lit gain, SRC_ALPHA/ONE blending into the mesh colour
    and into a zero layer
    (`[smoke] blend = "over"`: sorted back to front on the host, premultiplied, ONE /
-   ONE_MINUS_SRC_ALPHA, the zero layer's alpha keeping the transmittance).
+   ONE_MINUS_SRC_ALPHA, the zero layer's alpha keeping the transmittance; `"wboit"`:
+   unsorted into an accumulation and a weight target, then a composite pass, MODEL.md 8.6).
 
 Every input that is not geometry (frame steps, light per frame, cameras, noise, slots and
 phases, tolerances) comes from the host functions both back ends share (`jsmoke._setup`),
@@ -48,6 +49,9 @@ except ImportError:  # create_context() reports it as GLUnavailable, with what t
 # Texture units: the shadow map and the opaque depth for sampler2Ds, the corner table for
 # the samplerBuffer (two samplers of different types may not share a unit).
 _SHADOW_UNIT, _DEPTH_UNIT, _CORNER_UNIT = 0, 1, 2
+# The wboit composite's two targets, read after the particle pass: units the particle pass
+# has finished with (every pass binds what it reads before it draws).
+_ACCUM_UNIT, _WEIGHT_UNIT = 0, 1
 
 
 @dataclass
@@ -65,7 +69,9 @@ class GLResult:
     frames[k] is frame frame_index[k] from camera view_index[k]; steps[f] the step of frame
     f. transmittance [K, H, W] (blend = over only, else None): the share of the mesh or
     background that the smoke lets through, exp(-density sum kappa f phi). seconds: wall
-    time of each pass (ctx.finish() before each clock read).
+    time of each pass (ctx.finish() before each clock read). accumulation [K, H, W, 4] and
+    revealage [K, H, W] (blend = wboit only, else None; MODEL.md 8.6): channels 0-2 sum_f
+    c_f a_f w_f, channel 3 A = sum_f a_f w_f; R = prod_f (1 - a_f).
     """
     frames: np.ndarray
     smoke: np.ndarray
@@ -79,6 +85,8 @@ class GLResult:
     transmittance: np.ndarray | None = None
     seconds: dict = field(default_factory=dict)
     opacity_maps: np.ndarray | None = None   # [F, K, S, S] shadows = opacity (gl/_opacity)
+    accumulation: np.ndarray | None = None
+    revealage: np.ndarray | None = None
 
 
 def param_values(scene: Scene, params=None) -> dict[str, float]:
@@ -127,9 +135,15 @@ class _Targets:
     layer alone). Shadow pass: R32F linear light depth over its own depth buffer.
 
     Each differently-cleared texture also has a framebuffer of its own, since
-    moderngl's clear() sets every attachment of a framebuffer to one value."""
+    moderngl's clear() sets every attachment of a framebuffer to one value.
 
-    def __init__(self, ctx, pool: Pool, width: int, height: int, shadow_size: int | None):
+    wboit (MODEL.md 8.6): an accumulation and a weight target (RGBA32F), the particle
+    pass's in place of the colour and smoke ones; one blend state serves both (GL 3.3 has
+    no per-attachment blend functions): colour ONE, ONE, alpha ZERO, ONE_MINUS_SRC_ALPHA, so
+    the revealage is each target's alpha."""
+
+    def __init__(self, ctx, pool: Pool, width: int, height: int, shadow_size: int | None,
+                 wboit: bool = False):
         tex = lambda size, comps: pool(ctx.texture(size, comps, dtype="f4"))
         self.color = tex((width, height), 4)
         self.depth = tex((width, height), 1)
@@ -146,7 +160,13 @@ class _Targets:
         else:  # the shaders still declare the sampler: give it a complete texture
             self.shadow = pool(ctx.texture((1, 1), 1, f32([1.0]).tobytes(), dtype="f4"))
             self.shadow_fbo = None
-        for t in (self.color, self.depth, self.smoke, self.shadow):
+        read = [self.color, self.depth, self.smoke, self.shadow]
+        if wboit:
+            self.accum = tex((width, height), 4)
+            self.weight = tex((width, height), 4)
+            self.wboit_fbo = pool(ctx.framebuffer([self.accum, self.weight]))
+            read += [self.accum, self.weight]
+        for t in read:
             t.filter = (moderngl.NEAREST, moderngl.NEAREST)  # read by texelFetch only
 
 
@@ -173,6 +193,24 @@ def falloff_d2(light: View, target) -> float:
     the JAX path forms it."""
     d0 = f32(target) - f32(light.eye)
     return float(np.sum(d0 * d0, dtype=np.float32))
+
+
+def factor_uniforms(light: View, settings) -> dict:
+    """falloff.glsl's uniforms for this frame's light view (settings: the scene's
+    LightSettings, whose `forms_factor` holds): F_dist's switch and |target - p_L|^2, and
+    the spot cone's axis, cosines, cutoff and inverse width, the angles formed from the
+    degrees in float64 and rounded once to float32 as the JAX path rounds them."""
+    u = dict(u_falloff_dist=settings.falloff != "none",
+             u_falloff_d2=falloff_d2(light, settings.target))
+    angles = settings.spot_angles()
+    u["u_spot"] = angles is not None
+    if angles is not None:
+        c, b = np.radians(angles[0]), np.radians(angles[1])
+        a = (f32(settings.target) - f32(light.eye)).astype(np.float64)
+        u.update(u_spot_axis=f32(a / np.linalg.norm(a)), u_spot_cos_cutoff=float(f32(np.cos(c))),
+                 u_spot_cos_beam=float(f32(np.cos(b))), u_spot_cutoff=float(f32(c)),
+                 u_spot_inv_width=float(f32(1.0 / (c - b))) if c > b else 0.0)
+    return u
 
 
 def _read_r(tex, w: int, h: int) -> np.ndarray:
@@ -222,6 +260,9 @@ class GLRenderer:
             self._opacity = program(ctx, "opacity.vert", "opacity.frag", "opacity.geom")
             set_uniforms(self._mesh, **sampler_units())
             set_uniforms(self._splat, **sampler_units())
+            self._composite = program(ctx, "wboit_composite.vert", "wboit_composite.frag")
+            set_uniforms(self._composite, u_accum=_ACCUM_UNIT, u_weight=_WEIGHT_UNIT)
+            self._fullscreen = ctx.vertex_array(self._composite, [])
             # Draw calls, transform feedback included, need a complete framebuffer bound;
             # a standalone EGL context has none of its own.
             self._idle_fbo = ctx.framebuffer([ctx.renderbuffer((1, 1))])
@@ -315,6 +356,32 @@ class GLRenderer:
             set_uniforms(self._mesh, **pd.uniforms)
             pd.mesh_vao.render(moderngl.TRIANGLES_ADJACENCY)
 
+    def _wboit_pass(self, tg: _Targets, sim: ParticleSim, cam: View, step: int):
+        """blend = wboit (MODEL.md 8.6): the billboards in the system's order, no sort, into
+        the accumulation and weight targets (colour ONE, ONE; alpha, cleared to 1, ZERO,
+        ONE_MINUS_SRC_ALPHA: the revealage); then the composite, one triangle over the
+        viewport, (accum / max(A, eps), R) blended ONE_MINUS_SRC_ALPHA, SRC_ALPHA onto the
+        mesh colour and onto a zero smoke layer (alpha: R)."""
+        ctx = self.ctx
+        tg.wboit_fbo.clear(0.0, 0.0, 0.0, 1.0)
+        tg.wboit_fbo.use()
+        ctx.enable_only(moderngl.BLEND)
+        ctx.blend_equation = moderngl.FUNC_ADD
+        ctx.blend_func = (moderngl.ONE, moderngl.ONE, moderngl.ZERO,
+                          moderngl.ONE_MINUS_SRC_ALPHA)
+        tg.shadow.use(_SHADOW_UNIT)
+        tg.depth.use(_DEPTH_UNIT)
+        set_uniforms(self._splat, u_step=step, u_clip=clip_matrix(cam), u_over=False,
+                     u_wboit=True, **view_uniforms(cam))
+        sim.splat_vao.render(moderngl.POINTS, vertices=sim.n)
+        tg.smoke_fbo.clear(0.0, 0.0, 0.0, 0.0)
+        tg.splat_fbo.use()
+        ctx.blend_func = (moderngl.ONE_MINUS_SRC_ALPHA, moderngl.SRC_ALPHA, moderngl.ONE,
+                          moderngl.ZERO)
+        tg.accum.use(_ACCUM_UNIT)
+        tg.weight.use(_WEIGHT_UNIT)
+        self._fullscreen.render(moderngl.TRIANGLES, vertices=3)
+
     def _smoke_pass(self, tg: _Targets, sim: ParticleSim, cam: View, step: int,
                     positions: np.ndarray | None = None):
         """Billboards blended SRC_ALPHA, ONE onto the mesh colour and onto zero; with
@@ -335,7 +402,7 @@ class GLRenderer:
         tg.shadow.use(_SHADOW_UNIT)
         tg.depth.use(_DEPTH_UNIT)
         set_uniforms(self._splat, u_step=step, u_clip=clip_matrix(cam), u_over=over,
-                     **view_uniforms(cam))
+                     u_wboit=False, **view_uniforms(cam))
         if over:
             sim.draw_sorted(back_to_front(cam, positions))
         else:
@@ -375,10 +442,11 @@ class GLRenderer:
         w, h = r.width, r.height
         intensity = f32(scene.light.intensity)
         background = tuple(float(c) for c in f32(r.background))
-        falloff = scene.light.falloff != "none"
+        falloff = scene.light.forms_factor   # F: inverse-square falloff, a spot cone, or both
 
         kk = nframes * len(views)
         over = smoke is not None and smoke.blend == "over"
+        wboit = smoke is not None and smoke.blend == "wboit"
         out = GLResult(
             frames=np.empty((kk, h, w, 3), np.float32),
             smoke=np.zeros((kk, h, w, 3), np.float32),
@@ -389,13 +457,15 @@ class GLRenderer:
             frame_index=tuple(f for f in range(nframes) for _ in views),
             view_index=tuple(v for _ in range(nframes) for v in views),
             steps=steps,
-            transmittance=np.empty((kk, h, w), np.float32) if over else None)
+            transmittance=np.empty((kk, h, w), np.float32) if over else None,
+            accumulation=np.empty((kk, h, w, 4), np.float32) if wboit else None,
+            revealage=np.empty((kk, h, w), np.float32) if wboit else None)
 
         pool = Pool()
         try:
             with clock("upload"):
                 self._idle_fbo.use()
-                tg = _Targets(ctx, pool, w, h, size if has_shadow else None)
+                tg = _Targets(ctx, pool, w, h, size if has_shadow else None, wboit)
                 parts, tbo = [], None
                 if mesh is not None:
                     corners = np.concatenate([mesh.normals.reshape(-1, 3),
@@ -410,12 +480,15 @@ class GLRenderer:
                     out.opacity_maps = np.empty((nframes, smoke.opacity_layers,
                                                  smoke.opacity_map_size,
                                                  smoke.opacity_map_size), np.float32)
-                mode = {"pixel": 1, "center": 2}[r.shadow_mode] if opac else 0
+                # where the splat shaders look a fragment's shadow up: 1 at w (FS), 2 at the
+                # centre (VS), 3 at w_beta (FS); 0 where nothing is looked up
+                where = {"pixel": 1, "center": 2, "blend": 3}[r.shadow_mode]
+                mode = where if opac else 0
                 set_uniforms(self._mesh, u_has_opacity=opac is not None, u_density=pv["density"])
                 if smoke is not None:
                     sim = ParticleSim(ctx, pool, self._step, self._splat, smoke, r, nframes)
-                    lit_mode = (1 if r.shadow_mode == "pixel" else 2) if has_shadow else 0
-                    falloff_mode = 0 if not falloff else (1 if r.shadow_mode == "pixel" else 2)
+                    lit_mode = where if has_shadow else 0
+                    falloff_mode = where if falloff else 0
                     set_uniforms(
                         self._splat, u_life_steps=sim.life_steps, u_dt=float(np.float32(r.dt)),
                         u_radius0=smoke.radius, u_growth=smoke.growth, u_fade_in=smoke.fade_in,
@@ -424,6 +497,7 @@ class GLRenderer:
                         u_smoke_ambient=pv["smoke_ambient"], u_smoke_albedo=f32(smoke.albedo),
                         u_light_intensity=intensity, u_softness=pv["softness"],
                         u_lit_mode=lit_mode, u_falloff_mode=falloff_mode,
+                        u_shadow_blend=r.shadow_blend if r.shadow_mode == "blend" else 0.0,
                         u_lit_gain=pv["lit_gain"],
                         u_one_sided=r.soft_weight == "one_sided", u_opacity_mode=mode)
                 set_uniforms(self._mesh, u_light_intensity=intensity, u_has_shadow=has_shadow,
@@ -442,7 +516,7 @@ class GLRenderer:
 
                 lu = light_uniforms(lviews[f], size, scene.light.bias)
                 if falloff:
-                    lu["u_falloff_d2"] = falloff_d2(lviews[f], scene.light.target)
+                    lu.update(factor_uniforms(lviews[f], scene.light))
                 set_uniforms(self._mesh, u_light_pos=f32(lpos[f]), **lu)
                 set_uniforms(self._splat, **lu)
                 if has_shadow and (f == 0 or not still):
@@ -469,13 +543,22 @@ class GLRenderer:
                         out.depth[k] = _read_r(tg.depth, w, h)
                     if sim is not None:
                         with clock("smoke"):
-                            self._smoke_pass(tg, sim, cams[v], steps[f],
-                                             out.particles[f] if over else None)
+                            if wboit:
+                                self._wboit_pass(tg, sim, cams[v], steps[f])
+                            else:
+                                self._smoke_pass(tg, sim, cams[v], steps[f],
+                                                 out.particles[f] if over else None)
                         with clock("readback"):
                             out.frames[k] = _read_rgb(tg.color, w, h)
                             out.smoke[k] = _read_rgb(tg.smoke, w, h)
                             if over:
                                 out.transmittance[k] = _read_alpha(tg.smoke, w, h)
+                            if wboit:
+                                acc = np.frombuffer(tg.accum.read(), np.float32).reshape(
+                                    h, w, 4)[::-1]
+                                out.accumulation[k, ..., :3] = acc[..., :3]
+                                out.accumulation[k, ..., 3] = _read_rgb(tg.weight, w, h)[..., 0]
+                                out.revealage[k] = acc[..., 3]
                     else:
                         out.frames[k] = out.mesh[k]
                     k += 1

@@ -18,11 +18,14 @@ uniform float u_growth;
 uniform float u_fade_in;
 uniform float u_fade_out;
 uniform float u_lifetime;
-uniform int u_lit_mode;         // 0: nothing casts a shadow (lit = 1); 1: pixel; 2: center
+uniform int u_lit_mode;         // 0: nothing casts a shadow (lit = 1); 1: pixel; 2: center;
+                                // 3: blend (in the FS)
 uniform float u_bias;
 uniform float u_softness;
-uniform int u_falloff_mode;     // 0: off (F = 1); 1: F at the fragment's w; 2: at the centre
-uniform int u_opacity_mode;     // MODEL.md 8.4: 0 off; 1 pixel (in the FS); 2 center (here)
+uniform int u_falloff_mode;     // 0: off (F = 1); 1: F at the fragment's w; 2: at the centre;
+                                // 3: at w_beta (in the FS)
+uniform int u_opacity_mode;     // MODEL.md 8.4: 0 off; 1 pixel (in the FS); 2 center (here);
+                                // 3 blend (in the FS)
 uniform float u_density;
 
 out vec3 v_pos;
