@@ -7,6 +7,7 @@ took; a fit reports its compile time apart from its solve time, so it compiles e
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -28,7 +29,9 @@ def compiled(kind: str, fun, args, static: dict):
     if hit is not None:
         return hit, 0.0
     t0 = time.perf_counter()
-    exe = jax.jit(lambda *a: fun(*a, **static)).lower(*args).compile()
+    run = functools.partial(fun, **static)
+    run.__name__ = kind   # the program's name in JAX's logs and cache: jit_solve, ...
+    exe = jax.jit(run).lower(*args).compile()
     while len(COMPILED) >= COMPILED_MAX:
         COMPILED.pop(next(iter(COMPILED)))
     COMPILED[key] = exe

@@ -9,9 +9,11 @@ initial values.
 
 The solve is one jit-compiled `lax.while_loop` around the solver's own `init` / `step` /
 `terminate` (what `optimistix.least_squares` runs, less the adjoint we don't need), so that
-the loss after every step is recorded in the loop's carry and reported to the terminal as it
-happens. Targets, the start and the prepared frames are traced arguments: a new target, a
-new start, or another scene of the same shapes reuses the compiled executable.
+the loss after every step is recorded in the loop's carry. With progress asked for, the
+host runs the loop in chunks and reports each chunk's steps as they come; the program holds
+no host callback, so JAX's persistent cache keeps it between runs. Targets, the start and
+the prepared frames are traced arguments: a new target, a new start, or another scene of
+the same shapes reuses the compiled executable.
 
 At the solution, `_identify` reads the Jacobian: which parameters the images constrain,
 and whether the solver stalled. `auto_freeze` refits with the unconstrained ones frozen at
@@ -20,6 +22,7 @@ their initial values, and says so.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -80,16 +83,16 @@ def loss_of(residual) -> jax.Array:
 def default_names(cfg: RenderConfig) -> tuple:
     """The parameters of the passes a scene builds (MODEL.md 5: model no more than the scene
     needs); whether the images constrain them is the Jacobian's to say. The lit gain only
-    with blend = over: on the additive rung the smoke is density * rho_s (A_s sum kappa f phi
-    + g I_L sum kappa f phi F lit), where density * A_s and density * g are all that the
-    images see (MODEL.md 8.3)."""
+    with blend = over or wboit: on the additive rung the smoke is density * rho_s (A_s sum
+    kappa f phi + g I_L sum kappa f phi F lit), where density * A_s and density * g are all
+    that the images see (MODEL.md 8.3)."""
     names = []
     if cfg.has_smoke:
         names.append("density")
         if cfg.has_shadow:
             names.append("softness")
         names.append("smoke_ambient")
-        if cfg.blend == "over":
+        if cfg.blend in ("over", "wboit"):
             names.append("lit_gain")
     if cfg.has_mesh:
         names += ["scao_ambient", "scao_gain", "scao_ridge"]
@@ -151,15 +154,6 @@ def make_solver(name: str, rtol: float, atol: float):
     raise FitError(f"unknown solver {name!r} (known: {', '.join(SOLVERS)})")
 
 
-_progress_sink: list = [None]   # the callback of the fit now running (not part of the trace)
-
-
-def _emit(step, loss, step_size):
-    cb = _progress_sink[0]
-    if cb is not None:
-        cb(int(step), float(loss), float(step_size))
-
-
 def _state_loss(state, lsq: bool):
     """The loss at the solver's current iterate, where its state already holds it (saves a
     render per step); None where it doesn't."""
@@ -171,15 +165,20 @@ def _state_loss(state, lsq: bool):
     return None
 
 
-def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name, rtol, atol,
-           capacity, clip):
-    """The whole solve, traced once: returns (u, num_steps, result index, losses [C+1],
-    step sizes [C+1], u after each step [C+1, n]); entry 0 is the start, NaN past num_steps.
-    max_steps is traced (<= capacity, the static length of the history)."""
-    TRACE_COUNT["solve"] += 1
+# The solve is one compiled program without a host callback (JAX keeps no program with
+# one in its persistent cache, so a callback for progress would cost its compile on every
+# run). It runs the solver's loop from the start, or, with `resume`, from the carry of an
+# earlier call (the start not computed), until the solve stops or `until` steps are done.
+# Without progress one call runs the whole loop; with progress the host runs it in chunks
+# and reports each chunk's steps between calls. Each step is the same compiled loop body
+# either way, so chunks change no bit of the result. The carry: (u, steps done, the solver
+# state's arrays, terminate flag, result, losses [C+1], step sizes [C+1], u after each step
+# [C+1, n]); entry 0 is the start, NaN past the steps done.
+
+def _problem(cfg, fit_index, solver_name, rtol, atol, clip):
+    """(lsq, solver, fn, options, tags, residual): the solver and the function it sees."""
     lsq = solver_name in _LEAST_SQUARES
     solver = make_solver(solver_name, rtol, atol)
-    args = (scale, targets, frames)
 
     def residual(u, a):
         return _residual(u, *a, cfg, fit_index, clip)
@@ -190,23 +189,54 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
     else:
         fn = lambda u, a: (loss_of(residual(u, a)), None)
         options = {}
-    tags = frozenset()
+    return lsq, solver, fn, options, frozenset(), residual
+
+
+def _start(problem, u0, args, capacity: int):
+    """(the carry at the start u0, the static half of the solver's state)."""
+    lsq, solver, fn, options, tags, residual = problem
     f_struct, aux_struct = jax.eval_shape(fn, u0, args)
     state = solver.init(fn, u0, args, options, f_struct, aux_struct, tags)
     dyn0, static = eqx.partition(state, eqx.is_array)
-
-    def loss_at(u, st):
-        v = _state_loss(st, lsq)
-        return loss_of(residual(u, args)) if v is None else v
-
     loss0 = loss_of(residual(u0, args))
     nan = jnp.full((capacity + 1,), jnp.nan, loss0.dtype)
     losses = nan.at[0].set(loss0)
     sizes = nan.at[0].set(0.0)
     path = jnp.full((capacity + 1,) + u0.shape, jnp.nan, u0.dtype).at[0].set(u0)
     term0, res0 = solver.terminate(fn, u0, args, options, state, tags)
+    return (u0, jnp.array(0), dyn0, term0, res0, losses, sizes, path), static
 
-    def cond(c):
+
+def _solve_start(u0, scale, targets, frames, *, cfg, fit_index, solver_name, rtol, atol,
+                 capacity, clip):
+    """The carry at the start (for its shapes: `jax.eval_shape`)."""
+    problem = _problem(cfg, fit_index, solver_name, rtol, atol, clip)
+    return _start(problem, u0, (scale, targets, frames), capacity)[0]
+
+
+def _solve(u0, scale, targets, frames, max_steps, until, resume, carry_in, *, cfg,
+           fit_index, solver_name, rtol, atol, capacity, clip):
+    """Solver steps from u0 (resume False) or from carry_in (resume True) while the solve
+    goes on and fewer than `until` steps are done. max_steps, until (<= capacity, the static
+    length of the history), resume: traced; carry_in: a carry of an earlier call, or one of
+    the same shapes when resume is False. Returns (carry, whether the solve goes on, u as
+    the solver reports it, the result as it stands)."""
+    TRACE_COUNT["solve"] += 1
+    problem = _problem(cfg, fit_index, solver_name, rtol, atol, clip)
+    lsq, solver, fn, options, tags, residual = problem
+    args = (scale, targets, frames)
+    # the static half of the solver's state, traced only (its arrays come in the carry)
+    _, static = eqx.filter_eval_shape(lambda: _start(problem, u0, args, capacity))
+
+    def loss_at(u, st):
+        v = _state_loss(st, lsq)
+        return loss_of(residual(u, args)) if v is None else v
+
+    # resuming skips the start (a render and the solver's init)
+    carry = jax.lax.cond(resume, lambda: carry_in,
+                         lambda: _start(problem, u0, args, capacity)[0])
+
+    def going(c):
         _, k, _, term, res, losses, _, _ = c
         return (~term) & (res == optx.RESULTS.successful) & (k < max_steps) \
             & jnp.isfinite(losses[k])
@@ -222,19 +252,21 @@ def _solve(u0, scale, targets, frames, max_steps, *, cfg, fit_index, solver_name
         assert eqx.tree_equal(static, new_static) is True
         loss = loss_at(new_u, new_st)
         size = jnp.sqrt(jnp.sum(jnp.square(new_u - u)))
-        # ordered effects are single-device only; on a mesh the loop's own sequence orders
-        # the callbacks
-        jax.debug.callback(_emit, k + 1, loss, size,
-                           ordered=not isinstance(frames, _sharding.ShardedFrames))
         return (new_u, k + 1, new_dyn, term, res, losses.at[k + 1].set(loss),
                 sizes.at[k + 1].set(size), path.at[k + 1].set(new_u))
 
-    carry = (u0, jnp.array(0), dyn0, term0, res0, losses, sizes, path)
-    u, k, dyn, term, res, losses, sizes, path = jax.lax.while_loop(cond, body, carry)
+    carry = jax.lax.while_loop(lambda c: going(c) & (c[1] < until), body, carry)
+    u, k, dyn, term, res, _, _, _ = carry
     res = optx.RESULTS.where((res == optx.RESULTS.successful) & ~term,
                              optx.RESULTS.nonlinear_max_steps_reached, res)
-    u, _, _ = solver.postprocess(fn, u, None, args, options, eqx.combine(static, dyn), tags, res)
-    return u, k, res, losses, sizes, path
+    u, _, _ = solver.postprocess(fn, u, None, args, options, eqx.combine(static, dyn), tags,
+                                 res)
+    return carry, going(carry), u, res
+
+
+# With progress, each call of the loop runs about this long (seconds), so that the steps
+# are reported as they come without a call per step where steps are short.
+PROGRESS_SECONDS = 0.25
 
 
 def _jacobian(u, scale, targets, frames, *, cfg, fit_index, clip):
@@ -305,8 +337,9 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     truth: known parameters (any subset), for `relative_error`. solver: one of SOLVERS.
     max_steps: the step budget (default MAX_STEPS[solver]). rtol, atol: the solver's
     tolerances on the scaled unknowns u and on the residuals.
-    progress(step, loss, step_size) is called after each solver step. auto_freeze (on by
-    default, as in `jsmoke fit`): refit with the parameters found unidentifiable, and
+    progress(step, loss, step_size) is called for each solver step, a chunk of steps at a
+    time (about PROGRESS_SECONDS a chunk; the result is the same without it). auto_freeze
+    (on by default, as in `jsmoke fit`): refit with the parameters found unidentifiable, and
     confirmed so by the images, frozen at their initial values (the report says which);
     off: an unidentifiable parameter makes the fit "unidentifiable", not converged.
     devices: None for all of jax.devices(), an int n for the first n, or a list of jax
@@ -384,7 +417,7 @@ def fit(prepared: Prepared, targets, names: tuple | list | None = None,
     start2 = dict(start)
     start2.update({n: res.params_fit[n] for n in keep})
     res2 = _fit_once(prepared, t, keep, start2, truth, solver, int(max_steps), rtol, atol,
-                     progress, sharded)
+                     progress, sharded, loss_scale=res.loss_init)
     res2.params_init = dict(start)
     res2.auto_frozen = drop
     res2.first_pass = first
@@ -457,7 +490,8 @@ def worse_than(loss: float, best: float, loss_init: float) -> bool:
 
 
 def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, atol,
-              progress, sharded: _sharding.ShardedFrames | None = None) -> FitResult:
+              progress, sharded: _sharding.ShardedFrames | None = None,
+              loss_scale: float | None = None) -> FitResult:
     cfg = prepared.cfg
     fit_index = tuple(PARAM_NAMES.index(n) for n in names)
     frozen = tuple(n for n in PARAM_NAMES if n not in names)
@@ -473,20 +507,44 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     num_residuals = int(images.size if weights is None else 3 * np.count_nonzero(weights))
     # the history's length is static: round it up so that most max_steps share one compile
     capacity = max(64, 1 << (max_steps - 1).bit_length())
-    args = (u0, scale, tj, frames, jnp.asarray(max_steps, jnp.int32))
     static = dict(cfg=cfg, fit_index=fit_index, solver_name=solver, rtol=float(rtol),
                   atol=float(atol), capacity=capacity, clip=clip)
+    limit = jnp.asarray(max_steps, jnp.int32)
+    # the first call's carry_in is a stand-in of the carry's shapes (not read: resume False)
+    shapes = jax.eval_shape(functools.partial(_solve_start, **static), u0, scale, tj, frames)
+    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    if sharded is not None:
+        blank = _sharding.replicate(blank, sharded)
+    args = (u0, scale, tj, frames, limit, limit, jnp.asarray(False), blank)
     solve, t_compile = compiled("solve", _solve, args, static)
 
-    _progress_sink[0] = progress
-    try:
-        t0 = time.perf_counter()
-        u, k, code, losses, sizes, path = solve(*args)
-        jax.block_until_ready(u)
-        jax.effects_barrier()  # the progress callbacks have all run
-        t_solve = time.perf_counter() - t0
-    finally:
-        _progress_sink[0] = None
+    t0 = time.perf_counter()
+    if progress is None:   # the whole loop in one call
+        carry, _, u, code = solve(*args)
+    else:
+        done, chunk, resume, carry = 0, 1, False, blank
+        while True:
+            t_call = time.perf_counter()
+            until = jnp.asarray(min(done + chunk, max_steps), jnp.int32)
+            carry, going, u, code = solve(u0, scale, tj, frames, limit, until,
+                                          jnp.asarray(resume), carry)
+            k_now, going = int(carry[1]), bool(going)
+            losses_now, sizes_now = np.asarray(carry[5]), np.asarray(carry[6])
+            for i in range(done + 1, k_now + 1):
+                progress(i, float(losses_now[i]), float(sizes_now[i]))
+            if not going or k_now >= max_steps or k_now == done:
+                break
+            # the next call runs about PROGRESS_SECONDS at the pace of this one
+            per_step = (time.perf_counter() - t_call) / (k_now - done)
+            chunk = max(1, int(PROGRESS_SECONDS / max(per_step, 1e-6)))
+            done, resume = k_now, True
+            if sharded is not None:
+                # on a mesh the compiler may lay out the carry it returns unlike the one it
+                # takes (replicated, as `blank`): move it back before the next call
+                carry = jax.device_put(carry, solve.input_shardings[0][7])
+    jax.block_until_ready(u)
+    t_solve = time.perf_counter() - t0
+    _, k, _, _, _, losses, sizes, path = carry
 
     k = int(k)
     losses = np.asarray(losses, np.float64)[: k + 1]
@@ -538,7 +596,10 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
         ident["gauss_newton_step"] = {n: float(v) for n, v in zip(names, gn_step)}
         if failure is None:
             se = [ident["standard_errors"][n] for n in names]
-            failure = stall(float(decrease), gn_step, loss_init, loss_final, names, se)
+            # the stall floor is relative to the whole fit's start: a refit starts at the
+            # first pass's minimum, where float32 rounding alone is most of its loss
+            scale = loss_init if loss_scale is None else max(loss_init, loss_scale)
+            failure = stall(float(decrease), gn_step, scale, loss_final, names, se)
             if failure is not None:
                 result = "stalled"
     ident["frozen"] = list(frozen)

@@ -25,8 +25,10 @@ SCENES = Path(__file__).resolve().parent / "scenes"
 # Recovery bars. JAX targets are the model itself: only float32 rounding is left
 # (the fits below reach ~1e-6), so 0.1% is the bar with room.
 JAX_RTOL = 1e-3
-# GL targets: the reference back end, with its own rasterisation and depth precision.
-GL_RTOL = 1e-2
+# GL targets: the reference back end. With the rasterisers' coverage alike (silhouettes
+# included) only float32 rounding of two implementations is left: the fits below reach
+# 0.9e-5 to 7.8e-5 from both starts, so the same 0.1%.
+GL_RTOL = 1e-3
 MAX_STEPS = 50
 # Every parameter starts 50% off the truth, alternately high and low, and the other way.
 STARTS = ((1.5, 0.5, 1.5, 0.5, 1.5, 0.5, 1.5), (0.5, 1.5, 0.5, 1.5, 0.5, 1.5, 0.5))
@@ -34,10 +36,11 @@ STARTS = ((1.5, 0.5, 1.5, 0.5, 1.5, 0.5, 1.5), (0.5, 1.5, 0.5, 1.5, 0.5, 1.5, 0.
 # cannot tell from density (density * A_s and density * g are what its images fix).
 FITTED = tuple(n for n in PARAM_NAMES if n != "lit_gain")
 
-# The default scene at test size. 96 px, not 48: at 48 x 48 two silhouette pixels (of 2304;
-# rows 33, columns 6 and 38: figure vs floor, torus vs floor) are covered by different
-# meshes in GL and JAX, differ by up to 0.64, and alone pull scao_ridge 21% off; at 96 px
-# such pixels weigh less and the GL fit is within 0.4%.
+# The default scene at test size, 96 px. GL-target fits reach 7.8e-5 here (and 1.4e-4 at
+# 48 px, since the JAX rasteriser follows GL's edge rules; before, two silhouette pixels
+# pulled scao_ridge 21% off at 48). Not 48: there the saturated-softness refit ends at a
+# loss of 1.9e-13, float32's floor, where one Gauss-Newton step would remove 29% of it, and
+# the stall test calls that a stall.
 DEFAULT_SMALL = ["render.width=96", "render.height=96", "smoke.per_slot=24",
                  "light.shadow_map_size=64", "render.splat_bound=24"]
 # The orbiting light of the thesis; 10 steps between frames so the two frames differ.
@@ -257,6 +260,136 @@ def test_new_target_and_start_do_not_recompile(softness_case):
     # max_steps is traced too: a short fit reuses the same executable
     fit(c.prepared, targets, FITTED, init, other, max_steps=3)
     assert TRACE_COUNT == before
+
+
+def test_progress_in_chunks_changes_no_bit(softness_case, smoke_only_case, monkeypatch):
+    """With progress the solve runs in chunks, each resuming the carry of the last; the
+    steps are the same compiled loop body, so every number equals the single call's."""
+    from jsmoke import _fit
+    for c, names, solver in ((softness_case, FITTED, "lm"),
+                             (smoke_only_case, ("density",), "nelder-mead")):
+        init = perturbed(c.truth, names, STARTS[0])
+        kw = dict(solver=solver, max_steps=MAX_STEPS)
+        whole = fit(c.prepared, c.jax_targets, names, init, c.truth, **kw)
+        monkeypatch.setattr(_fit, "PROGRESS_SECONDS", 0.0)   # one step a call
+        seen = []
+        chunked = fit(c.prepared, c.jax_targets, names, init, c.truth,
+                      progress=lambda k, loss, du: seen.append((k, loss, du)), **kw)
+        monkeypatch.undo()
+        assert whole.num_steps > 3, whole.summary()
+        assert chunked.num_steps == whole.num_steps
+        assert chunked.result == whole.result
+        assert chunked.params_fit == whole.params_fit      # exact, not approximate
+        assert chunked.history == whole.history
+        assert chunked.step_sizes == whole.step_sizes
+        assert chunked.trajectory == whole.trajectory
+        # every step reported once, in order, with the numbers the report holds (a refit
+        # after a freeze reports its own steps from 1 again)
+        firsts = [i for i, (k, _, _) in enumerate(seen) if k == 1]
+        last = seen[firsts[-1]:]
+        assert [k for k, _, _ in last] == list(range(1, chunked.num_steps + 1))
+        assert [loss for _, loss, _ in last] == chunked.history[1:]
+        assert [du for _, _, du in last] == chunked.step_sizes[1:]
+
+
+def _solve_with_callback(u0, scale, targets, frames, max_steps, *, cfg, fit_index,
+                         solver_name, rtol, atol, capacity, clip, emit):
+    """The solve as one program with its progress as a host callback in the loop (as it was
+    before the chunks): the reference the chunked solve must equal bit for bit."""
+    import equinox as eqx
+    import jax
+    import optimistix as optx
+
+    from jsmoke import _fit
+    problem = _fit._problem(cfg, fit_index, solver_name, rtol, atol, clip)
+    lsq, solver, fn, options, tags, residual = problem
+    args = (scale, targets, frames)
+    carry, static = _fit._start(problem, u0, args, capacity)
+
+    def body(c):
+        u, k, dyn, _, _, losses, sizes, path = c
+        st = eqx.combine(static, dyn)
+        new_u, new_st, _ = solver.step(fn, u, args, options, st, tags)
+        term, res = solver.terminate(fn, new_u, args, options, new_st, tags)
+        res = optx.RESULTS.where(jax.numpy.all(jax.numpy.isfinite(new_u)), res,
+                                 optx.RESULTS.nonfinite)
+        new_dyn, _ = eqx.partition(new_st, eqx.is_array)
+        v = _fit._state_loss(new_st, lsq)
+        loss = _fit.loss_of(residual(new_u, args)) if v is None else v
+        size = jax.numpy.sqrt(jax.numpy.sum(jax.numpy.square(new_u - u)))
+        jax.debug.callback(emit, k + 1, loss, size, ordered=True)
+        return (new_u, k + 1, new_dyn, term, res, losses.at[k + 1].set(loss),
+                sizes.at[k + 1].set(size), path.at[k + 1].set(new_u))
+
+    def cond(c):
+        _, k, _, term, res, losses, _, _ = c
+        return (~term) & (res == optx.RESULTS.successful) & (k < max_steps) \
+            & jax.numpy.isfinite(losses[k])
+
+    u, k, _, _, _, losses, sizes, path = jax.lax.while_loop(cond, body, carry)
+    return u, k, losses, sizes, path
+
+
+@pytest.mark.parametrize("solver", ["lm", "bfgs"])
+def test_chunked_solve_equals_the_solve_with_a_progress_callback(softness_case, monkeypatch,
+                                                                 solver):
+    import jax
+    import jax.numpy as jnp
+
+    from jsmoke import _fit
+    c = softness_case
+    init = perturbed(c.truth, FITTED, STARTS[0])
+    monkeypatch.setattr(_fit, "PROGRESS_SECONDS", 0.0)   # one step a call
+    seen = []
+    res = fit(c.prepared, c.jax_targets, FITTED, init, c.truth, solver=solver,
+              max_steps=MAX_STEPS, auto_freeze=False,
+              progress=lambda k, loss, du: seen.append((k, loss, du)))
+    start = {k: float(getattr(c.scene.params, k)) for k in PARAM_NAMES}
+    start.update(init)
+    scale = jnp.asarray([start[k] for k in PARAM_NAMES], jnp.float32)
+    u0 = jnp.zeros((len(FITTED),), jnp.float32)
+    emitted = []
+    ref = jax.jit(lambda *a: _solve_with_callback(
+        *a, cfg=c.prepared.cfg, fit_index=tuple(PARAM_NAMES.index(n) for n in FITTED),
+        solver_name=solver, rtol=1e-5, atol=1e-4, capacity=64, clip=False,
+        emit=lambda k, loss, du: emitted.append((int(k), float(loss), float(du)))))
+    u, k, losses, sizes, path = ref(u0, scale, (jnp.asarray(c.jax_targets), None),
+                                    c.prepared.frames, jnp.asarray(MAX_STEPS, jnp.int32))
+    jax.effects_barrier()
+    k = int(k)
+    assert res.num_steps == k > 3
+    assert res.history == [float(x) for x in np.asarray(losses, np.float64)[:k + 1]]
+    assert res.step_sizes == [float(x) for x in np.asarray(sizes, np.float64)[:k + 1]]
+    scale_np = np.asarray([start[n] for n in FITTED], np.float64)
+    assert res.trajectory == [{n: float(v) for n, v in zip(FITTED, scale_np * np.exp(row))}
+                              for row in np.asarray(path, np.float64)[:k + 1]]
+    assert res.params_fit == dict(start, **{n: float(start[n] * np.exp(x)) for n, x in
+                                            zip(FITTED, np.asarray(u, np.float64))})
+    assert seen == emitted
+
+
+def test_the_solve_is_kept_by_the_persistent_cache(smoke_only_case, caplog):
+    """JAX writes no program with a host callback to its persistent cache; the solve has
+    none: compiled again after the executables in memory are dropped, it is read from the
+    cache."""
+    import logging
+
+    from jsmoke import _cache, _executables
+    if _cache.enable() is None:     # only where the user turned it off: CI runs with it on
+        in_ci = os.environ.get("CI", "").lower() == "true"
+        (pytest.fail if in_ci else pytest.skip)("the persistent compilation cache is off")
+    c = smoke_only_case
+    run = lambda: fit(c.prepared, c.jax_targets, ("density",), dict(c.truth, density=0.05),
+                      c.truth, max_steps=MAX_STEPS, progress=lambda *a: None)
+    with caplog.at_level(logging.DEBUG, logger="jax._src.compiler"):
+        run()
+        for key in [k for k in _executables.COMPILED if k[0] == "solve"]:
+            del _executables.COMPILED[key]
+        caplog.clear()
+        res = run()
+    assert res.seconds_compile > 0.0     # compiled again, not kept in memory
+    assert "Persistent compilation cache hit for 'jit_solve'" in caplog.text
+    assert "host callbacks" not in caplog.text
 
 
 # --- failures --------------------------------------------------------------------------------

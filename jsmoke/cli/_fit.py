@@ -506,7 +506,7 @@ def _print_table(res):
 
 def cmd_ladder(args, report_path, out_dir) -> int:
     """`jsmoke fit --ladder`: one fit per rung to the same targets, a table, a chart."""
-    from .._fit import FitError, fit
+    from .._fit import MAX_STEPS, FitError, fit
     from .._ladder import RUNGS, RungResult, chart, choose, table
     from .._prepare import prepare
     from .._render import render_params
@@ -542,8 +542,11 @@ def cmd_ladder(args, report_path, out_dir) -> int:
         start = start_values(scene, names, init)
         print(f"rung {rung.name}: fit {', '.join(names)}", flush=True)
         try:
+            # twice a single fit's budget: the opacity rungs' fits to a path-traced target
+            # take 50-80 LM steps, and a rung cut at the cap would lose the choice unfairly
+            steps = 2 * MAX_STEPS[args.solver] if args.max_steps is None else args.max_steps
             res = fit(prepared, targets, names, start, None, solver=args.solver,
-                      max_steps=args.max_steps, rtol=args.rtol, atol=args.atol,
+                      max_steps=steps, rtol=args.rtol, atol=args.atol,
                       auto_freeze=args.auto_freeze, weights=weights, clip_model=clip)
         except FitError as e:
             raise UserError(str(e)) from None
