@@ -1,19 +1,31 @@
-"""Light falloff, `[light] falloff = "inverse_square"` (MODEL.md 8.2, beyond the thesis).
+"""The light's geometric factor F (MODEL.md 8.2, beyond the thesis): inverse-square
+falloff, `[light] falloff = "inverse_square"`, and a spot cone, `[light] spot_cutoff_deg`.
 
-The thesis's light has one irradiance I_L everywhere. With inverse-square falloff a point
-x receives I_L F(x), F(x) = (|target - p_L| / |x - p_L|)^2, with p_L the light's position
-at the frame (it may orbit) and `target` the light's look-at target: the scene keeps its
-brightness at the light's target. F depends on geometry alone, never on a fitted
-parameter, so `prepare` multiplies it into what it caches (the mesh layer's direct term,
-the fragment caches' weights, the unshadowed lit sum `falloff_sum`).
+The thesis's light has one irradiance I_L everywhere. With the factor on, a point x receives
+I_L F(x), F(x) = F_dist(x) cone(x), p_L the light's position at the frame (it may orbit):
+
+- F_dist(x) = (|target - p_L| / |x - p_L|)^2 with inverse-square falloff, `target` the
+  light's look-at target, so that the scene keeps its brightness there; 1 without;
+- cone(x), with the spot cone, is Mitsuba's `spot` emitter's profile in the angle theta
+  between x - p_L and the axis target - p_L: 1 for theta <= theta_b (the beam), 0 for
+  theta >= theta_c (the cutoff), (theta_c - theta) / (theta_c - theta_b) between; 1 without.
+
+F depends on geometry alone, never on a fitted parameter, so `prepare` multiplies it into
+what it caches (the mesh layer's direct term, the fragment caches' weights, the unshadowed
+lit sum `falloff_sum`).
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._camera import lead
+from ._shadow import per_fragment, shadow_point
 from ._splat import splat_sum
 
 #: Floor of |x - p_L|^2 (scene units^2): no sane scene puts a lit point on the light, but
@@ -21,28 +33,105 @@ from ._splat import splat_sum
 DIST2_FLOOR = 1e-12
 
 
-def falloff(points, light_pos, target):
-    """F [...] at points [..., 3] (world) for the light at light_pos [3] looking at
+@jax.tree_util.register_pytree_node_class
+@dataclass(frozen=True, eq=False)
+class LightFactor:
+    """What F needs besides the frame's light position: the light's target [3] (world, a
+    traced leaf) and, static, whether F_dist is the inverse square and the spot cone's
+    `Cone` (None: no cone). A change of the static part recompiles, as any RenderConfig
+    change does."""
+    target: jax.Array
+    inverse_square: bool = True
+    cone: Cone | None = None
+
+    def tree_flatten(self):
+        return (self.target,), (self.inverse_square, self.cone)
+
+    @classmethod
+    def tree_unflatten(cls, aux, leaves):
+        return cls(leaves[0], *aux)
+
+
+@dataclass(frozen=True)
+class Cone:
+    """The spot cone's constants as float32 values (Python floats), formed on the host once
+    so that both back ends compare and ramp with the same numbers: cos_cutoff, cos_beam
+    (the thresholds on cos theta, Mitsuba's test), cutoff (radians) and inv_width =
+    1 / (cutoff - beam) (1/radians; 0 where beam = cutoff and the ramp is empty)."""
+    cos_cutoff: float
+    cos_beam: float
+    cutoff: float
+    inv_width: float
+
+    @classmethod
+    def of(cls, cutoff_deg: float, beam_deg: float) -> Cone:
+        c, b = math.radians(cutoff_deg), math.radians(beam_deg)
+        f = lambda v: float(np.float32(v))
+        return cls(f(math.cos(c)), f(math.cos(b)), f(c), f(1.0 / (c - b)) if c > b else 0.0)
+
+
+def inverse_square(points, light_pos, target):
+    """F_dist [...] at points [..., 3] (world) for the light at light_pos [3] looking at
     target [3]: |target - p_L|^2 / max(|x - p_L|^2, DIST2_FLOOR)."""
     d = points - lead(light_pos, points.ndim)
     d0 = jnp.asarray(target, points.dtype) - light_pos
     return jnp.sum(d0 * d0) / jnp.maximum(jnp.sum(d * d, -1), DIST2_FLOOR)
 
 
+def cone(points, light_pos, target, c: Cone):
+    """cone(x) [...] in [0, 1] at points [..., 3] (world) for the light at light_pos [3]
+    whose axis points at target [3]: Mitsuba's spot profile, linear in the angle theta."""
+    d = points - lead(light_pos, points.ndim)
+    a = jnp.asarray(target, points.dtype) - light_pos
+    a = a / jnp.sqrt(jnp.maximum(jnp.sum(a * a), DIST2_FLOOR))
+    cos = jnp.sum(d * lead(a, points.ndim), -1) / jnp.sqrt(
+        jnp.maximum(jnp.sum(d * d, -1), DIST2_FLOOR))
+    ramp = (cos < c.cos_beam) & (cos > c.cos_cutoff)
+    # acos only where the ramp is taken: elsewhere cos may round past 1 (NaN) or sit at
+    # +-1, where acos's derivative is infinite and would poison the gradient through where
+    theta = jnp.arccos(jnp.where(ramp, cos, 0.5 * (c.cos_beam + c.cos_cutoff)))
+    inner = jnp.where(ramp, (c.cutoff - theta) * c.inv_width, 1.0)
+    return jnp.where(cos > c.cos_cutoff, inner, 0.0).astype(points.dtype)
+
+
+def falloff(points, light_pos, target):
+    """F [...] at points [..., 3] (world) for the light at light_pos [3]. target: a
+    `LightFactor` (F_dist times the cone, as the scene asks), or the light's target [3]
+    alone for the inverse square F_dist."""
+    if not isinstance(target, LightFactor):
+        return inverse_square(points, light_pos, target)
+    if target.cone is None:      # falloff alone: the same operations as without the class
+        return inverse_square(points, light_pos, target.target)
+    k = cone(points, light_pos, target.target, target.cone)
+    return inverse_square(points, light_pos, target.target) * k if target.inverse_square else k
+
+
 def target_of(cfg):
-    """The light's target as an array when the scene's falloff is on, else None (off: no
-    F is formed anywhere, and the thesis's frame is computed as it always was)."""
-    return None if cfg.falloff == "none" else jnp.asarray(cfg.light_target, jnp.float32)
+    """The light's `LightFactor` when the scene forms F (inverse-square falloff or a spot
+    cone, `LightSettings.forms_factor`), else None (no F is formed anywhere, and the
+    thesis's frame is computed as it always was)."""
+    if cfg.light_target is None:
+        return None
+    return LightFactor(jnp.asarray(cfg.light_target, jnp.float32),
+                       inverse_square=cfg.falloff != "none",
+                       cone=None if cfg.spot is None else Cone.of(*cfg.spot))
+
+
+def factor_on(cfg) -> bool:
+    """Whether the frame forms F (cfg: a RenderConfig): the light's target is kept then."""
+    return cfg.light_target is not None
 
 
 def falloff_sum(view, light_view, target, width, height, buckets, pos, radius, fade, depth,
-                fade_distance, mode):
+                fade_distance, mode, beta=None):
     """sum over fragments of kappa f phi F, [H, W]: the lit sum where nothing casts a shadow
-    (lit = 1). F at the fragment's world point w (`mode` "pixel") or at its particle's
-    centre ("center"), as the lit term is evaluated in that mode."""
+    (lit = 1). F at the fragment's world point w (`mode` "pixel"), at w_beta ("blend", beta
+    = `render.shadow_blend`, `_shadow.shadow_point`) or at its particle's centre
+    ("center"), as the lit term is evaluated in that mode."""
     eye = light_view.eye
-    if mode == "pixel":
-        weight = lambda pt, sl: falloff(pt.world, eye, target)
+    if per_fragment(mode):
+        weight = lambda pt, sl: falloff(shadow_point(pt.world, pos[sl], mode, beta), eye,
+                                        target)
     else:
         f_c = falloff(pos, eye, target)
         weight = lambda pt, sl: f_c[sl][:, None, None]
@@ -50,4 +139,5 @@ def falloff_sum(view, light_view, target, width, height, buckets, pos, radius, f
                      weight)
 
 
-falloff_sum_jit = jax.jit(falloff_sum, static_argnames=("width", "height", "buckets", "mode"))
+falloff_sum_jit = jax.jit(falloff_sum, static_argnames=("width", "height", "buckets", "mode",
+                                                       "beta"))

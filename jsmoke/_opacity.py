@@ -28,12 +28,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _fragcache, _over
+from . import _fragcache, _oit_weight, _over
 from ._buckets import assign_buckets, bucketed
 from ._camera import lead
 from ._falloff import falloff, target_of
 from ._setup import opacity_depths
-from ._shadow import one_sided_margin, shadow_taps, soft_step, texel_coords
+from ._shadow import (
+    one_sided_margin,
+    per_fragment,
+    shadow_point,
+    shadow_taps,
+    soft_step,
+    texel_coords,
+)
 from ._splat import accumulate, auto_bound, coverage, footprint_px_jit, patches
 
 
@@ -148,12 +155,14 @@ class OpacityFragments(NamedTuple):
     capacity with index = H*W, cov 0), sorted by pixel and, for blend = over, front to back.
 
     index [C] int32 flat pixel; cov [C] kappa f phi; opacity [C] O at the fragment's
-    shadow point (w in shadow_mode pixel, the particle centre in center); front [C] P_f,
+    shadow point (w in shadow_mode pixel, the particle centre in center, w_beta in blend:
+    `_shadow.shadow_point`); front [C] P_f,
     the coverage in front of f at its pixel (blend = over; else None); with a shadow
     caster taps [C, 4] bilinear weights b_i, margin [C, 4] z_i + bias - z (scene units),
     inside [C] bool (lit = 1 outside the light's frustum), else None; falloff [C] F at the
     shadow point with `[light] falloff` on (MODEL.md 8.2), else None. With the one-sided soft
-    weight (8.5) margin holds min(m, 0) and taps 2 b_i."""
+    weight (8.5) margin holds min(m, 0) and taps 2 b_i. depth_weight [C]: blend = wboit's
+    g(z_p) of the fragment's particle (MODEL.md 8.6), else None."""
     index: jax.Array
     cov: jax.Array
     opacity: jax.Array
@@ -162,21 +171,23 @@ class OpacityFragments(NamedTuple):
     margin: jax.Array | None = None
     inside: jax.Array | None = None
     falloff: jax.Array | None = None
+    depth_weight: jax.Array | None = None
 
 
 def build(view, light, shadow_map, maps, bias, width, height, buckets, pos, radius, fade,
           order, depth, fade_distance, mode, blend, capacity, target=None,
-          one_sided=False) -> OpacityFragments:
+          one_sided=False, beta=None) -> OpacityFragments:
     """Every live fragment of one frame (see OpacityFragments), `capacity` slots. target:
-    the light's target [3] when falloff is on; one_sided: the one-sided soft weight."""
+    the light's target [3] when falloff is on; one_sided: the one-sided soft weight; beta:
+    `render.shadow_blend` in blend mode (O, the taps and F at w_beta)."""
     idx, cov, part, opac, b4, m4, ins, fall = [], [], [], [], [], [], [], []
     start = 0
     for bound, cap in buckets:
         sl = slice(start, start + cap)
         pt = patches(view, width, height, bound, pos[sl], radius[sl])
         c = coverage(pt, fade[sl], depth, fade_distance)
-        at = pt.world if mode == "pixel" else pos[sl]
-        wide = (lambda a: a) if mode == "pixel" else \
+        at = shadow_point(pt.world, pos[sl], mode, beta) if per_fragment(mode) else pos[sl]
+        wide = (lambda a: a) if per_fragment(mode) else \
             (lambda a: jnp.broadcast_to(a.reshape(a.shape[:1] + (1, 1) + a.shape[1:]),
                                         c.shape + a.shape[1:]))
         idx.append(pt.index.reshape(-1))
@@ -210,8 +221,12 @@ def build(view, light, shadow_map, maps, bias, width, height, buckets, pos, radi
     index = jnp.where(keep, idx[perm], hw)
     c = jnp.where(keep, cov[perm], 0.0)
     front = _over.exclusive_run_sums(c, index) if blend == "over" else None
+    dw = None
+    if blend == "wboit":
+        dw = jnp.where(keep, _oit_weight.particle_depth_weight(view, pos)[part[perm]], 0.0)
     out = OpacityFragments(index, c, jnp.where(keep, opac[perm], 0.0), front,
-                           falloff=None if fall is None else jnp.where(keep, fall[perm], 0.0))
+                           falloff=None if fall is None else jnp.where(keep, fall[perm], 0.0),
+                           depth_weight=dw)
     if shadow_map is not None:
         out = out._replace(taps=jnp.where(keep[:, None], b4[perm], 0.0),
                            margin=jnp.where(keep[:, None], m4[perm], 0.0),
@@ -220,18 +235,19 @@ def build(view, light, shadow_map, maps, bias, width, height, buckets, pos, radi
 
 
 build_jit = jax.jit(build, static_argnames=("width", "height", "buckets", "mode", "blend",
-                                            "capacity", "one_sided"))
+                                            "capacity", "one_sided", "beta"))
 
 
 def build_kwargs(cfg) -> dict:
     """The keyword arguments of `build` the scene's other rungs set: falloff's target and
     the one-sided soft weight."""
     return dict(capacity=cfg.opacity_capacity, target=target_of(cfg),
-                one_sided=cfg.soft_weight == "one_sided")
+                one_sided=cfg.soft_weight == "one_sided", beta=cfg.shadow_blend)
 
 def bytes_per_fragment(blend: str, shadow: bool) -> int:
-    """index, cov, opacity; + front for over; + 4 taps, 4 margins, inside with a shadow."""
-    return 12 + (4 if blend == "over" else 0) + (33 if shadow else 0)
+    """index, cov, opacity; + front for over (the depth weight for wboit); + 4 taps, 4
+    margins, inside with a shadow."""
+    return 12 + (4 if blend in ("over", "wboit") else 0) + (33 if shadow else 0)
 
 
 def build_args(fr, cfg) -> tuple:
@@ -288,21 +304,48 @@ _live_jit = jax.jit(_live, static_argnames=("width", "height", "buckets"))
 
 # --- what a solver step evaluates --------------------------------------------------------------
 
-def smoke_layer(params, frame, cfg):
-    """The smoke layer [H, W, 3] with the smoke's own shadow: the lit term of every fragment
-    times S = exp(-density O). Additive: density rho_s (A_s sum kappa f phi + g I_L sum
-    kappa f phi F lit S); over: rho_s (A_s (1 - T) + g I_L sum_f T_f alpha_f F_f lit_f S_f)
-    (g the lit gain, F the falloff, 1 when off)."""
-    sm = frame.smoke
-    frags = sm.opacity
+def _fragments_of(frame, cfg) -> OpacityFragments:
+    frags = frame.smoke.opacity
     if frags is None:       # over the budget: built here, every call (same values)
         frags = build(*build_args(frame, cfg), **build_kwargs(cfg))
+    return frags
+
+
+def _lit_shadowed(params, frags):
+    """Per fragment F lit S [C]: the lit term's factor, S = exp(-density O)."""
     val = jnp.exp(-params.density * frags.opacity)
     if frags.taps is not None:
         lit = jnp.sum(frags.taps * soft_step(frags.margin, params.softness), -1)
         val = val * jnp.where(frags.inside, lit, 1.0)
     if frags.falloff is not None:
         val = val * frags.falloff
+    return val
+
+
+def wboit_sums(params, frame, cfg):
+    """blend = wboit's (A, L) [H, W] (`_wboit.sums`) with the smoke's own shadow: sum_f a_f
+    w_f and sum_f a_f w_f F_f lit_f S_f, by plain autodiff."""
+    frags = _fragments_of(frame, cfg)
+    a = -jnp.expm1(-params.density * frags.cov)
+    w = a * a * frags.depth_weight
+    val = jnp.stack([w, w * _lit_shadowed(params, frags)], -1)
+    hw = cfg.width * cfg.height
+    out = jnp.zeros((hw, 2), val.dtype).at[frags.index].add(val, mode="drop").reshape(
+        cfg.height, cfg.width, 2)
+    return out[..., 0], out[..., 1]
+
+
+def smoke_layer(params, frame, cfg):
+    """The smoke layer [H, W, 3] with the smoke's own shadow: the lit term of every fragment
+    times S = exp(-density O). Additive: density rho_s (A_s sum kappa f phi + g I_L sum
+    kappa f phi F lit S); over: rho_s (A_s (1 - T) + g I_L sum_f T_f alpha_f F_f lit_f S_f)
+    (g the lit gain, F the falloff, 1 when off). wboit's is `_wboit.smoke_layer` (which
+    calls `wboit_sums`; `_render.smoke_layer` dispatches to it first)."""
+    if cfg.blend == "wboit":
+        raise ValueError("blend = wboit: the smoke layer is _wboit.smoke_layer")
+    sm = frame.smoke
+    frags = _fragments_of(frame, cfg)
+    val = _lit_shadowed(params, frags)
     if cfg.blend == "over":
         val = val * jnp.exp(-params.density * frags.front) * -jnp.expm1(-params.density
                                                                         * frags.cov)

@@ -33,6 +33,7 @@ from ._raster import rasterize_jit, shadow_map_jit, tile_budget, tile_counts
 from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
 from ._shading import mesh_layer
+from ._shadow import per_fragment
 from ._splat import auto_bound, check_footprint, footprint_px_jit, splat_sum_jit
 
 _mesh_layer_jit = jax.jit(mesh_layer, static_argnames=("width", "height", "split_direct"))
@@ -43,6 +44,13 @@ def _radius_fade(states, consts, smoke):
     """Billboard half-size and life fade [F, N] of the stacked states, from their ages."""
     ages = jax.vmap(particles.age, in_axes=(0, None))(states, consts)
     return particles.radius_and_fade(ages, smoke)
+
+
+@jax.jit
+def _stack(items):
+    # one program for all the frames' arrays: stacked one by one, each shape and dtype would
+    # compile a program of its own (a few dozen, ~1 s on a 2-core CPU)
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
 
 
 # --- the stages ------------------------------------------------------------------------------
@@ -167,7 +175,8 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
                     and not cfg.has_opacity:
                 lit = falloff_sum_jit(cv, light_views[f], target, r.width, r.height,
                                       cfg.buckets, pos, rad, fade, depth,
-                                      cfg.soft_fade_distance, cfg.shadow_mode)
+                                      cfg.soft_fade_distance, cfg.shadow_mode,
+                                      cfg.shadow_blend)
             sm = SmokeFrame(pos, rad, fade, order, cov, falloff_sum=lit)
         items.append(FrameData(cv, light_views[f], intensity, layer, maps[f], sm, opacity[f]))
     return items
@@ -190,7 +199,7 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
     slab = None
     nbytes = capacity * _fragcache.bytes_per_fragment(cfg.shadow_mode)
-    if cfg.shadow_mode == "pixel" and cfg.layout.lit_sum == "slabs":
+    if per_fragment(cfg.shadow_mode) and cfg.layout.lit_sum == "slabs":
         slab = _fragcache.slab_size(per_pixel)   # (L, S)
         nbytes = _fragcache.slab_bytes(*slab)
     if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
@@ -199,7 +208,8 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     for fr in items:
         cache, lit_outside = _fragcache.build_jit(*args(fr), capacity=capacity, slab=slab,
                                                   one_sided=cfg.soft_weight == "one_sided",
-                                                  target=target_of(cfg))
+                                                  target=target_of(cfg),
+                                                  beta=cfg.shadow_blend)
         out.append(fr._replace(smoke=fr.smoke._replace(cache=cache, lit_outside=lit_outside)))
     return out, replace(cfg, cached=True)
 
@@ -242,9 +252,9 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     items = frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_views,
                         maps, pairs, opacity)
     stage = _opacity.with_opacity_fragments if cfg.has_opacity else \
-        _over.with_over_fragments if cfg.blend == "over" else with_fragment_cache
+        _over.with_over_fragments if cfg.blend in ("over", "wboit") else with_fragment_cache
     items, cfg = stage(items, cfg, r.fragment_cache_mb)
 
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+    stacked = _stack(items)
     return Prepared(scene, cfg, stacked, tuple(f for f, _ in pairs), tuple(v for _, v in pairs),
                     mesh, steps, light_pos)

@@ -3,8 +3,9 @@
 The scene is exported as jsmoke loads it, so that the reference and the model see the same
 things: the meshes in world space from jsmoke's own loading (per-corner normals, one shape
 per [[mesh]]), diffuse BSDFs with the scene's albedos, the same camera, a point light on the
-same path, a constant environment for the ambient terms, and the smoke as a heterogeneous
-medium voxelised from jsmoke's own particles of each frame. docs/MODEL.md section 9 gives
+same path (Mitsuba's `spot` where the scene's light has a spot cone), a constant environment
+for the ambient terms, and the smoke as a heterogeneous medium voxelised from jsmoke's own
+particles of each frame. docs/MODEL.md section 9 gives
 each correspondence and what cannot be matched; `export` lists the latter for the scene at
 hand (`Export.notes`), and the reference's metadata keeps them.
 
@@ -27,6 +28,9 @@ import numpy as np
 from ._scene import Scene, SceneError
 
 VARIANT = "llvm_ad_rgb"
+#: volpath's longest path by default, for the CLI's --max-depth and the API alike (MODEL.md
+#: 9; the committed references were made with it): 2 is single scattering.
+MAX_DEPTH = 16
 
 #: The 3D kernel whose line integral is the billboard kernel: for k3(r) = (1 - r^2)^(3/2)
 #: on the unit ball, the integral along a line at distance q from the centre is
@@ -196,8 +200,9 @@ def _rgb(v):
     return {"type": "rgb", "value": [float(x) for x in v]}
 
 
-def scene_notes(scene: Scene, mesh) -> list[str]:
-    """What the physically based export cannot match for this scene, one short line each."""
+def scene_notes(scene: Scene, mesh, max_depth: int = MAX_DEPTH) -> list[str]:
+    """What the physically based export cannot match for this scene, one short line each
+    (max_depth: volpath's longest path; 2 is single scattering, no interreflection)."""
     notes = []
     if mesh is not None:
         if np.any(mesh.specular > 0):
@@ -212,17 +217,22 @@ def scene_notes(scene: Scene, mesh) -> list[str]:
                      f"{scene.params.scao_ambient:g}), not smoke_ambient "
                      f"{scene.params.smoke_ambient:g}")
     if getattr(scene.light, "falloff", "none") == "none":
-        notes.append("the point light falls off as 1/d^2 (jsmoke's light.falloff = \"none\" "
+        # Mitsuba's point and spot lights both fall off as 1/d^2, with no switch to turn it off
+        kind = "spot" if scene.light.spot_angles() is not None else "point"
+        notes.append(f"the {kind} light falls off as 1/d^2 (jsmoke's light.falloff = \"none\" "
                      "is constant); irradiance matches at the light's target")
     if any(float(c) != 0.0 for c in scene.render.background):
         notes.append("the background (no mesh) is black, not render.background")
     if scene.smoke is not None:
+        bounces = "multiple scattering" if max_depth > 2 else \
+            "single scattering only (max depth 2)" if max_depth == 2 else \
+            "no scattering (max depth 1)"
         notes.append("smoke: single-scattering albedo smoke.albedo, isotropic phase, "
-                     "multiple scattering; no soft-particle fade (surfaces cut the medium)")
+                     f"{bounces}; no soft-particle fade (surfaces cut the medium)")
     return notes
 
 
-def export(scene: Scene, frame: int = 0, view: int = 0, max_depth: int = 64,
+def export(scene: Scene, frame: int = 0, view: int = 0, max_depth: int = MAX_DEPTH,
            mesh=None, smoke=None) -> Export:
     """Frame `frame` seen from camera `view` as a Mitsuba scene dict (`mitsuba().load_dict`).
 
@@ -274,7 +284,7 @@ def export(scene: Scene, frame: int = 0, view: int = 0, max_depth: int = 64,
                  "rfilter": {"type": "box"}, "pixel_format": "rgb"},
         "sampler": {"type": "independent"},
     }
-    light = {"type": "point", "position": p_light.tolist(), "intensity": _rgb(intensity)}
+    light = light_dict(mi, scene.light, p_light, intensity)
     d = {"type": "scene",
          "integrator": {"type": "volpath", "max_depth": int(max_depth), "hide_emitters": True},
          "sensor": sensor, "light": light,
@@ -298,7 +308,29 @@ def export(scene: Scene, frame: int = 0, view: int = 0, max_depth: int = 64,
     if mesh is not None:
         for i, part in enumerate(mesh.parts):
             d[f"mesh{i}"] = _mitsuba_mesh(mi, mesh, part, i, medium if i in inside else None)
-    return Export(d, scene_notes(scene, mesh), grid, intensity)
+    return Export(d, scene_notes(scene, mesh, max_depth), grid, intensity)
+
+
+def light_dict(mi, light, p_light, intensity) -> dict:
+    """The Mitsuba emitter of jsmoke's light at p_light [3] (this frame's position) with
+    radiant intensity `intensity` (RGB, W/sr at the axis): a `point` light, or with a spot
+    cone a `spot` light looking from p_light at the light's target, whose profile (1 in the
+    beam, linear in angle to 0 at the cutoff, both in degrees) is jsmoke's cone(x). The
+    target lies on the axis, where the profile is 1, so the intensity is the point light's."""
+    angles = light.spot_angles()
+    if angles is None:
+        return {"type": "point", "position": [float(c) for c in p_light],
+                "intensity": _rgb(intensity)}
+    axis = np.asarray(light.target, np.float64) - np.asarray(p_light, np.float64)
+    # the cone is round: `up` only fixes the frame's roll; any vector off the axis serves
+    up = np.asarray(light.up, np.float64)
+    if np.linalg.norm(np.cross(axis, up)) <= 1e-6 * np.linalg.norm(axis) * np.linalg.norm(up):
+        up = np.eye(3)[int(np.argmin(np.abs(axis)))]
+    to_world = mi.ScalarTransform4f().look_at(origin=[float(c) for c in p_light],
+                                              target=[float(c) for c in light.target],
+                                              up=up.tolist())
+    return {"type": "spot", "to_world": to_world, "intensity": _rgb(intensity),
+            "cutoff_angle": angles[0], "beam_width": angles[1]}
 
 
 def _mitsuba_mesh(mi, mesh, part, index: int, medium):
@@ -333,7 +365,7 @@ class Reference:
 
 
 def render(scene: Scene, frames: int = 1, spp: int = 256, seed: int = 0, batches: int = 8,
-           view: int = 0, max_depth: int = 64, progress=None) -> Reference:
+           view: int = 0, max_depth: int = MAX_DEPTH, progress=None) -> Reference:
     """Render each frame `batches` times with spp // batches samples and independent seeds;
     the target is their mean, the noise estimate their standard error (batches - 1 degrees
     of freedom per pixel and channel)."""

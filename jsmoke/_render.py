@@ -10,13 +10,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _fragcache, _opacity, _over
+from . import _fragcache, _opacity, _over, _wboit
 from ._camera import lead
 from ._falloff import falloff, target_of
 from ._frame import FrameData, Prepared, RenderConfig
 from ._params import Params, check_params
 from ._shading import mesh_color
-from ._shadow import shadow_taps, soft_lit
+from ._shadow import per_fragment, shadow_point, shadow_taps, soft_lit
 from ._splat import splat_sum
 from ._types import Image
 
@@ -25,7 +25,10 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     """Sum over particles and fragments of alpha * c (alpha-additive), [H, W, 3] linear RGB:
     density * rho_s * (A_s * sum(kappa f phi) + g * I_L * sum(kappa f phi F lit)), g the lit
     gain and F the light's falloff (1 when off); for blend = over, the smoke over black
-    (`_over.smoke_layer`); with opacity shadow maps, `_opacity.smoke_layer`."""
+    (`_over.smoke_layer`); for blend = wboit, `_wboit.smoke_layer` (with or without opacity
+    shadow maps); with opacity shadow maps, `_opacity.smoke_layer`."""
+    if cfg.blend == "wboit":
+        return _wboit.smoke_layer(params, frame, cfg)
     if cfg.has_opacity:   # the smoke shadows itself (MODEL.md 8.4)
         return _opacity.smoke_layer(params, frame, cfg)
     if cfg.blend == "over":
@@ -40,11 +43,13 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
         target, eye = target_of(cfg), frame.light_view.eye
         one_sided = cfg.soft_weight == "one_sided"
         lit_at = lambda x: soft_lit(taps(x), cfg.bias, params.softness, one_sided)
-        if cfg.shadow_mode == "pixel":
+        if per_fragment(cfg.shadow_mode):   # at w (pixel) or w_beta (blend)
+            at = lambda pt, sl: shadow_point(pt.world, sm.pos[sl], cfg.shadow_mode,
+                                             cfg.shadow_blend)
             if target is None:
-                weight = lambda pt, sl: lit_at(pt.world)
+                weight = lambda pt, sl: lit_at(at(pt, sl))
             else:
-                weight = lambda pt, sl: lit_at(pt.world) * falloff(pt.world, eye, target)
+                weight = lambda pt, sl: lit_at(x := at(pt, sl)) * falloff(x, eye, target)
         else:  # one lookup per particle, at its centre
             lit_c = lit_at(sm.pos)
             if target is not None:
@@ -64,14 +69,14 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
 
 def render(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     """One frame [H, W, 3], linear RGB, unclamped: C_mesh_or_background + smoke (additive),
-    or smoke + T * C_mesh_or_background (over)."""
+    or smoke + T * C_mesh_or_background (over; wboit, whose revealage R is T)."""
     if cfg.has_mesh:
         img = mesh_color(frame.mesh, params.scao_ambient, params.scao_gain, params.scao_ridge,
                          params.density)
     else:
         img = jnp.broadcast_to(jnp.asarray(cfg.background, jnp.float32),
                                (cfg.height, cfg.width, 3))
-    if cfg.has_smoke and cfg.blend == "over":
+    if cfg.has_smoke and cfg.blend in ("over", "wboit"):
         # seen through the smoke
         img = smoke_layer(params, frame, cfg) + img * _over.transmittance(params, frame)[..., None]
     elif cfg.has_smoke:

@@ -87,6 +87,7 @@ def S(*choices):
         if choices and v not in choices:
             raise SceneError(f"{w}: expected one of {', '.join(choices)}; got {v!r}")
         return v
+    parse.choices = choices     # what the README's scene table must name (a test checks)
     return parse
 
 
@@ -96,7 +97,8 @@ class RenderSettings:
     height: int = 256
     background: tuple = (0.02, 0.02, 0.03)
     splat_bound: int | str = "auto"   # "auto": from the particles' largest footprint
-    shadow_mode: str = "pixel"
+    shadow_mode: str = "pixel"   # pixel (at w) | center (at c) | blend (at w_beta, MODEL.md 4)
+    shadow_blend: float = 0.5    # beta of shadow_mode = blend; ignored by the other modes
     soft_weight: str = "centred"  # centred (the thesis's sigmoid) | one_sided (MODEL.md 8.5)
     scao_mode: str = "flat"
     frames: int = 1
@@ -140,6 +142,25 @@ class LightSettings:
     bias: float = 0.08   # scene units; smaller biases leave acne on slanted floors (README)
     orbit: Orbit | None = None
     falloff: str = "none"   # none (the thesis: constant I_L) | inverse_square (MODEL.md 8.2)
+    # a spot cone (MODEL.md 8.2), degrees from the axis position -> target: dark beyond the
+    # cutoff, full inside the beam, linear in angle between; None: no cone (the thesis)
+    spot_cutoff_deg: float | None = None
+    spot_beam_deg: float | None = None   # None: 0.75 * spot_cutoff_deg (Mitsuba's default)
+
+    @property
+    def forms_factor(self) -> bool:
+        """Whether the lit term carries a geometric factor F (MODEL.md 8.2): inverse-square
+        falloff, a spot cone, or both. Every back end decides "F on" by this alone."""
+        return self.falloff != "none" or self.spot_cutoff_deg is not None
+
+    def spot_angles(self) -> tuple | None:
+        """(cutoff, beam) of the spot cone in degrees, the beam defaulted as Mitsuba's spot
+        defaults it (3/4 of the cutoff); None without a cone."""
+        if self.spot_cutoff_deg is None:
+            return None
+        beam = self.spot_beam_deg if self.spot_beam_deg is not None \
+            else 0.75 * self.spot_cutoff_deg
+        return (float(self.spot_cutoff_deg), float(beam))
 
 
 @dataclass(frozen=True, eq=False)
@@ -310,7 +331,7 @@ class SmokeSettings:
     fade_out: float = 1.0
     albedo: tuple = (0.8, 0.8, 0.82)
     soft_fade_distance: float = 0.3
-    blend: str = "additive"      # additive (the thesis) | over (absorbing, MODEL.md 8.1)
+    blend: str = "additive"      # additive (thesis) | over (absorbing, MODEL.md 8.1) | wboit (8.6)
     shadows: str = "none"        # none | opacity (the smoke shadows itself, MODEL.md 8.4)
     opacity_layers: int = 8      # K, 1..32
     opacity_map_size: int = 128  # texels, square
@@ -399,7 +420,8 @@ _KINDS: dict[type, dict[str, Any]] = {
     RenderSettings: dict(
         width=Int(positive=True), height=Int(positive=True), background=V3(nonneg=True),
         splat_bound=lambda v, w: v if v == "auto" else _num(v, w, positive=True, integer=True),
-        shadow_mode=S("pixel", "center"), soft_weight=S("centred", "one_sided"),
+        shadow_mode=S("pixel", "center", "blend"), shadow_blend=F(nonneg=True, at_most=1.0),
+        soft_weight=S("centred", "one_sided"),
         scao_mode=S("flat", "smooth"), frames=Int(positive=True), dt=F(positive=True),
         warmup_steps=Int(nonneg=True), seed=Int(nonneg=True), steps_per_frame=Int(positive=True),
         fragment_cache_mb=lambda v, w: v if v == "auto" else _num(v, w, nonneg=True),
@@ -410,7 +432,9 @@ _KINDS: dict[type, dict[str, Any]] = {
     LightSettings: dict(
         position=V3(), target=V3(), up=V3(), intensity=V3(nonneg=True), fov_deg=F(positive=True),
         near=F(positive=True), far=F(positive=True), shadow_map_size=Int(positive=True),
-        bias=F(nonneg=True), orbit=None, falloff=S(*FALLOFFS)),
+        bias=F(nonneg=True), orbit=None, falloff=S(*FALLOFFS),
+        # their ranges together with each other in _validate
+        spot_cutoff_deg=F(positive=True), spot_beam_deg=F(positive=True)),
     MeshSettings: dict(
         # vertices, faces, trimesh: checked together in _section (they become `arrays`)
         path=S(), primitive=S(*PRIMITIVES), vertices=None, faces=None, trimesh=None,
@@ -423,7 +447,7 @@ _KINDS: dict[type, dict[str, Any]] = {
         lifetime=F(positive=True), rise_speed=F(), buoyancy=F(), drag=F(nonneg=True),
         jitter=F(nonneg=True), spawn_jitter=F(nonneg=True), radius=F(positive=True),
         growth=F(), fade_in=F(positive=True), fade_out=F(positive=True), albedo=V3(nonneg=True),
-        soft_fade_distance=F(positive=True), blend=S("additive", "over"),
+        soft_fade_distance=F(positive=True), blend=S("additive", "over", "wboit"),
         shadows=S("none", "opacity"), opacity_layers=Int(positive=True, at_most=32),
         opacity_map_size=Int(positive=True)),
     # the parameters' own rule (_params.value_problem), so that a value the fit or Params
@@ -562,6 +586,19 @@ def _validate(scene: Scene):
     li = scene.light
     _check(li.far > li.near, f"{p}: light.far: must exceed near ({li.near})")
     _check(li.fov_deg < 179.0, f"{p}: light.fov_deg: must be < 179")
+    if li.spot_cutoff_deg is not None:
+        # Mitsuba's spot takes any cutoff short of the whole sphere
+        _check(li.spot_cutoff_deg < 180.0,
+               f"{p}: light.spot_cutoff_deg: must be < 180, got {li.spot_cutoff_deg}")
+        _check(li.spot_beam_deg is None or li.spot_beam_deg <= li.spot_cutoff_deg,
+               f"{p}: light.spot_beam_deg: must be <= spot_cutoff_deg "
+               f"({li.spot_cutoff_deg}), got {li.spot_beam_deg}")
+        # the cone's axis is target - position (an orbit moves the position, not checked)
+        _check(li.orbit is not None or _norm(_sub(li.target, li.position)) > 0,
+               f"{p}: light.target: equals position (the spot cone has no axis)")
+    else:
+        _check(li.spot_beam_deg is None,
+               f"{p}: light.spot_beam_deg: needs spot_cutoff_deg (the cone's cutoff angle)")
     r = scene.render
     _check(r.width * r.height <= 8192 * 8192, f"{p}: render.width: image too large")
     if scene.smoke is not None:

@@ -71,6 +71,39 @@ def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
     return Taps(weights, depths, z, inside)
 
 
+#: `[render] shadow_mode`: where a fragment's external shadow is looked up (MODEL.md 4).
+SHADOW_MODES = ("pixel", "center", "blend")
+
+
+def per_fragment(mode: str) -> bool:
+    """Whether `mode` looks the shadow up once per fragment ("pixel", "blend": at a point
+    that moves over the billboard) rather than once per particle ("center")."""
+    if mode not in SHADOW_MODES:
+        raise ValueError(f"shadow mode must be one of {', '.join(SHADOW_MODES)}, got {mode!r}")
+    return mode != "center"
+
+
+def shadow_point(world, centre, mode: str, beta=None):
+    """The world point [n, B, B, 3] at which each fragment's shadow (the taps, the soft
+    weight, the light's falloff, the opacity O) is evaluated, for fragments at world
+    [n, B, B, 3] of particles centred at centre [n, 3]: w in "pixel" mode (returned as is,
+    no arithmetic, so that pixel mode is what it always was), and in "blend" mode w_beta =
+    (1 - beta) w + beta c with beta = `render.shadow_blend` in [0, 1] (a static float). The
+    light's view depth is affine in the point, so the compared depth is the same blend of
+    the fragment's and the centre's depths (the thesis's weighting of the two, sec 5.3).
+    "center" has no per-fragment point: its callers look up once at c."""
+    if mode == "pixel":
+        return world
+    if mode != "blend":
+        raise ValueError(f"shadow_point: no per-fragment point in shadow mode {mode!r}")
+    if beta is None:
+        raise ValueError("shadow_point: blend mode needs beta (render.shadow_blend)")
+    b = jnp.asarray(beta, world.dtype)
+    # written out as (1 - b) w + b c, as splat.frag writes it (GLSL's mix may be w + b (c -
+    # w), whose b = 1 is not c exactly)
+    return world * (1 - b) + centre[:, None, None, :] * b
+
+
 # Softness is clamped at this floor (scene units) inside the sigmoid. Below it the weight is
 # the hard test to float precision anyway (a depth margin is 0 or at least ~1e-7 of a scene
 # unit in float32), but d/d softness carries 1/softness^2, which overflows float32 below

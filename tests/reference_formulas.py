@@ -391,3 +391,28 @@ def composite(background, fragments):
         colour = np.asarray(fr["albedo"]) * light
         c = c + alpha * colour
     return c
+
+
+# --- §8.6 weighted blended order-independent transparency -------------------------------
+
+def wboit_depth_weight(z):
+    """McGuire & Bavoil (2013), eq. 8, as printed: the weight is alpha times
+    max(1e-2, min(3e3, 10 / (1e-5 + (|z|/10)^3 + (|z|/200)^6))), z the view depth."""
+    return max(1e-2, min(3e3, 10.0 / (1e-5 + (abs(z) / 10.0) ** 3 + (abs(z) / 200.0) ** 6)))
+
+
+def composite_wboit(behind, fragments, eps=1e-12):
+    """MODEL.md 8.6 for one pixel, a loop over its fragments (z, tau, colour) in any order:
+    a = 1 - e^-tau, w = a g(z), accum += c a w, A += a w, R *= 1 - a; the pixel is
+    accum / max(A, eps) (1 - R) + R behind. Returns (C, accum [3], A, R)."""
+    accum = np.zeros(3)
+    total = 0.0
+    reveal = 1.0
+    for z, tau, colour in fragments:
+        a = 1.0 - math.exp(-tau)
+        w = a * wboit_depth_weight(z)
+        accum = accum + np.asarray(colour, np.float64) * a * w
+        total += a * w
+        reveal *= 1.0 - a
+    c = accum / max(total, eps) * (1.0 - reveal) + reveal * np.asarray(behind, np.float64)
+    return c, accum, total, reveal

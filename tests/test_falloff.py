@@ -282,4 +282,6 @@ def test_render_jit_with_falloff_has_no_nan():
     scene = jsmoke.load_scene(SCENES / "gl_box_sphere.toml", ON)
     prep = jsmoke.prepare(scene)
     img = np.asarray(render_jit(Params.from_scene(scene), prep.frame(0), prep.cfg))
+    # finite only (a dropped DIST2_FLOOR passes here: no point of this scene is on the light;
+    # test_floor_keeps_a_point_on_the_light_finite pins the floor, the tests above the values)
     assert np.all(np.isfinite(img))

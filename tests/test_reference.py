@@ -89,6 +89,93 @@ def test_voxels_add_particles_and_skip_dead_ones():
     assert g1.sigma_t.sum() == pytest.approx(g2.sigma_t.sum() / 2, rel=1e-3)
 
 
+def _trilinear(grid: ref.Grid, points, half_voxel_shift: float = 0.0):
+    """sigma_t at world points [M, 3] as Mitsuba's gridvolume reads it: trilinear, value i
+    at (i + 0.5) / n of the box (Dr.Jit's Texture3f), clamped at the edges. A nonzero
+    `half_voxel_shift` (in voxels) reads it at another convention (corners: -0.5)."""
+    s = grid.sigma_t.astype(np.float64)
+    u = (points - grid.lo) / grid.voxel - 0.5 - half_voxel_shift      # [M, 3] in x, y, z
+    n = np.asarray(s.shape[::-1])
+    i0 = np.clip(np.floor(u).astype(int), 0, n - 1)
+    i1 = np.clip(i0 + 1, 0, n - 1)
+    f = np.clip(u - np.floor(u), 0.0, 1.0)
+    f = np.where(u < 0, 0.0, np.where(u > n - 1, 1.0, f))
+    out = 0.0
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for cz in (0, 1):
+                ix = i1[:, 0] if cx else i0[:, 0]
+                iy = i1[:, 1] if cy else i0[:, 1]
+                iz = i1[:, 2] if cz else i0[:, 2]
+                w = (f[:, 0] if cx else 1 - f[:, 0]) * (f[:, 1] if cy else 1 - f[:, 1]) * \
+                    (f[:, 2] if cz else 1 - f[:, 2])
+                out = out + w * s[iz, iy, ix]
+    return out
+
+
+def _grid_and_analytic_tau(voxel):
+    """Optical depths along 40 rays from a perspective eye at odd angles through four
+    overlapping particles of unequal radius and fade: (the analytic density sum f
+    kappa(d_i / r_i), d_i the distance from particle i's centre to the ray; the trilinear
+    grid's at Mitsuba's convention; the grid's read half a voxel off), each [40]."""
+    rng = np.random.default_rng(3)
+    pos = np.array([[0.1, 0.9, -0.6], [-0.12, 1.05, -0.75], [0.05, 1.2, -0.5],
+                    [0.22, 0.8, -0.9]])
+    rad = np.array([0.15, 0.22, 0.12, 0.3])
+    fade = np.array([1.0, 0.6, 0.9, 0.35])
+    dens = 0.7
+    g = ref.voxelise(pos, rad, fade, dens, voxel=voxel)
+    eye = np.array([1.3, 1.6, 4.1])
+    targets = pos[rng.integers(0, 4, 40)] + rng.uniform(-0.2, 0.2, (40, 3))
+    want, got, shifted = [], [], []
+    for tgt in targets:
+        d = (tgt - eye) / np.linalg.norm(tgt - eye)
+        v = pos - eye
+        dist2 = np.maximum(np.sum(v * v, 1) - (v @ d) ** 2, 0.0) / rad ** 2
+        want.append(dens * np.sum(fade * np.maximum(1 - dist2, 0) ** 2))
+        t0 = np.linalg.norm(tgt - eye) - 1.0     # the ray's stretch through the grid's box
+        x = eye + (t0 + (np.arange(4000) + 0.5) / 4000 * 2.0)[:, None] * d
+        got.append(_trilinear(g, x).sum() * 2.0 / 4000)
+        shifted.append(_trilinear(g, x, -0.5).sum() * 2.0 / 4000)
+    return tuple(map(np.asarray, (want, got, shifted)))
+
+
+def test_grid_line_integrals_along_oblique_rays_are_the_billboards_tau():
+    # fine voxels (the smallest radius / 10): the optical depth Mitsuba integrates through
+    # the trilinear grid is the billboards' tau line by line; values read at voxel corners
+    # instead of centres (half a voxel off) would miss by far more than the bar
+    want, got, shifted = _grid_and_analytic_tau(0.012)
+    hit = want > 0.05
+    assert hit.sum() >= 25
+    np.testing.assert_allclose(got[hit], want[hit], rtol=0.05, atol=0.01)
+    assert got[hit].sum() == pytest.approx(want[hit].sum(), rel=0.005)
+    assert np.max(np.abs(shifted[hit] - want[hit]) / want[hit]) > 0.2
+
+
+def test_default_voxels_keep_tau_on_average_not_line_by_line():
+    # the export's default (the smallest live radius / VOXELS_PER_RADIUS = 2.5 voxels): the
+    # trilinear reconstruction blurs a puff of 2.5 voxels a radius by about a voxel, so a
+    # line through the smallest one misses by up to ~60% (measured 58%, RMS 18% over these
+    # lines), while the sum over the lines keeps within ~5% (it conserves each puff's
+    # mass). In the default scene, many larger puffs overlapping, the grid's tau is within
+    # 1% of the analytic one over the smoke pixels (README, "Fitting to a physically based
+    # reference").
+    want, got, _ = _grid_and_analytic_tau(None)
+    hit = want > 0.05
+    assert got[hit].sum() == pytest.approx(want[hit].sum(), rel=0.07)
+    rel = np.abs(got[hit] / want[hit] - 1)
+    assert rel.max() < 0.8
+
+
+def test_notes_say_how_many_bounces_the_reference_has():
+    scene = load_scene(PLANE)
+    smoke_note = lambda depth: [n for n in ref.scene_notes(scene, None, depth)
+                                if n.startswith("smoke:")][0]
+    assert "multiple scattering" in smoke_note(16)
+    assert "single scattering only" in smoke_note(2)
+    assert "no scattering" in smoke_note(1)
+
+
 def test_medium_box_takes_in_the_meshes_that_reach_into_it():
     scene = load_scene(PLANE)
     mesh = load_meshes(scene.meshes, scene.render.scao_mode, scene.path)

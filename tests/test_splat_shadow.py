@@ -53,6 +53,13 @@ def test_kernel_value_at_pixel_centre():
     k = np.asarray(pt.kernel[0])
     assert k.max() <= 1.0 and k.min() >= 0.0
     assert np.all(np.asarray(pt.index)[0][k > 0] < W * H)
+    # kappa(q) = (1 - |q|^2)^2 worked out per pixel: the ray through pixel (i, j)'s centre
+    # meets the billboard's plane (view depth 5) at x = 5 tan(fov/2) aspect (2 (j + .5) / W - 1)
+    t = np.tan(np.radians(20.0))
+    jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    x, y = 5.0 * t * W / H * (2 * jj / W - 1), 5.0 * t * (1 - 2 * ii / H)
+    np.testing.assert_allclose(np.asarray(img), np.maximum(1 - (x * x + y * y) / 0.25, 0) ** 2,
+                               atol=2e-6)
 
 
 def test_footprint_bound_error_names_the_bound():
@@ -100,6 +107,8 @@ def flat_map(depth, size=16):
 
 
 def test_soft_weight_is_half_at_occluder_depth():
+    # margin 0 is a symmetric point (any centred sigmoid gives 0.5); it catches a bias of
+    # the wrong sign (z_map - bias); unequal margins: test_formulas' soft_lit tests
     # points at linear light depth exactly z_map + bias
     pts = jnp.asarray([[0.1, 5.0 - 3.0 - 0.02, -0.2], [0.0, 5.0 - 3.0 - 0.02, 0.0]])
     taps = shadow_taps(LIGHT, flat_map(3.0), pts)
@@ -135,3 +144,10 @@ def test_bilinear_taps_weights_and_clamp():
     # halfway between texel centres 1 and 2: equal weights on 0 and 10
     np.testing.assert_allclose(np.sort(np.asarray(taps.depths)[0]), [0, 0, 10, 10])
     np.testing.assert_allclose(np.asarray(taps.weights)[0], 0.25, atol=1e-5)
+    # (equal weights check little: the off-centre taps are test_formulas'.) The clamp: near
+    # either edge of the map the taps past it take the edge column, so a point's four depths
+    # are all 0 or all 10; without the clamp index -1 would wrap to the 10 column
+    edge = shadow_taps(LIGHT, jnp.asarray(m), jnp.asarray([[2.7, 0.0, 0.0], [-2.7, 0.0, 0.0]]))
+    d = np.asarray(edge.depths)
+    assert np.all(np.asarray(edge.inside))
+    assert sorted(d[:, 0]) == [0.0, 10.0] and np.all(d == d[:, :1])

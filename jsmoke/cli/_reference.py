@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._reference import MAX_DEPTH
 from ._common import UserError, add_scene_args, load
 
 
@@ -31,7 +32,8 @@ def add_parser(sub):
     p.add_argument("--batches", type=int, default=8,
                    help="independent renders of spp/batches samples whose spread is the noise "
                    "estimate (default 8, at least 2)")
-    p.add_argument("--max-depth", type=int, default=16, help="longest path (default 16)")
+    p.add_argument("--max-depth", type=int, default=MAX_DEPTH,
+                   help=f"longest path (default {MAX_DEPTH})")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress")
     p.set_defaults(func=cmd_reference)
     return p

@@ -26,6 +26,7 @@ flat out float g_depth;         // z_f
 flat out float g_fade;
 flat out float g_lit;
 flat out float g_falloff;       // F at the centre (center mode), else 1
+flat out vec3 g_centre;         // the particle's centre c (blend mode's w_beta mixes it in)
 
 void main() {
     vec3 p = v_pos[0];
@@ -43,6 +44,7 @@ void main() {
         g_fade = v_fade[0];
         g_lit = v_lit[0];
         g_falloff = v_falloff[0];
+        g_centre = p;
         gl_Position = u_clip * vec4(w, 1.0);
         EmitVertex();
     }
