@@ -53,6 +53,15 @@ from jax import lax
 from ._camera import View, pixel_rays, texel_rays, to_view_space
 from ._types import Barycentric, DepthImage, FaceIndex, ShadowMap, Triangles
 
+#: GL's sub-pixel precision: window coordinates are snapped to 1/SUBPIXEL of a pixel (Mesa's
+#: llvmpipe: 8 bits, FIXED_ORDER; GL requires at least 4 and GPUs use 8 as well).
+SUBPIXEL = 256
+
+#: Snapped coordinates beyond this many pixels from the viewport's origin fall back to the ray
+#: test: GL clips such triangles (guard band), which moves their snapped vertices, and float32
+#: edge functions of fixed-point values this large are no longer exact.
+_SNAP_RANGE_PX = 4096.0
+
 #: Inside-test tolerance, relative to the size of the terms of the edge functions (see the
 #: module docstring): 64 float32 ulp, several times the rounding error of an edge function,
 #: so that shared edges and vertices leave no holes.
@@ -196,6 +205,127 @@ def _envelope(counts) -> np.ndarray:
     return env
 
 
+def _snapped_edges(view: View, tri, width: int, height: int):
+    """GL's coverage rule, per triangle: (F, 10) coefficients and `snap` (F,) bool.
+
+    GL rasterises in window coordinates snapped to 1/SUBPIXEL px (round to nearest even,
+    after moving pixel centres to integers: X = rint((x_win - 1/2) * SUBPIXEL)), with exact
+    edge functions and a tie rule for centres that lie exactly on an edge, so that two
+    triangles sharing it never both cover them. llvmpipe's rule, measured (tests/test_raster.py
+    draws edges through pixel centres): in GL's window coordinates (y up) a centre on an edge
+    is covered when the triangle lies to the right of the edge (a left edge) or, for a
+    horizontal edge, above it (a bottom edge). Per edge (a -> b) of the triangle oriented
+    counter-clockwise (sign s of its snapped area), E(P) = s [(Xb - Xa)(Py - Ya) -
+    (Yb - Ya)(Px - Xa)] and the centre is inside when, for all three edges, E > 0 or E == 0
+    on an edge the rule owns. E is evaluated exactly, in integers (`_edge_at_origin`): a
+    float32 E is rounding noise at a tie between two large products, and two triangles
+    sharing an edge would then both drop (or both claim) the centres on it. A zero-area
+    triangle (s = 0) covers nothing, as in GL.
+
+    Coefficients per edge k (opposite vertex k, a = v[k+1], b = v[k+2]): Xa, Ya, s (Xb - Xa),
+    s (Yb - Ya) in 1/SUBPIXEL px (integers, exact in float32), then the three owned flags
+    (1 or 0). `snap` is false where GL would clip (a
+    vertex nearer than `near`) or the coordinates leave _SNAP_RANGE_PX; those keep the ray
+    test. The window coordinates are formed as GL's are (x_clip / w then the viewport
+    transform), in float32 like GL, though not necessarily with the same rounding: a vertex
+    within an ulp of a snapping boundary may land on the other side of it (rare, and it moves
+    an edge by 1/SUBPIXEL px only). And GL clips a triangle that leaves the viewport
+    (llvmpipe does, at its edges; measured), so the ends of its edges there are new,
+    snapped, vertices on the viewport's border, while here the edges run to the original
+    ones: the lines agree to within 1/(2 SUBPIXEL) px, and a centre exactly on such an
+    edge may be decided the other way. On the bundled and test scenes every camera pixel
+    and shadow-map texel is covered alike (benchmarks/parity.py).
+    """
+    x, y, z = to_view_space(view, tri)  # (F, 3) each
+    dt = x.dtype
+    zc = jnp.maximum(view.near, view.far * 1e-7)
+    zs = jnp.where(z > 0, z, jnp.ones_like(z))
+    wx = (x / (zs * (view.tan_half_fov * view.aspect)) + 1.0) * (0.5 * width)
+    wy = (y / (zs * view.tan_half_fov) + 1.0) * (0.5 * height)   # window y: up, GL's
+    fx = jnp.round((wx - 0.5) * SUBPIXEL)   # round half to even, as SSE's cvtps2dq
+    fy = jnp.round((wy - 0.5) * SUBPIXEL)
+    lim = _SNAP_RANGE_PX * SUBPIXEL
+    snap = (jnp.all(z >= zc, axis=1) & jnp.all(jnp.abs(fx) < lim, axis=1)
+            & jnp.all(jnp.abs(fy) < lim, axis=1))
+    fx = jnp.where(snap[:, None], fx, 0.0)
+    fy = jnp.where(snap[:, None], fy, 0.0)
+    ax, ay = jnp.roll(fx, -1, axis=1), jnp.roll(fy, -1, axis=1)   # a = v[k+1]
+    bx, by = jnp.roll(fx, -2, axis=1), jnp.roll(fy, -2, axis=1)   # b = v[k+2]
+    area = ((bx[:, 0] - ax[:, 0]) * (fy[:, 0] - ay[:, 0])
+            - (by[:, 0] - ay[:, 0]) * (fx[:, 0] - ax[:, 0]))
+    sg = jnp.sign(area)[:, None]
+    ex, ey = sg * (bx - ax), sg * (by - ay)
+    # the gradient of E over (Px, Py) is (-ey, ex): the triangle is right of the edge when
+    # -ey > 0, above a horizontal one when ex > 0
+    owned = (-ey > 0) | ((ey == 0) & (ex > 0))
+    o = owned.astype(dt)
+    coef = jnp.concatenate([jnp.stack([ax, ay, ex, ey], axis=2).reshape(-1, 12), o], axis=1)
+    return coef.astype(dt), snap
+
+
+# Columns of the per-triangle coefficients in `rasterize`: 3 edge normals, the face normal,
+# n . (v0 - eye), the tolerance (14), the snapped edges (15) and the snap flag.
+_NCOEF = 30
+
+
+def _split(a):
+    """int32 a (|a| < 2^21) as (hi, lo): a = hi * 2^11 + lo, 0 <= lo < 2^11."""
+    return a >> 11, a & 2047
+
+
+def _edge_at_origin(ex, ey, dx, dy, owned):
+    """Per (tile, candidate) and edge: the exact integer E(O) = ex dy - ey dx at the tile's
+    origin pixel O (dx = Ox - Xa, dy = Oy - Ya; all int32 of magnitude < 2^21, so E(O) has up
+    to 43 bits) as the int32 `q` that `_snapped_inside` adds its per-pixel step to:
+    E(O) = 256 Q + R with 0 <= R < 256, q = clamp(Q, +-2^29) + [R > 0 or owned].
+
+    Why: inside the tile E(P) = E(O) + 256 (ex v - ey u) for the pixel offsets (u, v), so
+    E(P) > 0, or E(P) == 0 on an owned edge, is exactly q + ex v - ey u > 0; and a |Q|
+    beyond the per-pixel steps (|ex v - ey u| < 2^27 for tiles up to 32 px) decides the
+    whole tile, so Q may be clamped. The products are formed from 11-bit limbs, exact in
+    int32."""
+    eh, el = _split(ex)
+    fh, fl = _split(ey)
+    yh, yl = _split(dy)
+    xh, xl = _split(dx)
+    hi = eh * yh - fh * xh                           # x 2^22, |.| < 2^21
+    mid = eh * yl + el * yh - fh * xl - fl * xh      # x 2^11, |.| < 2^24
+    lo = el * yl - fl * xl                           # x 1,    |.| < 2^22
+    lo_q, r = lo >> 8, lo & 255                      # lo = 256 lo_q + r
+    # Q = hi 2^14 + mid 2^3 + lo_q; decide the clamp in float first (no int32 overflow)
+    approx = hi.astype(jnp.float32) * 16384.0 + mid.astype(jnp.float32) * 8.0
+    big = jnp.abs(approx) >= 2.0**28
+    small = jnp.clip(hi, -(2**15), 2**15) * 16384 + mid * 8 + lo_q
+    lim = 2**29
+    q = jnp.where(big, jnp.where(approx > 0, lim, -lim), jnp.clip(small, -lim, lim))
+    return q + ((r > 0) | owned).astype(jnp.int32)
+
+
+def _snapped_setup(origin, kc):
+    """Per (candidate, tile) and edge, what `_snapped_inside` steps over the tile's pixels:
+    (q, ex, ey), int32 [C, T, 1, 3] each. origin: (Ox, Oy) [T, 1] int32, each tile's first
+    pixel in snapped window coordinates; kc [C, T, 1, _NCOEF] the candidates' coefficients
+    (columns 14 on: `_snapped_edges`). Done for a whole scan chunk at once, outside the
+    per-candidate loop, so that the compiled step stays small."""
+    ox, oy = (o[None, :, :, None] for o in origin)
+    e = kc[..., 14:26].reshape(kc.shape[:-1] + (3, 4)).astype(jnp.int32)
+    ax, ay, ex, ey = (e[..., i] for i in range(4))
+    q = _edge_at_origin(ex, ey, ox - ax, oy - ay, kc[..., 26:29] > 0)
+    return q, ex, ey
+
+
+def _snapped_inside(offset, q, ex, ey):
+    """GL's coverage (`_snapped_edges`) of the pixel centres of T tiles by one candidate per
+    tile: [T, P] bool. offset: (u, v) [1, P] int32, each pixel's offset in pixels from its
+    tile's first one (window y up); q, ex, ey [T, 1, 3] from `_snapped_setup`."""
+    u, v = offset
+    inside = None
+    for k in range(3):
+        ins = q[..., k] + ex[..., k] * v - ey[..., k] * u > 0   # [T, P]
+        inside = ins if inside is None else inside & ins
+    return inside
+
+
 def _edge_normal(p, q, eye):
     """(p - eye) x (q - p) for (F, 3) world edge ends, formed in a canonical order of the two
     ends so that the reversed edge gives exactly the negated vector."""
@@ -289,6 +419,19 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     rays = rays.reshape(nty, tile, ntx, tile, 3).transpose(0, 2, 1, 3, 4).reshape(nt, npx, 3)
     d = (rays[:, :, 0], rays[:, :, 1], rays[:, :, 2])  # (NT, P) each
     dnorm = jnp.linalg.norm(rays, axis=2)
+    # GL's snapped window coordinates (1/SUBPIXEL px, pixel centres at integers, y up) of
+    # each tile's first pixel, and each pixel's offset from it in pixels: what the snapped
+    # edge functions are stepped over (_snapped_inside).
+    if tile > 32:
+        raise ValueError(f"tile must be <= 32 (the snapped edge test's range), got {tile}")
+    tcol = jnp.arange(ntx, dtype=jnp.int32) * tile
+    trow = jnp.arange(nty, dtype=jnp.int32) * tile
+    trow = trow if bottom_up else (height - 1) - trow
+    origin = (jnp.broadcast_to(tcol[None, :], (nty, ntx)).reshape(nt, 1) * SUBPIXEL,
+              jnp.broadcast_to(trow[:, None], (nty, ntx)).reshape(nt, 1) * SUBPIXEL)
+    pu = jnp.arange(npx, dtype=jnp.int32) % tile
+    pv = jnp.arange(npx, dtype=jnp.int32) // tile
+    offset = (pu[None, :], (pv if bottom_up else -pv)[None, :])
 
     # Per-triangle coefficients: the three edge normals (inside test, barycentrics), the
     # face normal n and n . (v0 - eye) (depth: better conditioned than the sum of the edge
@@ -302,8 +445,9 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     reach = jnp.max(jnp.linalg.norm(tri - eye[None, None, :], axis=2), axis=1)
     edge = jnp.max(jnp.linalg.norm(tri - jnp.roll(tri, 1, axis=1), axis=2), axis=1)
     tol = (INSIDE_TOL * reach * edge)[:, None]
-    coef = jnp.concatenate([n0, n1, n2, n, vol, tol], axis=1)
-    coef = jnp.concatenate([coef, jnp.zeros((1, 14), dt)], axis=0)  # (F + 1, 14)
+    snapped, snap = _snapped_edges(view, tri, width, height)
+    coef = jnp.concatenate([n0, n1, n2, n, vol, tol, snapped, snap[:, None].astype(dt)], axis=1)
+    coef = jnp.concatenate([coef, jnp.zeros((1, _NCOEF), dt)], axis=0)  # (F + 1, _NCOEF)
 
     def dots(d, kc):  # d . n0, d . n1, d . n2, d . n, for kc of d's rank + 1
         return [d[0] * kc[..., 3 * i] + d[1] * kc[..., 3 * i + 1] + d[2] * kc[..., 3 * i + 2]
@@ -326,18 +470,21 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
         return lax.scan(step, init, cand)[0]
 
     def _step(d, dnorm, chunk, carry, cidx):  # cidx: (C, T) face indices
-        kc = coef[cidx][:, :, None, :]  # (C, T, 1, 14)
+        kc = coef[cidx][:, :, None, :]  # (C, T, 1, _NCOEF)
         # One candidate at a time, elementwise over (NT, P): XLA fuses the chunk into one
         # loop over pixels that keeps the running nearest hit in registers (a reduction
         # over a candidate axis is several times slower on CPU). Each tile's candidates
         # come in increasing face order, so a strict `<` keeps the lowest face on ties.
         best_z, best_f = carry
+        sq, sx, sy = _snapped_setup(origin, kc)
         for j in range(chunk):
             kj = kc[j]
             e0, e1, e2, s = dots(d, kj)  # (T, P)
             sg = jnp.sign(s)
             # s == 0 (edge-on, or an empty slot) gives z = inf or nan: fails the depth test
-            inside = jnp.minimum(jnp.minimum(e0 * sg, e1 * sg), e2 * sg) >= -dnorm * kj[..., 13]
+            by_ray = jnp.minimum(jnp.minimum(e0 * sg, e1 * sg), e2 * sg) >= -dnorm * kj[..., 13]
+            by_gl = _snapped_inside(offset, sq[j], sx[j], sy[j])
+            inside = jnp.where(kj[..., _NCOEF - 1] > 0, by_gl, by_ray)
             z = kj[..., 12] / s
             take = inside & (z >= view.near) & (z <= view.far) & (z < best_z)
             best_z = jnp.where(take, z, best_z)

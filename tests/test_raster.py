@@ -109,7 +109,10 @@ _AWAY = _quad([0, 0, 1e3], [1, 0, 0], [0, 1, 0])
 
 def test_perpendicular_plane_depth_and_ties():
     """A plane facing the camera at depth 5, given twice: every pixel has depth 5 and goes
-    to the first copy (equal depth: the lowest face index)."""
+    to the first copy (equal depth: the lowest face index). The quad's diagonal passes
+    exactly through pixel centres, at snapped coordinates whose edge functions are
+    products of ~2^40: the tie rule, in exact integers, gives each to one of its two
+    triangles (float32 edge functions are rounding noise there and left holes)."""
     view = make_view([0, 0, 5], [0, 0, 0], [0, 1, 0], 60.0, W / H, 0.1, 50.0)
     quad = _quad([0, 0, 0], [100, 0, 0], [0, 100, 0])
     fr = _few(view, np.concatenate([quad, quad]))
@@ -178,6 +181,18 @@ def test_orientation_up_half():
     camera = _light_view(aspect=W / H)  # the same pose as a camera
     filled = np.asarray(_few(camera, np.concatenate([quad, _AWAY])).face) >= 0
     assert filled[: H // 2].any() and not filled[H // 2:].any()
+
+    # Tilted, its depth growing with height: coverage (snapped window coordinates) and the
+    # depth (the texel's ray) must come from the same rows, as the float64 reference has
+    # them; a ray table flipped upside down would give each covered texel its mirror's depth.
+    r, u, f = look_at_basis(LIGHT["eye"], LIGHT["target"], LIGHT["up"])
+    tilted = _quad(np.asarray(light.eye, np.float64) + DIST * f + 2.0 * u, 3.0 * r,
+                   1.5 * u + 1.0 * f)
+    sm = np.asarray(_shadow_map(light, jnp.asarray(tilted), 32, max_per_tile=FEW))
+    _, _, depth, hit = _reference(light, tilted, 32, 32, bottom_up=True)
+    covered = hit.any(axis=1).reshape(32, 32)
+    assert covered.sum() > 50 and np.ptp(depth[covered]) > 0.5
+    np.testing.assert_allclose(sm[covered], depth[covered], atol=REF_DEPTH_ATOL * DIST)
 
 
 def test_matches_brute_force(scene):
@@ -297,3 +312,101 @@ def test_bad_arguments():
         rasterize(view, jnp.zeros((0, 3, 3)), 16, 16, max_per_tile=8)
     with pytest.raises(ValueError, match="square"):
         rasterize(view, jnp.zeros((1, 3, 3)), 16, 8, max_per_tile=8, bottom_up=True)
+    with pytest.raises(ValueError, match="tile must be <= 32"):
+        rasterize(view, jnp.ones((1, 3, 3)), 16, 16, max_per_tile=8, tile=64)
+
+
+# --- GL's coverage rule: sub-pixel snapping and the tie rule ---------------------------------
+# A 16 x 16 image whose window coordinates are exact: a 90-degree camera at the origin
+# looking down -z, triangles on the plane z = -1, so window x = 8 (x + 1), y = 8 (y + 1)
+# (y up; image row r is window row 15 - r). Pixel (column i, window row j) has its centre
+# at (i + 1/2, j + 1/2).
+RULE_VIEW = make_view([0, 0, 0], [0, 0, -1], [0, 1, 0], 90.0, 1.0, 0.1, 10.0)
+RULE_SIZE = 16
+
+
+def _world(win):
+    """Window coordinates (..., 2) -> world points on z = -1, float32 (exact: dyadic)."""
+    win = np.asarray(win, np.float64)
+    return np.concatenate([win / 8.0 - 1.0, -np.ones(win.shape[:-1] + (1,))], -1).astype(np.float32)
+
+
+def _jax_cover(win_tris):
+    """(T, 16, 16) bool, window rows bottom-up: which pixels each triangle (T, 3, 2) covers,
+    each rasterised alone."""
+    out = []
+    for t in np.asarray(win_tris, np.float64):
+        f = rasterize_jit(RULE_VIEW, jnp.asarray(_world(t)[None]), RULE_SIZE, RULE_SIZE,
+                          max_per_tile=8)
+        out.append(np.asarray(f.face)[::-1] == 0)
+    return np.stack(out)
+
+
+def test_edge_rule_left_and_bottom_edges_own_their_centres():
+    """GL's tie rule as llvmpipe applies it (window y up): a centre exactly on a left edge
+    (triangle to its right) or a bottom edge (triangle above it) is covered, on a right or
+    top edge it is not, in either winding. Hand-counted: the triangle (4.5, 3.5),
+    (12.5, 3.5), (4.5, 11.5) covers columns 4..11-j+3 of window rows j = 3..10, the one
+    mirrored onto its right and top edges columns 11-(11-j)..10 of rows 5..11."""
+    lower = [(4.5, 3.5), (12.5, 3.5), (4.5, 11.5)]
+    upper = [(11.5, 12.5), (3.5, 12.5), (11.5, 4.5)]
+    c = _jax_cover([lower, lower[::-1], upper, upper[::-1]])
+    want_lower = np.zeros((16, 16), bool)
+    for j in range(3, 11):
+        want_lower[j, 4:12 - (j - 3)] = True      # hypotenuse (a right edge) excluded
+    want_upper = np.zeros((16, 16), bool)
+    for j in range(5, 12):
+        want_upper[j, 4 + (11 - j):11] = True     # hypotenuse (a left edge) included
+    for got, want in zip(c, [want_lower, want_lower, want_upper, want_upper]):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_vertices_snap_to_a_256th_of_a_pixel_half_to_even():
+    """A right edge d px past column 11's centres: GL snaps it onto them (not covered) for
+    d <= 1/512 (1/512 is half a step and rounds to the even multiple, the centre), and
+    past them for d = 5/2048 (covered). Without snapping every d > 0 would cover them."""
+    for k, covered in ((1, False), (2, False), (4, False), (5, True), (8, True)):
+        d = k / 2048
+        c = _jax_cover([[(11.5 + d, 12.5), (3.5, 12.5), (11.5 + d, 4.5)]])[0]
+        assert (c[5:12, 11] == covered).all(), (k, c[5:12, 11])
+
+
+@pytest.mark.gl
+def test_coverage_matches_gl_bit_for_bit(gl):
+    """Random triangles with vertices on a 1/512 px grid (so that edges pass through pixel
+    centres and vertices sit half-way between snapping steps) and both windings: the JAX
+    rasteriser covers exactly the pixels llvmpipe does."""
+    import moderngl
+
+    rng = np.random.default_rng(7)
+    tris = rng.integers(0, 16 * 512, size=(40, 3, 2)) / 512.0
+    # also triangles with an axis-aligned edge through a row or column of centres
+    base = rng.integers(2, 14, size=(20, 1, 2)) + 0.5
+    span = rng.integers(-8, 9, size=(20, 2, 2)) * np.array([[1, 0], [0, 1]])  # (dx, 0), (0, dy)
+    axis = np.concatenate([base, base + span[:, :1], base + span[:, 1:]], 1)
+    # inside the viewport: llvmpipe clips triangles at its edges, and a clipped edge's new
+    # end is snapped where the unclipped one is not (see _raster._snapped_edges)
+    axis = axis[((axis >= 0) & (axis <= 16)).all(axis=(1, 2))]
+    assert len(axis) >= 8
+    tris = np.concatenate([tris, axis])
+    ctx = gl.ctx
+    prog = ctx.program(
+        vertex_shader="#version 330\nin vec2 p;\n"
+                      "void main() { gl_Position = vec4(p / 8.0 - 1.0, 0.0, 1.0); }",
+        fragment_shader="#version 330\nout vec4 o; void main() { o = vec4(1.0); }")
+    fbo = ctx.simple_framebuffer((RULE_SIZE, RULE_SIZE), components=4)
+    try:
+        got = _jax_cover(tris)
+        for t, jx in zip(tris, got):
+            fbo.use()
+            fbo.clear(0.0, 0.0, 0.0, 0.0)
+            vbo = ctx.buffer(np.asarray(t, np.float32).tobytes())
+            vao = ctx.vertex_array(prog, [(vbo, "2f", "p")])
+            vao.render(moderngl.TRIANGLES)
+            ref = np.frombuffer(fbo.read(components=1), np.uint8).reshape(16, 16) > 0
+            vao.release()
+            vbo.release()
+            np.testing.assert_array_equal(jx, ref, err_msg=f"triangle {t.tolist()}")
+    finally:
+        fbo.release()
+        prog.release()
