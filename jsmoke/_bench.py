@@ -1,11 +1,13 @@
 """Speed against accuracy: the benchmark behind `jsmoke bench`.
 
 One-knob-at-a-time sweeps around a base setting (particle count, resolution, shadow-map
-size, splat bound, shadow mode, SCAO mode). For each setting: the JAX forward frame from a
+size, splat bound, shadow mode, SCAO mode, and the rung of the model ladder: MODEL.md 8,
+`jsmoke._ladder`). For each setting: the JAX forward frame from a
 prepared scene (what a solver step costs), the forward frame plus the Jacobian's columns
 for the five fitted parameters (jax.jacfwd, what LM uses), the smoke pass alone, the GL back
 end's frame and smoke pass on the same machine, and the error of the JAX frame against a
-high-quality GL reference of the same scene (shadow map 2048, per-pixel shadows). Timings are
+high-quality GL reference of the same scene and rung (shadow map 2048, per-pixel shadows;
+with opacity shadows 32 layers of 512 texels). Timings are
 medians over repeats after warm-up and block_until_ready, compile time apart. Nothing here
 is asserted: the numbers are printed, written to CSV and charted.
 """
@@ -54,6 +56,7 @@ class Row:
     splat_bound: int
     shadow_mode: str
     scao_mode: str
+    rung: str
     device: str
     prepare_s: float          # with the compile of its stages
     compile_forward_s: float
@@ -67,8 +70,19 @@ class Row:
     mean_abs: float | None
 
 
+#: The opacity shadow maps of the high-quality reference: the largest layer count and a
+#: map 4x the default's side.
+HQ_OPACITY = ("smoke.opacity_layers=32", "smoke.opacity_map_size=512")
+
+
 def scene_for(base_overrides, particles: int, size: int, shadow_map: int, bound_scale: float,
-              shadow_mode: str, scao_mode: str, scene_path=None):
+              shadow_mode: str, scao_mode: str, scene_path=None, rung: str | None = None,
+              hq: bool = False):
+    """The sweep's scene at one setting; `rung` a name of `jsmoke._ladder` (None: the
+    scene's own blend and shadows); `hq`: the high-quality reference's opacity maps."""
+    if rung is not None:
+        from ._ladder import rung_named
+        base_overrides = list(base_overrides) + list(rung_named(rung).overrides)
     base = load_scene(scene_path, list(base_overrides))
     slots = base.smoke.grid[0] * base.smoke.grid[1]
     per_slot = max(1, round(particles / slots))
@@ -85,6 +99,8 @@ def scene_for(base_overrides, particles: int, size: int, shadow_map: int, bound_
         f"render.width={size}", f"render.height={size}", f"smoke.per_slot={per_slot}",
         f"render.splat_bound={bound}", f"light.shadow_map_size={shadow_map}",
         f"render.shadow_mode={shadow_mode}", f"render.scao_mode={scao_mode}"]
+    if hq and base.smoke.shadows == "opacity":
+        over += list(HQ_OPACITY)
     return load_scene(scene_path, over)
 
 
@@ -101,20 +117,12 @@ def _gl_times(gl, scene, repeats: int):
     return 1e3 * float(np.median(frame)), 1e3 * float(np.median(smoke)), res
 
 
-def bench_one(scene, knob: str, value, repeats: int, gl=None, reference=None) -> Row:
-    t0 = time.perf_counter()
-    prep = prepare(scene)        # once per setting: its time includes compiling its stages
-    jax.block_until_ready(prep.frames)
-    t_prep = time.perf_counter() - t0
-    fr, cfg = prep.frame(0), prep.cfg
-    p = Params.from_scene(scene)
-    fwd = jax.jit(render, static_argnames=("cfg",))
+def compile_frame_and_jacobian(p: Params, fr, cfg):
+    """The forward frame and its Jacobian over JACOBIAN_PARAMS (jacfwd), compiled apart:
+    (fwd(p, fr), seconds to compile it, jac(vec, fr), vec, seconds to compile that)."""
     t = time.perf_counter()
-    fwd_c = fwd.lower(p, fr, cfg).compile()
+    fwd = jax.jit(render, static_argnames=("cfg",)).lower(p, fr, cfg).compile()
     c_fwd = time.perf_counter() - t
-    t_fwd = median_seconds(lambda: fwd_c(p, fr), repeats)
-    sm = jax.jit(smoke_layer, static_argnames=("cfg",)).lower(p, fr, cfg).compile()
-    t_smoke = median_seconds(lambda: sm(p, fr), repeats)
 
     def jac(vec, fr):
         at = lambda v: p._replace(**dict(zip(JACOBIAN_PARAMS, v)))
@@ -123,7 +131,20 @@ def bench_one(scene, knob: str, value, repeats: int, gl=None, reference=None) ->
     vec = jnp.stack([getattr(p, k) for k in JACOBIAN_PARAMS])
     t = time.perf_counter()
     jac_c = jax.jit(jac).lower(vec, fr).compile()
-    c_jac = time.perf_counter() - t
+    return fwd, c_fwd, jac_c, vec, time.perf_counter() - t
+
+
+def bench_one(scene, knob: str, value, repeats: int, gl=None, reference=None) -> Row:
+    t0 = time.perf_counter()
+    prep = prepare(scene)        # once per setting: its time includes compiling its stages
+    jax.block_until_ready(prep.frames)
+    t_prep = time.perf_counter() - t0
+    fr, cfg = prep.frame(0), prep.cfg
+    p = Params.from_scene(scene)
+    fwd_c, c_fwd, jac_c, vec, c_jac = compile_frame_and_jacobian(p, fr, cfg)
+    t_fwd = median_seconds(lambda: fwd_c(p, fr), repeats)
+    sm = jax.jit(smoke_layer, static_argnames=("cfg",)).lower(p, fr, cfg).compile()
+    t_smoke = median_seconds(lambda: sm(p, fr), repeats)
     t_jac = median_seconds(lambda: jac_c(vec, fr), max(3, repeats // 2))
     gl_frame = gl_smoke = ps = mae = None
     if gl is not None:
@@ -133,9 +154,25 @@ def bench_one(scene, knob: str, value, repeats: int, gl=None, reference=None) ->
         ps, mae = psnr(img, reference), float(np.mean(np.abs(img - reference)))
     r = scene.render
     return Row(knob, str(value), r.width, scene.smoke.count, scene.light.shadow_map_size,
-               cfg.splat_bound, r.shadow_mode, r.scao_mode, jax.devices()[0].device_kind, t_prep,
+               cfg.splat_bound, r.shadow_mode, r.scao_mode, rung_label(scene),
+               jax.devices()[0].device_kind, t_prep,
                c_fwd, 1e3 * t_fwd, 1e3 * t_smoke, c_jac, 1e3 * t_jac, gl_frame, gl_smoke, ps,
                mae)
+
+
+def rung_label(scene) -> str:
+    """The scene's rung as the ladder names it: "over + opacity + falloff" and the like."""
+    parts = [scene.smoke.blend]
+    if scene.smoke.shadows == "opacity":
+        parts.append("opacity")
+    if scene.light.falloff != "none":
+        parts.append("falloff")
+    return " + ".join(parts)
+
+
+#: The rung sweep: each rung of the ladder beside the base's additive one, and wboit.
+SWEEP_RUNGS = ("additive + falloff", "over", "wboit", "over + falloff", "over + opacity",
+               "wboit + opacity", "over + opacity + falloff")
 
 
 def sweeps(gpu: bool, quick: bool):
@@ -156,22 +193,35 @@ def sweeps(gpu: bool, quick: bool):
         parts = [1024, 4096, 16384, 65536]
         sizes = [128, 256, 512]
         maps = [128, 256, 512, 1024, 2048]
-    if quick:   # a check of the whole benchmark in seconds: one more value of three knobs
+    if quick:   # a check of the whole benchmark: one more value of each knob
         base.update(particles=256, size=64, shadow_map=128)
         return base, [("base", [None]), ("particles", [1024]), ("size", [96]),
-                      ("shadow_mode", ["center"])]
+                      ("shadow_map", [256]), ("bound_scale", [1.5]),
+                      ("shadow_mode", ["center"]), ("scao_mode", ["smooth"]),
+                      ("rung", ["over + opacity"])]
     out = [("base", [None])]
     out += [("particles", parts), ("size", sizes), ("shadow_map", maps),
-            ("bound_scale", [1.5, 2.0]), ("shadow_mode", ["center"]), ("scao_mode", ["smooth"])]
+            ("bound_scale", [1.5, 2.0]), ("shadow_mode", ["center"]), ("scao_mode", ["smooth"]),
+            ("rung", list(SWEEP_RUNGS))]
     return base, out
+
+
+# The knobs a quick sweep runs unless told (--knobs runs any, at its quick value): the two
+# whose other value recompiles the fewest of the base's programs (a new size, shadow-map
+# size, particle count or splat bound compiles the smoke's stages again, or all of them,
+# which on a 2-core CPU is most of a cold run), per-particle shadows and smooth SCAO.
+QUICK_KNOBS = ("shadow_mode", "scao_mode")
 
 
 def run_sweep(out_dir: Path, gpu: bool = False, quick: bool = False, repeats: int = 10,
               with_gl: bool = True, log=print, knobs: tuple | None = None):
-    """knobs: which sweeps to run, in that order (default all); the base row always."""
+    """knobs: which sweeps to run, in that order (default all; quick: QUICK_KNOBS); the
+    base row always."""
     from .gl import GLRenderer, gl_available
 
     base, plan = sweeps(gpu, quick)
+    if knobs is None and quick:
+        knobs = QUICK_KNOBS
     if knobs is not None:
         by_name = dict(plan)
         unknown = [k for k in knobs if k not in by_name]
@@ -194,10 +244,10 @@ def run_sweep(out_dir: Path, gpu: bool = False, quick: bool = False, repeats: in
                 scene = scene_for((), **setting)
                 reference = None
                 if gl is not None:
-                    key = (setting["particles"], setting["size"])
+                    key = (setting["particles"], setting["size"], setting.get("rung"))
                     if key not in refs:
                         hq = scene_for((), **dict(setting, shadow_map=2048, shadow_mode="pixel",
-                                                  bound_scale=1.0))
+                                                  bound_scale=1.0), hq=True)
                         refs[key] = gl.render_scene(hq).frames[0]
                     reference = refs[key]
                 row = bench_one(scene, knob, v if knob != "base" else "base", repeats, gl,
@@ -221,7 +271,7 @@ def format_row(r: Row) -> str:
                                             f"{r.gl_smoke_ms:8.2f} ms")
     err = "" if r.psnr_db is None else f" | {r.psnr_db:6.1f} dB, mean abs {r.mean_abs:.2e}"
     return (f"{r.knob:>11}={r.value:<8} {r.width:>4}^2 N={r.particles:<8} map {r.shadow_map:<5}"
-            f" B {r.splat_bound:<4} {r.shadow_mode:<6} {r.scao_mode:<6} | forward "
+            f" B {r.splat_bound:<4} {r.shadow_mode:<6} {r.scao_mode:<6} {r.rung} | forward "
             f"{r.forward_ms:8.2f} ms smoke {r.smoke_ms:8.2f} ms +jac5 {r.forward_jac_ms:9.2f} ms"
             f" (compile {r.compile_forward_s:.1f}/{r.compile_jac_s:.1f} s){gl}{err}")
 
@@ -348,16 +398,57 @@ def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
                 gbuffer_and_shadow_ms=ms, device=jax.devices()[0].device_kind)
 
 
-def fit_seconds(scene_path=None, overrides=()) -> dict:
-    """One LM fit of all six parameters from x1.5 on JAX targets: compile and solve seconds."""
-    from ._fit import fit
+def bench_raster_scene(scene, repeats: int = 10) -> dict:
+    """Camera G-buffer plus shadow map of a scene's own meshes at its own sizes (`bench_raster`
+    on a small setting), called as `prepare` calls them (`_prepare.gbuffers`, `shadow_maps`),
+    so that `prepare` of the same scene compiles neither again. compile_s: the first call
+    less a steady one."""
+    from ._frame import render_config, resolve_layout
+    from ._mesh import load_meshes
+    from ._raster import rasterize_jit, shadow_map_jit, tile_budget, tile_counts
+    from ._setup import camera_view, light_position, light_view
 
-    scene = load_scene(scene_path, list(overrides))
+    r = scene.render
+    mesh = load_meshes(scene.meshes, r.scao_mode, scene.path)
+    lay = render_config(scene, mesh, resolve_layout()).layout
+    tris = jnp.asarray(mesh.triangles)
+    occ = jnp.asarray(mesh.triangles[mesh.casts_shadow])
+    cam = camera_view(scene, 0)
+    light = light_view(scene, light_position(scene, 0))
+    size = scene.light.shadow_map_size
+    kc = tile_budget(tile_counts(cam, tris, r.width, r.height, tile=lay.raster_tile),
+                     pairs=lay.raster_pair_slots)
+    kl = tile_budget(tile_counts(light, occ, size, size, bottom_up=True, tile=lay.raster_tile),
+                     pairs=lay.raster_pair_slots)
+
+    def both():
+        g = rasterize_jit(cam, tris, width=r.width, height=r.height, max_per_tile=kc,
+                          tile=lay.raster_tile, chunk=lay.raster_chunk)
+        return g.depth, shadow_map_jit(light, occ, size, max_per_tile=kl, tile=lay.raster_tile,
+                                       chunk=lay.raster_chunk)
+
+    t = time.perf_counter()
+    jax.block_until_ready(both())
+    first = time.perf_counter() - t
+    sec = median_seconds(both, repeats)
+    return dict(faces=int(tris.shape[0]), size=r.width, shadow_map=size, tile=lay.raster_tile,
+                pairs=kc.pairs is not None, compile_s=max(first - sec, 0.0),
+                gbuffer_and_shadow_ms=1e3 * sec, device=jax.devices()[0].device_kind)
+
+
+def fit_seconds(scene_path=None, overrides=(), scene=None) -> dict:
+    """One LM fit from x1.5 on JAX targets of the parameters `jsmoke fit` fits by default
+    (the six of the additive default scene): compile and solve seconds. scene: a Scene
+    instead of scene_path and overrides."""
+    from ._fit import default_names, fit
+
+    scene = load_scene(scene_path, list(overrides)) if scene is None else scene
     prep = prepare(scene)
     truth = {k: getattr(scene.params, k) for k in PARAM_NAMES}
     targets = render_params(prep, truth)
-    init = perturbed(truth, PARAM_NAMES, [1.5] * 6)
-    res = fit(prep, targets, PARAM_NAMES, init, truth)
-    res2 = fit(prep, targets, PARAM_NAMES, init, truth)   # warm: the solve alone
+    names = default_names(prep.cfg)
+    init = perturbed(truth, names, [1.5] * len(names))
+    res = fit(prep, targets, names, init, truth)
+    res2 = fit(prep, targets, names, init, truth)   # warm: the solve alone
     return dict(steps=res.num_steps, seconds_compile=res.seconds_compile,
                 seconds_solve=res2.seconds_solve, max_relative_error=res.max_relative_error)

@@ -39,6 +39,23 @@ RUNGS = (
     _rung("over + opacity + falloff", "over", "inverse_square", "opacity"),
 )
 
+#: Rungs beside the ladder: weighted blended OIT, the real-time approximation of "over"
+#: (MODEL.md 8.6). `--ladder` fits the exact models; the basin chart and the benchmark's
+#: rung sweep show these too.
+OIT_RUNGS = (
+    _rung("wboit", "wboit", "none", "none"),
+    _rung("wboit + opacity", "wboit", "none", "opacity"),
+)
+
+
+def rung_named(name: str) -> Rung:
+    """The rung of RUNGS or OIT_RUNGS called `name`; ValueError naming the known ones."""
+    for r in RUNGS + OIT_RUNGS:
+        if r.name == name:
+            return r
+    raise ValueError(f"unknown rung {name!r} (known: "
+                     f"{', '.join(r.name for r in RUNGS + OIT_RUNGS)})")
+
 
 @dataclass
 class RungResult:

@@ -12,14 +12,15 @@ def add_parser(sub):
     b = sub.add_parser("bench", help="speed against accuracy: sweeps, charts, a summary")
     b.add_argument("--out", default="bench-out", help="folder for CSV, charts and summary")
     b.add_argument("--quick", action="store_true",
-                   help="tiny settings, 3 repeats, no solver chart: a check of the benchmark")
+                   help="tiny settings, 3 repeats, no solver chart, two knobs unless "
+                        "--knobs: a check of the benchmark")
     b.add_argument("--repeats", type=int, default=10)
     b.add_argument("--no-gl", action="store_true", help="skip the GL back end")
     b.add_argument("--no-solvers", action="store_true", help="skip the per-solver fit chart")
     b.add_argument("--knobs", default=None, metavar="K1,K2",
                    help="sweep only these knobs, in this order (particles, size, shadow_map, "
-                        "bound_scale, shadow_mode, scao_mode; base: none); the base row "
-                        "always")
+                        "bound_scale, shadow_mode, scao_mode, rung; base: none); the base "
+                        "row always")
     b.set_defaults(func=cmd_bench)
     return b
 
@@ -42,19 +43,24 @@ def cmd_bench(args) -> int:
     print(f"bench on {jax.devices()[0].device_kind} ({tag}); writing {out}/")
     # the two quick measurements first, so that a sweep cut short still leaves them
     repeats = min(args.repeats, 3) if args.quick else args.repeats
-    raster = B.bench_raster(size=128 if args.quick else 512,
-                            shadow_map=128 if args.quick else 512, repeats=repeats)
-    print(f"G-buffer + shadow map: {raster}")
-    over = ["render.width=64", "render.height=64", "smoke.per_slot=16",
-            "render.splat_bound=24"] if args.quick else \
-        (["render.width=512", "render.height=512", "smoke.per_slot=7282",
-          "render.splat_bound=96"] if gpu else [])
-    fit = B.fit_seconds(None, over)
+    if args.quick:
+        # the raster and the fit on the sweep's base scene, whose stages the base row then
+        # does not compile again (on a 2-core CPU compiling is most of a cold quick run)
+        scene = B.scene_for((), **B.sweeps(gpu, True)[0])
+        raster = B.bench_raster_scene(scene, repeats=repeats)
+        print(f"G-buffer + shadow map: {raster}")
+        fit = B.fit_seconds(scene=scene)
+    else:
+        raster = B.bench_raster(size=512, shadow_map=512, repeats=repeats)
+        print(f"G-buffer + shadow map: {raster}")
+        fit = B.fit_seconds(None, ["render.width=512", "render.height=512",
+                                   "smoke.per_slot=7282", "render.splat_bound=96"]
+                            if gpu else [])
     print(f"fit: {fit}")
     rows = B.run_sweep(out, gpu=gpu, quick=args.quick, repeats=repeats,
                        with_gl=not args.no_gl, knobs=knobs)
     if not (args.no_solvers or args.quick):
-        B.run_solvers(out, None, over if args.quick else ["render.width=96", "render.height=96",
+        B.run_solvers(out, None, ["render.width=96", "render.height=96",
                       "smoke.per_slot=24", "render.splat_bound=24"], tag=tag)
     base = next(asdict(r) for r in rows if r.knob == "base")
     (out / f"summary_{tag}.json").write_text(json.dumps(

@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# The GPU figures in one run, on a machine with an NVIDIA GPU and JAX's CUDA build:
+#   OUT=gpu-out bash benchmarks/gpu.sh [SIZES...]     (default sizes 256:16 512:64)
+# It prints the device, checks the rasteriser's GL rules there (JAX against hand-computed
+# coverage, and against the GPU's own OpenGL driver, which may round or break ties its own
+# way), then runs the frame-loop benchmark (benchmarks/loop.py) and writes loop.json.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-gpu-out}
+mkdir -p "$OUT"
+sizes=("$@")
+[ ${#sizes[@]} -gt 0 ] || sizes=(256:16 512:64)
+python3 -c "import jax, jaxlib; print('jax', jax.__version__, jax.devices())"
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader || true
+python3 -m pytest -q -p no:cacheprovider tests/test_raster.py \
+    -k "edge_rule or snap or perpendicular or brute_force or gl_bit" 2>&1 | tail -15 | tee "$OUT/raster.log"
+python3 benchmarks/loop.py --sizes "${sizes[@]}" --frames 24 --out "$OUT" 2>&1 | tee "$OUT/loop.log"
