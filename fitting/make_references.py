@@ -24,6 +24,9 @@ PLATE_FACTOR = 4
 #: dense smoke lit through a gap scatters many times: 1024 spp left a noise RMS of 0.050
 #: (0.11 on smoke pixels), 4096 spp gives 0.015
 SPP = {"shadow_wall": 4096}
+#: the longest path (jsmoke reference --max-depth) where it is not the default 16: the
+#: single-scattering reference, whose plate must be lit the same way
+MAX_DEPTH = {"default_64_single": 2, "default_64_single_plate": 2}
 
 #: name -> (scene, --set overrides, frames, plate: the clean plate's name); SPP below
 #: overrides --spp for a reference that needs more samples
@@ -36,6 +39,12 @@ REFERENCES = {
     "shadow_wall": ("shadow_wall.toml", [], 1, "shadow_wall_plate"),
     # the thesis's orbiting light, two frames a second apart
     "orbit_128": ("orbit.toml", SMALL + ["render.steps_per_frame=30"], 2, "orbit_128_plate"),
+    # the point light alone, scattered once (no environment, max depth 2): the light path
+    # that jsmoke's over + opacity + falloff rung models exactly, so a fit must recover the
+    # medium's density and a lit gain of 1/4 (isotropic phase)
+    "default_64_single": ("default.toml", ["render.width=64", "render.height=64",
+                                           "params.scao_ambient=0"], 1,
+                          "default_64_single_plate"),
 }
 
 
@@ -56,6 +65,8 @@ def main(argv=None) -> int:
             cmd = [sys.executable, "-m", "jsmoke", "reference",
                    str(ROOT / "data" / "scenes" / scene), "-o", str(OUT / f"{out}.npy"),
                    "--spp", str(spp), "--frames", str(frames), "-q"]
+            if out in MAX_DEPTH:
+                cmd += ["--max-depth", str(MAX_DEPTH[out])]
             for s in sets + extra:
                 cmd += ["--set", s]
             print(" ".join(cmd[2:]), flush=True)

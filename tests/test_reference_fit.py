@@ -6,10 +6,13 @@ What is asserted is what the ladder measures today (docs/MODEL.md 9, README "Fit
 physically based reference"): the additive rung is reported as the wrong model (its density
 collapses and its smoke-pixel RMSE stays far above the noise), the chosen rung absorbs and
 shadows itself and comes within 1.5x (1x density) and 2x (4x) of the noise floor, and its
-density lies within 40% of the density built into the medium. Measured: 1x, over + opacity
-+ falloff, 1.36x the noise, density 26% low; 4x, over + opacity, 1.29x, 35% low (with
-falloff 1.29x, 24% low). The density's bias is the model's, not the fit's: README "Fitting
-to a physically based reference" says what is known of it.
+density lies within 30% (1x) and 40% (4x) of the density built into the medium. Measured:
+1x, over + opacity + falloff, 1.36x the noise, density 26% low; 4x, over + opacity, 1.29x,
+35% low (with falloff 1.29x, 24% low). The density's bias is the model's, not the fit's or
+the export's: on a reference that has only the light path the model has (the point light
+scattered once, `default_64_single`) the same rung gets the density within 5%; the light
+paths it lacks (the smoke's shadow on ambient light, multiple scattering) are measured one
+by one in README "Fitting to a physically based reference" and docs/MODEL.md 9.2.
 """
 
 from __future__ import annotations
@@ -27,15 +30,17 @@ BASE = ["--set", "render.width=128", "--set", "render.height=128",
         "--set", "render.soft_weight=one_sided"]
 
 CASES = {
-    # name: (target, density built into the medium, bound on the chosen rung's ratio)
-    "1x": ("default_128.npy", 0.035, 1.5),
-    "4x": ("default_128_x4.npy", 0.14, 2.0),
+    # name: (target, density built into the medium, bound on the chosen rung's ratio, bound
+    # on its density's relative error: measured 26% and 35%, the model's light paths'
+    # doing, README "Fitting to a physically based reference")
+    "1x": ("default_128.npy", 0.035, 1.5, 0.30),
+    "4x": ("default_128_x4.npy", 0.14, 2.0, 0.40),
 }
 
 
 @pytest.fixture(scope="module", params=sorted(CASES))
 def ladder(request, tmp_path_factory):
-    target, density, bound = CASES[request.param]
+    target, density, bound, off = CASES[request.param]
     report = tmp_path_factory.mktemp("ladder") / "ladder.json"
     p = subprocess.run(
         [sys.executable, "-m", "jsmoke", "fit", *BASE, "--set", f"params.density={density}",
@@ -44,11 +49,11 @@ def ladder(request, tmp_path_factory):
         capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr
     assert "chosen:" in p.stdout
-    return json.loads(report.read_text()), density, bound
+    return json.loads(report.read_text()), density, bound, off
 
 
 def test_the_additive_rung_is_the_wrong_model(ladder):
-    rep, density, _ = ladder
+    rep, density, _, _ = ladder
     rungs = {r["rung"]: r for r in rep["rungs"]}
     for name in ("additive", "additive + falloff"):
         r = rungs[name]
@@ -60,11 +65,11 @@ def test_the_additive_rung_is_the_wrong_model(ladder):
 
 
 def test_the_chosen_rung_reaches_the_noise_floor(ladder):
-    rep, density, bound = ladder
+    rep, density, bound, off = ladder
     chosen = {r["rung"]: r for r in rep["rungs"]}[rep["chosen"]]
     assert "opacity" in chosen["rung"] and "over" in chosen["rung"]
     assert chosen["smoke_ratio"] <= bound, chosen
-    assert abs(chosen["params"]["density"] / density - 1.0) < 0.40, chosen
+    assert abs(chosen["params"]["density"] / density - 1.0) < off, chosen
     # and every absorbing rung beats both additive ones by far
     ratios = {r["rung"]: r["smoke_ratio"] for r in rep["rungs"]}
     assert max(v for k, v in ratios.items() if k.startswith("over")) < \
@@ -72,10 +77,38 @@ def test_the_chosen_rung_reaches_the_noise_floor(ladder):
 
 
 def test_opacity_shadows_lower_the_residual(ladder):
-    rep, _, _ = ladder
+    rep, _, _, _ = ladder
     ratio = {r["rung"]: r["smoke_ratio"] for r in rep["rungs"]}
     assert ratio["over + opacity + falloff"] < ratio["over + falloff"]
     assert ratio["over + opacity"] < ratio["over"]
+
+
+def test_single_scattered_point_light_gives_the_built_density(tmp_path):
+    # the one light path the model has exactly (docs/MODEL.md 9.2): the point light alone
+    # (no environment), scattered once (max depth 2; its plate the same). The rung the
+    # references choose recovers the medium's density and the isotropic phase's 1/4 as the
+    # lit gain; measured on this reference (1024 spp) 0.0345 (-1%) and 0.267 (+7%), 1.35x
+    # the noise (at 256 spp, fitting/density_bias.py: 0.0344 and 0.254). With the environment or
+    # multiple scattering the same fit is 15-30% low (README), so this is what pins the
+    # export (kernel, voxels, light intensity, falloff) and the model's light path to each
+    # other.
+    report = tmp_path / "single.json"
+    p = subprocess.run(
+        [sys.executable, "-m", "jsmoke", "fit", "--set", "render.width=64", "--set",
+         "render.height=64", "--set", "render.soft_weight=one_sided", "--set",
+         "smoke.blend=over", "--set", "light.falloff=inverse_square", "--set",
+         "smoke.shadows=opacity", "--set", "params.scao_ambient=0", "--set",
+         "params.smoke_ambient=0", "--target", str(REFS / "default_64_single.npy"),
+         "--plate", str(REFS / "default_64_single_plate.npy"), "--mask", "smoke",
+         "--params", "density,lit_gain", "--max-steps", "100", "--report", str(report), "-q"],
+        capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(report.read_text())
+    fit = rep["params_fit"]
+    assert rep["result"] == "successful", rep["failure"]
+    assert fit["density"] == pytest.approx(0.035, rel=0.05), fit
+    assert fit["lit_gain"] == pytest.approx(0.25, rel=0.10), fit
+    assert rep["noise_floor"]["smoke_ratio"] < 1.5, rep["noise_floor"]
 
 
 @pytest.mark.parametrize("args, words", [
