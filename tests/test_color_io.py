@@ -2,6 +2,7 @@
 values worked out by hand, round trips through real files, the target rules (encoding,
 alpha, clipped pixels) and their one-line errors."""
 
+import os
 import struct
 import zlib
 
@@ -74,6 +75,8 @@ def test_srgb_known_values():
 
 
 def test_srgb_round_trip_over_unit_interval():
+    # two wrong curves that invert each other pass a round trip: the values are the test
+    # above's; this one fails on a mismatched pair (a toe slope 12.92 on one side only)
     x = np.linspace(0.0, 1.0, 100_001, dtype=np.float32)
     assert np.abs(srgb_to_linear(linear_to_srgb(x)) - x).max() <= 1e-6
     assert np.abs(linear_to_srgb(srgb_to_linear(x)) - x).max() <= 1e-6
@@ -266,6 +269,7 @@ def test_float_npy_rgba_alpha_is_the_mask(tmp_path):
     np.save(tmp_path / "t.npy", arr)
     t = read_target(tmp_path / "t.npy")
     assert t.image.shape == (3, 4, 3)
+    np.testing.assert_array_equal(t.image, 0.0)    # the alpha is not a colour channel
     np.testing.assert_array_equal(residual_weights(t), np.full((3, 4), 0.25, np.float32))
 
 
@@ -348,8 +352,11 @@ def test_bad_targets_one_line_errors(tmp_path):
 
 # --- OpenEXR -------------------------------------------------------------------------------
 
-needs_exr = pytest.mark.skipif(not _io.exr_available(),
-                               reason="imageio-ffmpeg's ffmpeg has no EXR codec here")
+# imageio-ffmpeg's own ffmpeg build has the codec: under CI=true a missing one fails the
+# tests instead of skipping them
+needs_exr = pytest.mark.skipif(
+    not _io.exr_available() and os.environ.get("CI", "").lower() != "true",
+    reason="imageio-ffmpeg's ffmpeg has no EXR codec here")
 
 
 @needs_exr

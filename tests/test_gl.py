@@ -50,10 +50,9 @@ FAILURES = Path(__file__).resolve().parent.parent / "test-failures" / "gl"
 # scenes and on `jsmoke compare`'s default scene and the margin below it
 # (`python benchmarks/parity.py` measures them again). In short: particles agree to a few
 # float32 ulp (XLA:CPU's FMAs against llvmpipe's strict IEEE steps); depths and the mesh
-# shading to float32 rounding except at silhouette pixels, whose centre lies within ~1/256 px
-# of an edge, where llvmpipe's 8 sub-pixel bits and top-left rule give the other face (or
-# the background) than the JAX rasteriser's exact test; the smoke layer, which has no
-# edges, to ~1e-6 (a sum in another order).
+# shading to float32 rounding, silhouettes included (the JAX rasteriser follows llvmpipe's
+# snapping and tie rule, so every pixel sees the same triangle); the smoke layer to ~1e-6
+# (a sum in another order).
 # SCAO's x = lambda H_f from the geometry shader vs _scao.face_curvature (float64): Mesa's
 # GLSL atan has a relative error of up to 2e-5 (measured: 350 ulp), and one edge's term
 # l beta lambda / (4 A) reaches ~3 on the figure's folds while their sum is small, so the
@@ -324,8 +323,7 @@ def test_gl_available_names_the_renderer(gl):
     assert ok and info == gl.info
 
 
-# 64 px as in SMALL: at 48 px two silhouette pixels of the default scene fall to other
-# meshes in the two back ends (see test_fit.py's DEFAULT_SMALL) and PSNR drops to 37.5 dB
+# 64 px as in SMALL
 CLI_SMALL = [a for s in SMALL for a in ("--set", s)]
 
 

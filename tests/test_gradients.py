@@ -117,6 +117,9 @@ def check_gradient(f, x, names=None, fd_rtol=FD_RTOL, fd_floor=FD_FLOOR, ad_rtol
     fwd = np.asarray(jfwd(x))
     fd = central_differences(jf, x, h_rel)
     names = names or [str(i) for i in range(x.size)]
+    # a gradient of zeros (a parameter that reaches nothing) would pass the bars below
+    # vacuously; points where every partial is ~0 say so by passing `scale`
+    assert scale is not None or np.abs(rev).max() > 0, f"every partial is 0: {names}"
     ref = fd_floor * np.abs(rev).max() if scale is None else scale
     scale = np.maximum(np.abs(rev), ref)
     assert np.all(np.isfinite(rev)) and np.all(np.isfinite(fwd))

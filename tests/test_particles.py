@@ -113,5 +113,11 @@ def test_radius_and_fade():
 def test_simulate_jit_compiles_once_per_shape(frames):
     c = P.make_consts(SMOKE, DT)
     noise = np.zeros((3 + 2 * (frames - 1), SMOKE.count, 3), np.float32)
-    out = jax.jit(P.simulate, static_argnums=(2, 3, 4))(c, noise, 3, 2, frames)
+    sim = jax.jit(P.simulate, static_argnums=(2, 3, 4))
+    out = sim(c, noise, 3, 2, frames)
     assert out.pos.shape == (frames, SMOKE.count, 3)
+    # other noise of the same shape adds no program to the cache, and moves the particles
+    compiled = sim._cache_size()
+    other = sim(c, noise + 1.0, 3, 2, frames)
+    assert sim._cache_size() == compiled
+    assert np.abs(np.asarray(other.pos) - np.asarray(out.pos)).min() > 0

@@ -98,8 +98,16 @@ def test_smoke_only_scene_builds_no_mesh_pass():
     assert not prep.cfg.has_mesh and not prep.cfg.has_shadow
     fr = prep.frame(0)
     assert fr.mesh is None and fr.shadow_map is None
-    img = np.asarray(jsmoke.render(Params.from_scene(scene), fr, prep.cfg))
+    p = Params.from_scene(scene)
+    img = np.asarray(jsmoke.render(p, fr, prep.cfg))
     assert np.all(img >= np.asarray(scene.render.background) - 1e-7)
+    # nothing casts a shadow: every fragment is lit, smoke = density rho_s (A_s + I_L) cov
+    # over the background (a dropped smoke layer or a stray shadow term fails it)
+    cov = np.asarray(fr.smoke.coverage_sum)
+    want = p.density * scene.smoke.albedo[0] * (p.smoke_ambient + scene.light.intensity[0]) * cov
+    assert want.max() > 1e-2
+    np.testing.assert_allclose(img[..., 0] - scene.render.background[0], want, rtol=1e-4,
+                               atol=1e-6)
 
 
 def test_params_validation():

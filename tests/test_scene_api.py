@@ -310,7 +310,9 @@ def test_array_mesh_scene_is_static_and_hashable():
 def test_reexports(tmp_path):
     img = np.full((4, 5, 3), 0.5, np.float32)
     jsmoke.save_image(tmp_path / "x.png", img)
-    assert (tmp_path / "x.png").is_file()
+    import imageio.v3 as iio
+    # without a ColorSettings: round(255 sat(C)) of the linear values
+    np.testing.assert_array_equal(iio.imread(tmp_path / "x.png"), np.full((4, 5, 3), 128))
     (tmp_path / "p.toml").write_text("[params]\ndensity = 0.25\n")
     assert jsmoke.read_params_file(tmp_path / "p.toml") == {"density": 0.25}
 

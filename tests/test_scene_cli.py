@@ -142,6 +142,10 @@ def test_write_frames_mp4_keeps_size(tmp_path):
     write_frames(tmp_path / "a.mp4", frames, fps=10)
     back = iio.imread(tmp_path / "a.mp4")
     assert back.shape == (4, 34, 48, 3)
+    # lossy (pixels off by ~45 on this noise), but each frame keeps its mean level, within
+    # 1.1 of 255 x mean here: a black video, or values written unscaled (0..1), fails
+    want = 255 * frames.mean(axis=(1, 2, 3))
+    assert np.abs(back.mean(axis=(1, 2, 3)) - want).max() < 4, (back.mean(axis=(1, 2, 3)), want)
     assert [p.name for p in tmp_path.iterdir()] == ["a.mp4"]   # no temporary left behind
 
 
@@ -224,14 +228,19 @@ def test_readme_scene_table_gives_every_key_and_its_default():
 
     from jsmoke import _scene as S
     text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
-    rows = dict(((sec, key), default) for sec, key, default in
-                re.findall(r"^\| `(\[\[?\w+\]\]?)` \| `(\w+)` \| `([^`]*)` \|", text, re.M))
+    found = re.findall(r"^\| `(\[\[?\w+\]\]?)` \| `(\w+)` \| `([^`]*)` \|(.*)$", text, re.M)
+    rows = {(sec, key): default for sec, key, default, _ in found}
+    meaning = {(sec, key): rest for sec, key, _, rest in found}
     for sec, cls in (("[render]", S.RenderSettings), ("[camera]", S.CameraSettings),
                      ("[light]", S.LightSettings), ("[[mesh]]", S.MeshSettings),
                      ("[smoke]", S.SmokeSettings), ("[params]", S.ParamSettings)):
         defaults = {f.name: f.default for f in fields(cls)}
         for key in S._KINDS[cls]:          # the keys a scene may set
             assert (sec, key) in rows, f"README lacks {sec} {key}"
+            # a key of named choices (blend, shadow_mode, ...) names every one of them
+            for choice in getattr(S._KINDS[cls][key], "choices", ()):
+                assert f'"{choice}"' in meaning[(sec, key)] or \
+                    f"`{choice}`" in meaning[(sec, key)], (sec, key, choice)
             shown = rows[(sec, key)]
             d = defaults.get(key)
             if isinstance(d, (int, float)) and not isinstance(d, bool):

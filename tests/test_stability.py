@@ -171,6 +171,10 @@ def test_extreme_parameters_give_finite_images_and_gradients(overrides):
     # SCAO's limits: k_c -> inf darkens the valleys' ambient to 0, k_r = 0 leaves ridges at 1
     img = np.asarray(render(Params(*jnp.asarray(base).at[4].set(1e4)), fr, cfg))
     assert np.all(np.isfinite(img)) and img.min() >= 0.0
+    # a larger k_c only darkens (valleys' ambient shrinks) and does darken: k_c multiplying
+    # instead of dividing the ambient fails it
+    was = np.asarray(render(Params(*jnp.asarray(base)), fr, cfg))
+    assert np.all(img <= was + 1e-6) and (was - img).max() > 1e-3
 
 
 def test_soft_lit_gradient_is_finite_at_any_softness(soft_case):
@@ -497,7 +501,7 @@ def test_shadow_acne_grows_as_the_bias_goes_to_zero(tmp_path):
 
 # --- LM's basin on the default scene -----------------------------------------------------------
 
-# test_fit.py's default scene at test size; the same shapes share its compiled solver
+# the default scene at 96 px, JAX targets
 DEFAULT_SMALL = ["render.width=96", "render.height=96", "smoke.per_slot=24",
                  "light.shadow_map_size=64", "render.splat_bound=24"]
 BASIN_RTOL = 1e-3     # JAX targets: a recovered start is exact to float32 rounding (~1e-6)
