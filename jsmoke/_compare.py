@@ -4,7 +4,7 @@ parity tests assert.
 Buffers: particle positions at each frame (scene units), shadow map (linear light depth),
 opaque view depth, mesh shading (the opaque pass alone), smoke layer alone, final frame; for
 blend = over the smoke's transmittance; for blend = wboit the accumulation (sum c a w, and A)
-and the revealage; for shadows = opacity the opacity layers.
+and the revealage; for shadows = opacity the opacity layers and their start depths.
 """
 
 from __future__ import annotations
@@ -151,6 +151,14 @@ class PeakBar:
 #: a formula error (the nearest layer, a particle counted whole in front of its centre)
 #: moves texels by orders of magnitude more (tests/test_opacity.py).
 OPACITY_MAP = PeakBar(rtol=1e-5)
+#: Each texel's d_0 of those layers ([F, S, S], scene units). Uniform maps: one value from
+#: the shared host rule, equal in both back ends. Deep maps: the least z_p - r_p over the
+#: billboards covering the texel, z_p a float32 dot product in each back end's own order.
+#: Relative to the peak (the light's far plane, where no smoke covers a texel). Reached:
+#: max |GL - JAX| 4.8e-7 (1.6e-8 of the peak; tests/test_opacity.py's deep scenes); 1e-6
+#: of the peak is 60x that, while a texel counted covered in one back end and not the other
+#: moves its d_0 by the smoke's depth or to the far plane.
+OPACITY_START = PeakBar(rtol=1e-6)
 
 #: Accumulation (blend = wboit, [H, W, 4]: sum c a w and A = sum a w): sums of weighted
 #: colour with no natural unit (the weight g(z) runs to 3e3), so relative to the frame's
@@ -163,7 +171,8 @@ ACCUMULATION = PeakBar(rtol=1e-5)
 REVEALAGE = TRANSMITTANCE
 
 BARS = {"shadow map": SHADOW_MAP, "mesh depth": MESH_DEPTH, "mesh shading": MESH_SHADING,
-        "opacity maps": OPACITY_MAP, "accumulation": ACCUMULATION, "smoke layer": SMOKE_LAYER,
+        "opacity maps": OPACITY_MAP, "opacity start": OPACITY_START,
+        "accumulation": ACCUMULATION, "smoke layer": SMOKE_LAYER,
         "transmittance": TRANSMITTANCE, "revealage": REVEALAGE, "final frame": FINAL_FRAME}
 
 
@@ -213,6 +222,7 @@ def jax_buffers(scene, prep=None, params: Params | None = None) -> dict:
     if prep.cfg.has_opacity:   # [F, K, S, S], one stack of layers per frame
         first = [prep.frame_index.index(f) for f in sorted(set(prep.frame_index))]
         out["opacity"] = [np.asarray(prep.frame(k).opacity.layers) for k in first]
+        out["opacity start"] = [np.asarray(prep.frame(k).opacity.d0) for k in first]
     out = {k: np.stack(v) for k, v in out.items() if len(v)}
     if prep.cfg.has_smoke:
         # the prepared particles, back in system order (prepare sorts them into footprint
@@ -251,6 +261,7 @@ def compare(gl_result, jx: dict) -> list[Row]:
     for name, a, b in (("shadow map", gl_result.shadow_maps, jx.get("shadow")),
                        ("mesh depth", gl_result.depth, jx.get("depth")),
                        ("opacity maps", gl_result.opacity_maps, jx.get("opacity")),
+                       ("opacity start", gl_result.opacity_starts, jx.get("opacity start")),
                        ("accumulation", gl_result.accumulation, jx.get("accumulation"))):
         if a is None or b is None:
             continue

@@ -101,6 +101,7 @@ class RenderConfig:
     has_opacity: bool = False   # [smoke] shadows = "opacity" (see _opacity)
     opacity_layers: int = 0     # K
     opacity_size: int = 0       # S, texels a side
+    opacity_deep: bool = False  # [smoke] opacity_maps = "deep": layers start at each texel's smoke
     opacity_buckets: tuple = ()  # the light view's footprint classes ((B, capacity), ...)
     opacity_capacity: int = 0   # smoke fragment slots a frame (see _opacity)
     # beta of shadow_mode = blend (`_shadow.shadow_point`); None in the other modes, which
@@ -128,7 +129,8 @@ def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> Rende
         shadow_blend=r.shadow_blend if r.shadow_mode == "blend" else None,
         has_opacity=sm is not None and sm.shadows == "opacity",
         opacity_layers=sm.opacity_layers if sm else 0,
-        opacity_size=sm.opacity_map_size if sm else 0)
+        opacity_size=sm.opacity_map_size if sm else 0,
+        opacity_deep=sm is not None and sm.opacity_maps == "deep")
 
 
 class SmokeFrame(NamedTuple):

@@ -32,7 +32,7 @@ from . import _fragcache, _oit_weight, _over
 from ._buckets import assign_buckets, bucketed
 from ._camera import lead
 from ._falloff import falloff, target_of
-from ._setup import opacity_depths
+from ._setup import deep_opacity_depths, opacity_depths
 from ._shadow import (
     one_sided_margin,
     per_fragment,
@@ -46,7 +46,9 @@ from ._splat import accumulate, auto_bound, coverage, footprint_px_jit, patches
 
 class OpacityMaps(NamedTuple):
     """layers [K, S, S] O_1..O_K (kappa f units, summed), row 0 at t = 0 (as the shadow
-    map); d0 [] the light depth of O_0 = 0 and step [] Delta (scene units)."""
+    map); d0 [S, S] each texel's d_0, the light depth of its O_0 = 0 (one value everywhere
+    for opacity_maps = "uniform"; the texel's nearest smoke for "deep"), and step []
+    Delta (scene units)."""
     layers: jax.Array
     d0: jax.Array
     step: jax.Array
@@ -54,20 +56,30 @@ class OpacityMaps(NamedTuple):
 
 # --- the layers, from the light ----------------------------------------------------------------
 
+def _topdown(a_t, size: int):
+    """A map [S, S] in t order (row 0 at t = 0) as the light view's flat pixel order of
+    `_splat.patches` (rows top-down), with one more entry for its index S*S (off the map)."""
+    return jnp.concatenate([a_t[::-1].reshape(-1), jnp.zeros((1,), a_t.dtype)])
+
+
 def layers(light, size: int, count: int, buckets: tuple, pos, radius, fade, d0, step):
     """O_k [K, S, S] for k = 1..K of particles pos [M, 3], radius [M], fade [M], sorted into
-    the light view's footprint classes `buckets`. A texel's billboard coordinate is where
-    its centre ray meets the light-facing billboard's plane (`_splat.patches` in the light's
-    view, whose rows run top-down: flipped to t order at the end)."""
-    d = d0 + jnp.arange(1, count + 1, dtype=pos.dtype) * step              # [K]
+    the light view's footprint classes `buckets`, the layers at d0 [S, S] (t order) + k
+    step. A texel's billboard coordinate is where its centre ray meets the light-facing
+    billboard's plane (`_splat.patches` in the light's view, whose rows run top-down:
+    flipped to t order at the end)."""
+    k = jnp.arange(1, count + 1, dtype=pos.dtype) * step                    # [K]
+    start_px = _topdown(d0, size)
     total = jnp.zeros((size, size, count), pos.dtype)
     start = 0
     for bound, cap in buckets:
         sl = slice(start, start + cap)
         pt = patches(light, size, size, bound, pos[sl], radius[sl])
         r = radius[sl]
-        w = jnp.clip((d[None, :] - (pt.depth - r)[:, None]) / (2.0 * r)[:, None], 0.0, 1.0)
-        val = (pt.kernel * fade[sl][:, None, None])[..., None] * w[:, None, None, :]
+        d = start_px[pt.index][..., None] + k[None, None, None, :]            # [n, B, B, K]
+        front = (pt.depth - r)[:, None, None, None]
+        w = jnp.clip((d - front) / (2.0 * r)[:, None, None, None], 0.0, 1.0)
+        val = (pt.kernel * fade[sl][:, None, None])[..., None] * w
         total = total + accumulate(val, pt.index, size, size)
         start += cap
     return jnp.transpose(total[::-1], (2, 0, 1))
@@ -76,27 +88,50 @@ def layers(light, size: int, count: int, buckets: tuple, pos, radius, fade, d0, 
 layers_jit = jax.jit(layers, static_argnames=("size", "count", "buckets"))
 
 
+def extents(light, size: int, buckets: tuple, pos, radius, fade):
+    """(front, back) [S, S] in t order for opacity_maps = "deep": the least z_p - r_p and
+    the largest z_p + r_p over the particles that cover each texel (kappa f > 0 there);
+    the light's far plane and 0 where none does. z_p - r_p and z_p + r_p in float32, as
+    GL's pass forms them."""
+    hw = size * size
+    front = jnp.full(hw, light.far, pos.dtype)
+    back = jnp.zeros(hw, pos.dtype)
+    start = 0
+    for bound, cap in buckets:
+        sl = slice(start, start + cap)
+        pt = patches(light, size, size, bound, pos[sl], radius[sl])
+        r = radius[sl][:, None, None]
+        on = (pt.kernel * fade[sl][:, None, None]) > 0
+        idx = jnp.where(on, pt.index, hw).reshape(-1)
+        z = jnp.broadcast_to(pt.depth[:, None, None], on.shape)
+        front = front.at[idx].min((z - r).reshape(-1), mode="drop")
+        back = back.at[idx].max((z + r).reshape(-1), mode="drop")
+        start += cap
+    flip = lambda a: a.reshape(size, size)[::-1]
+    return flip(front), flip(back)
+
+
+extents_jit = jax.jit(extents, static_argnames=("size", "buckets"))
+
+
 def opacity_at(light, maps: OpacityMaps, points):
-    """O(x) at world points (..., 3): linear in depth between the layers around x's light
-    depth (O_0 = 0 at d_0, O_K beyond d_K), bilinear over the 4 texels around x, 0
-    outside the light's frustum. Units of kappa f."""
+    """O(x) at world points (..., 3): at each of the 4 texels around x, linear in depth
+    between that texel's layers around x's light depth (O_0 = 0 at its d_0, O_K beyond
+    d_K), then bilinear over the 4; 0 outside the light's frustum. Units of kappa f."""
     count, size = maps.layers.shape[0], maps.layers.shape[1]
     i0, j0, fu, fv, z, inside = texel_coords(light, size, points)
     ci = lambda i: jnp.clip(i, 0, size - 1)
     ia, ib, ja, jb = ci(i0), ci(i0 + 1), ci(j0), ci(j0 + 1)
-    weights = jnp.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], -1)
-    u = jnp.clip((z - maps.d0) / maps.step, 0.0, float(count))
-    k0 = jnp.minimum(jnp.floor(u), count - 1.0)
-    frac = u - k0
-    k0 = k0.astype(jnp.int32)
+    weights = (((1 - fu) * (1 - fv), ia, ja), (fu * (1 - fv), ib, ja), ((1 - fu) * fv, ia, jb),
+               (fu * fv, ib, jb))
     padded = jnp.concatenate([jnp.zeros((1, size, size), maps.layers.dtype), maps.layers])
-
-    def level(k):
-        taps = jnp.stack([padded[k, ja, ia], padded[k, ja, ib], padded[k, jb, ia],
-                          padded[k, jb, ib]], -1)
-        return jnp.sum(weights * taps, -1)
-
-    o = (1.0 - frac) * level(k0) + frac * level(k0 + 1)
+    o = jnp.zeros_like(z)
+    for b, i, j in weights:
+        u = jnp.clip((z - maps.d0[j, i]) / maps.step, 0.0, float(count))
+        k0 = jnp.minimum(jnp.floor(u), count - 1.0)
+        frac = u - k0
+        k = k0.astype(jnp.int32)
+        o = o + b * ((1.0 - frac) * padded[k, j, i] + frac * padded[k + 1, j, i])
     return jnp.where(inside, o, 0.0)
 
 
@@ -121,8 +156,14 @@ def opacity_maps(scene, smoke, light_views: list, cfg):
     for f in range(n):
         lv = light_views[f]
         pos, rad, fade, _ = bucketed(*(a[f] for a in smoke), classes[f], buckets, lv.eye)
-        d0, step = opacity_depths(lv, np.asarray(smoke[0][f]), np.asarray(smoke[1][f]),
-                                  np.asarray(smoke[2][f]), cfg.opacity_layers)
+        size = cfg.opacity_size
+        if cfg.opacity_deep:     # layers from each texel's nearest smoke
+            front, back = extents_jit(lv, size, buckets, pos, rad, fade)
+            d0, step = deep_opacity_depths(front, back, cfg.opacity_layers)
+        else:
+            d0, step = opacity_depths(lv, np.asarray(smoke[0][f]), np.asarray(smoke[1][f]),
+                                      np.asarray(smoke[2][f]), cfg.opacity_layers)
+            d0 = np.full((size, size), d0, np.float32)
         d0, step = jnp.asarray(d0, jnp.float32), jnp.asarray(step, jnp.float32)
         out.append(OpacityMaps(layers_jit(lv, cfg.opacity_size, cfg.opacity_layers, buckets,
                                           pos, rad, fade, d0, step), d0, step))

@@ -335,6 +335,7 @@ class SmokeSettings:
     shadows: str = "none"        # none | opacity (the smoke shadows itself, MODEL.md 8.4)
     opacity_layers: int = 8      # K, 1..32
     opacity_map_size: int = 128  # texels, square
+    opacity_maps: str = "uniform"  # uniform (Kim & Neumann) | deep (Yuksel & Keyser, MODEL.md 8.4)
 
     @property
     def count(self) -> int:
@@ -449,7 +450,7 @@ _KINDS: dict[type, dict[str, Any]] = {
         growth=F(), fade_in=F(positive=True), fade_out=F(positive=True), albedo=V3(nonneg=True),
         soft_fade_distance=F(positive=True), blend=S("additive", "over", "wboit"),
         shadows=S("none", "opacity"), opacity_layers=Int(positive=True, at_most=32),
-        opacity_map_size=Int(positive=True)),
+        opacity_map_size=Int(positive=True), opacity_maps=S("uniform", "deep")),
     # the parameters' own rule (_params.value_problem), so that a value the fit or Params
     # would refuse is refused here, with the file and key, before anything is prepared
     ParamSettings: {k: (lambda name: lambda v, w: _param(name, v, w))(k) for k in PARAM_NAMES},

@@ -143,3 +143,20 @@ def opacity_depths(light: View, pos, radius, fade, layers: int) -> tuple[float, 
     d0 = float(np.min((z - r)[live]))
     dk = float(np.max((z + r)[live]))
     return float(np.float32(d0)), float(np.float32((dk - d0) / int(layers)))
+
+
+def deep_opacity_depths(front, back, layers: int) -> tuple[np.ndarray, float]:
+    """`[smoke] opacity_maps = "deep"` (MODEL.md 8.4; Yuksel & Keyser 2008): (d_0 [S, S],
+    Delta) of layers d_k(i, j) = d_0(i, j) + k Delta that start at each texel's nearest
+    smoke. front [S, S]: the least z_p - r_p of the particles covering a texel (the light's
+    far plane where none does); back [S, S]: the largest z_p + r_p (0 where none), both
+    float32 as a back end's pass formed them. Delta = the thickest texel's extent / K, in
+    float64 rounded to float32, so that every texel's smoke lies within its K layers; 1 when
+    no texel is covered."""
+    front = np.asarray(front, np.float32)
+    back = np.asarray(back, np.float64)
+    covered = back > 0
+    if not covered.any():
+        return front, 1.0
+    thick = float(np.max(back[covered] - np.asarray(front, np.float64)[covered]))
+    return front, float(np.float32(thick / int(layers)))

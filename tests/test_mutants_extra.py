@@ -319,3 +319,21 @@ def test_coincident_faces_keep_the_first_in_both_back_ends(tmp_path):
     for img in (gl, jx):
         assert (img[hit, 0] > 2.0 * img[hit, 2]).all()     # the first plane's albedo
     assert not MESH_SHADING.failures(gl, jx)
+
+
+def test_every_mutant_still_applies():
+    """Each planted bug of benchmarks/mutate.py replaces text that occurs exactly once in
+    its file: an edit of the code that moves a mutant's text away is caught here, not at
+    the next (long) mutation run, where the mutant would stop with an error."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "mutate.py"
+    spec = importlib.util.spec_from_file_location("jsmoke_mutate", path)
+    mutate = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mutate      # its dataclasses look their module up there
+    spec.loader.exec_module(mutate)
+    pool = mutate.MUTANTS + mutate.EQUIVALENT
+    assert len(pool) > 100
+    faults = [msg for m in pool if (msg := mutate.check_mutant(m)) is not None]
+    assert not faults, "\n".join(faults)

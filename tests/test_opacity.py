@@ -35,6 +35,7 @@ from jsmoke._compare import (
     FINAL_FRAME,
     MESH_SHADING,
     OPACITY_MAP,
+    OPACITY_START,
     SMOKE_LAYER,
     compare,
     jax_buffers,
@@ -57,7 +58,8 @@ PLANE = SCENES / "opacity_plane.toml"
     ("smoke.shadows=deep", "smoke.shadows"), ("smoke.opacity_layers=0", "smoke.opacity_layers"),
     ("smoke.opacity_layers=33", "smoke.opacity_layers"),
     ("smoke.opacity_layers=2.5", "smoke.opacity_layers"),
-    ("smoke.opacity_map_size=0", "smoke.opacity_map_size")])
+    ("smoke.opacity_map_size=0", "smoke.opacity_map_size"),
+    ("smoke.opacity_maps=exact", "smoke.opacity_maps")])
 def test_bad_keys_are_one_line_errors(override, key):
     with pytest.raises(SceneError) as e:
         jsmoke.load_scene(None, [override])
@@ -90,37 +92,53 @@ def light_of(scene):
                 far=li.far)
 
 
-def reference_layers(scene, pos, rad, fade, wrong=None):
-    """(O [K, S, S], d_0, Delta): every texel centre's ray meets each light-facing billboard's
-    plane at the particle's light depth; O_k = sum kappa f w_pk. wrong="step": a particle
-    counted whole once its centre is in front of d_k (w ignored)."""
+def reference_layers(scene, pos, rad, fade, wrong=None, deep=False):
+    """(O [K, S, S], d_0 [S, S], Delta): every texel centre's ray meets each light-facing
+    billboard's plane at the particle's light depth; O_k = sum kappa f w_pk. Uniform maps:
+    d_0 = min (z_p - r_p) over the particles, Delta = (max (z_p + r_p) - d_0) / K. deep:
+    each texel's d_0 the least z_p - r_p of the particles with kappa f > 0 there (the light's
+    far plane where none), Delta the thickest texel's max (z_p + r_p) - d_0, over K.
+    wrong="step": a particle counted whole once its centre is in front of d_k (w ignored);
+    wrong="centre": deep maps started at the nearest particle centre z_p."""
     sm, light = scene.smoke, light_of(scene)
     size, count = sm.opacity_map_size, sm.opacity_layers
     right, up, fwd = ref.look_at(light["eye"], light["target"], light["up"])
     eye = np.asarray(light["eye"], np.float64)
     z = (np.asarray(pos, np.float64) - eye) @ fwd
-    d0 = float(np.min(z - rad))
-    step = (float(np.max(z + rad)) - d0) / count
-    out = np.zeros((count, size, size))
+    kap = np.zeros((len(pos), size, size))
     for j in range(size):
         for i in range(size):
             d = ref.point_at((i + 0.5) / size, (j + 0.5) / size, 1.0, **{
                 k: light[k] for k in ("eye", "target", "up", "fov_deg")}) - eye
             for p in range(len(pos)):
                 _, q, _ = ref.billboard_hit(eye, d, pos[p], rad[p], right, up, fwd)
-                kap = ref.kernel(q) * fade[p]
-                for k in range(1, count + 1):
-                    dk = d0 + k * step
-                    w = float(z[p] < dk) if wrong == "step" else \
-                        float(ref.sat((dk - (z[p] - rad[p])) / (2 * rad[p])))
-                    out[k - 1, j, i] += kap * w
+                kap[p, j, i] = ref.kernel(q) * fade[p]
+    if deep:
+        near = z - (0.0 if wrong == "centre" else rad)
+        on = kap > 0
+        front = np.where(on, near[:, None, None], np.inf).min(0)
+        back = np.where(on, (z + rad)[:, None, None], -np.inf).max(0)
+        covered = on.any(0)
+        d0 = np.where(covered, front, light["far"])
+        step = float(np.max((back - front)[covered])) / count
+    else:
+        d0 = np.full((size, size), float(np.min(z - rad)))
+        step = (float(np.max(z + rad)) - d0[0, 0]) / count
+    out = np.zeros((count, size, size))
+    for k in range(1, count + 1):
+        dk = d0 + k * step                                              # [S, S]
+        for p in range(len(pos)):
+            w = (z[p] < dk).astype(float) if wrong == "step" else \
+                np.clip((dk - (z[p] - rad[p])) / (2 * rad[p]), 0.0, 1.0)
+            out[k - 1] += kap[p] * w
     return out, d0, step
 
 
 def reference_opacity(scene, layers, d0, step, point, wrong=None):
-    """O at a world point: bilinear over the 4 texels around it, linear in depth between
-    the layers around its light depth (O_0 = 0 at d_0, O_K beyond d_K); 0 outside the
-    frustum. wrong="nearest": the nearest layer instead of the linear interpolation."""
+    """O at a world point: at each of the 4 texels around it linear in depth between that
+    texel's layers around its light depth (O_0 = 0 at the texel's d_0, O_K beyond d_K),
+    then bilinear over the 4; 0 outside the frustum. wrong="nearest": the nearest layer
+    instead of the linear interpolation."""
     light = light_of(scene)
     s, t, z = ref.light_coords(point, light["eye"], light["target"], light["up"],
                                light["fov_deg"])
@@ -129,12 +147,15 @@ def reference_opacity(scene, layers, d0, step, point, wrong=None):
     count = layers.shape[0]
     cols, rows, w, _ = ref.bilinear_taps(s, t, layers.shape[1])
     full = np.concatenate([np.zeros((1,) + layers.shape[1:]), layers])
-    level = [float(w @ full[k, rows, cols]) for k in range(count + 1)]
-    u = min(max((z - d0) / step, 0.0), float(count))
-    if wrong == "nearest":
-        return level[int(round(u))]
-    k0 = min(math.floor(u), count - 1)
-    return (1 - (u - k0)) * level[k0] + (u - k0) * level[k0 + 1]
+    out = 0.0
+    for b, i, j in zip(w, cols, rows):
+        u = min(max((z - d0[j, i]) / step, 0.0), float(count))
+        if wrong == "nearest":
+            out += b * full[int(round(u)), j, i]
+            continue
+        k0 = min(math.floor(u), count - 1)
+        out += b * ((1 - (u - k0)) * full[k0, j, i] + (u - k0) * full[k0 + 1, j, i])
+    return out
 
 
 def plane_particles(scene):
@@ -148,31 +169,57 @@ def plane_particles(scene):
     return pos, rad, fade
 
 
-@pytest.fixture(scope="module")
-def plane():
-    scene = jsmoke.load_scene(PLANE)
+# deep maps: the light moved off the particles' axis, so that from it the farther particle
+# shows beside the nearer one and its texels start their layers at its own front
+PLANE_DEEP = ["smoke.opacity_maps=deep", "light.position=[-3.0, 1.03, 1.2]"]
+
+
+@pytest.fixture(scope="module", params=["uniform", "deep"])
+def plane(request):
+    scene = jsmoke.load_scene(PLANE, PLANE_DEEP if request.param == "deep" else [])
     pos, rad, fade = plane_particles(scene)
-    return scene, jsmoke.prepare(scene), (pos, rad, fade), reference_layers(scene, pos, rad,
-                                                                             fade)
+    return scene, jsmoke.prepare(scene), (pos, rad, fade), reference_layers(
+        scene, pos, rad, fade, deep=request.param == "deep")
 
 
 def test_reference_scene_exercises_depth_and_share(plane):
     """The wrong rules differ from the model's by far more than the tolerances below at the
     farther particle's centre: the scene tells them apart."""
     scene, _, (pos, rad, fade), (layers, d0, step) = plane
+    deep = scene.smoke.opacity_maps == "deep"
     right = reference_opacity(scene, layers, d0, step, pos[1])
     assert 0.1 < right < 0.9 * layers.max()
     nearest = reference_opacity(scene, layers, d0, step, pos[1], wrong="nearest")
-    whole = reference_opacity(scene, *reference_layers(scene, pos, rad, fade, "step"), pos[1])
+    whole = reference_opacity(scene, *reference_layers(scene, pos, rad, fade, "step", deep),
+                              pos[1])
     for other in (nearest, whole):
         assert abs(other - right) > 0.02, (other, right)
+    if deep:
+        # deep layers started at the particle centres: over 100x the by-hand tests'
+        # tolerance (atol 2e-6 + rtol 1e-5) away; and the uniform maps' layers, likewise
+        centre = reference_layers(scene, pos, rad, fade, "centre", deep)
+        other = reference_opacity(scene, *centre, pos[1])
+        assert abs(other - right) > 100 * (2e-6 + 1e-5 * right), (other, right)
+        uniform = reference_layers(scene, pos, rad, fade)[0]
+        assert np.abs(uniform - layers).max() > 100 * (2e-6 + 1e-5 * layers.max())
+
+
+def test_deep_layers_start_at_each_texels_smoke(plane):
+    """Deep maps' d_0 follows the smoke: the nearer particle's front where it covers a
+    texel, the farther one's where only it does, the far plane elsewhere."""
+    scene, prep, (pos, rad, fade), (layers, d0, step) = plane
+    if scene.smoke.opacity_maps == "uniform":
+        assert np.ptp(d0) == 0.0
+        return
+    values = np.unique(d0)
+    assert len(values) == 3 and values[-1] == scene.light.far, values
 
 
 def test_layers_and_opacity_by_hand_jax(plane):
     scene, prep, (pos, rad, fade), (layers, d0, step) = plane
     fr = prep.frame(0)
     assert prep.cfg.has_opacity and not prep.cfg.has_shadow
-    np.testing.assert_allclose(float(fr.opacity.d0), d0, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(fr.opacity.d0), d0, rtol=1e-6)
     np.testing.assert_allclose(float(fr.opacity.step), step, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(fr.opacity.layers), layers, atol=2e-6, rtol=1e-5)
     # O inside the smoke (centre mode: at the particle centres), and S = exp(-density O)
@@ -200,6 +247,7 @@ def test_shadow_on_the_wall_by_hand(plane, backend, request):
     scene, prep, (pos, rad, fade), (layers, d0, step) = plane
     if backend == "gl":
         res = request.getfixturevalue("gl").render_scene(scene, mesh=prep.mesh)
+        np.testing.assert_allclose(res.opacity_starts[0], d0, rtol=1e-6)
         np.testing.assert_allclose(res.opacity_maps[0], layers, atol=2e-5, rtol=1e-5)
         frame = res.frames[0]
     else:
@@ -228,6 +276,10 @@ PARITY = {
                                                            "render.shadow_mode=center"]),
     "smoke_only": ("opacity_smoke_only.toml", []),
     "smoke_only_over": ("opacity_smoke_only.toml", ["smoke.blend=over"]),
+    # deep opacity maps: layers from each texel's nearest smoke
+    "box_sphere_deep": ("opacity_box_sphere.toml", ["smoke.opacity_maps=deep"]),
+    "smoke_only_over_deep": ("opacity_smoke_only.toml", ["smoke.blend=over",
+                                                         "smoke.opacity_maps=deep"]),
 }
 _PARITY: dict = {}
 
@@ -255,6 +307,9 @@ def test_parity_per_buffer(gl, name):
     assert res.opacity_maps.shape == jx["opacity"].shape
     for f in range(len(res.opacity_maps)):
         assert OPACITY_MAP.share(res.opacity_maps[f], jx["opacity"][f]) == 1.0, name
+        assert OPACITY_START.share(res.opacity_starts[f], jx["opacity start"][f]) == 1.0, name
+        # deep maps' starts follow the smoke (more than one value), uniform ones do not
+        assert (np.ptp(jx["opacity start"][f]) > 0) == (scene.smoke.opacity_maps == "deep")
     for k in range(prep.count):
         check_image(f"{name} smoke {k}", res.smoke[k], jx["smoke"][k], SMOKE_LAYER)
         check_image(f"{name} frame {k}", res.frames[k], jx["frames"][k],
@@ -265,7 +320,8 @@ def test_parity_per_buffer(gl, name):
             check_image(f"{name} transmittance {k}", res.transmittance[k],
                         jx["transmittance"][k], SMOKE_LAYER)
     rows = {r.buffer: r for r in compare(res, jx)}
-    assert "opacity maps" in rows and all(r.ok for r in rows.values()), rows
+    assert {"opacity maps", "opacity start"} <= set(rows), rows
+    assert all(r.ok for r in rows.values()), rows
 
 
 @pytest.mark.gl

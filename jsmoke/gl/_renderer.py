@@ -85,6 +85,7 @@ class GLResult:
     transmittance: np.ndarray | None = None
     seconds: dict = field(default_factory=dict)
     opacity_maps: np.ndarray | None = None   # [F, K, S, S] shadows = opacity (gl/_opacity)
+    opacity_starts: np.ndarray | None = None  # [F, S, S] each texel's d_0 of those layers
     accumulation: np.ndarray | None = None
     revealage: np.ndarray | None = None
 
@@ -258,6 +259,8 @@ class GLRenderer:
             set_sampler_unit(self._mesh, "u_corners", _CORNER_UNIT)
             set_uniforms(self._splat, u_shadow_map=_SHADOW_UNIT, u_scene_depth=_DEPTH_UNIT)
             self._opacity = program(ctx, "opacity.vert", "opacity.frag", "opacity.geom")
+            self._opacity_extent = program(ctx, "opacity.vert", "opacity_extent.frag",
+                                           "opacity.geom")
             set_uniforms(self._mesh, **sampler_units())
             set_uniforms(self._splat, **sampler_units())
             self._composite = program(ctx, "wboit_composite.vert", "wboit_composite.frag")
@@ -475,11 +478,13 @@ class GLRenderer:
                              for p in mesh.parts]
                 sim = opac = None
                 if smoke is not None and smoke.shadows == "opacity":   # MODEL.md 8.4
-                    opac = OpacityPass(ctx, pool, self._opacity, smoke, r.dt,
-                                       smoke.opacity_map_size, smoke.opacity_layers)
-                    out.opacity_maps = np.empty((nframes, smoke.opacity_layers,
-                                                 smoke.opacity_map_size,
-                                                 smoke.opacity_map_size), np.float32)
+                    opac = OpacityPass(ctx, pool, self._opacity, self._opacity_extent, smoke,
+                                       r.dt, smoke.opacity_map_size, smoke.opacity_layers,
+                                       smoke.opacity_maps == "deep")
+                    size_o = smoke.opacity_map_size
+                    out.opacity_maps = np.empty((nframes, smoke.opacity_layers, size_o,
+                                                 size_o), np.float32)
+                    out.opacity_starts = np.empty((nframes, size_o, size_o), np.float32)
                 # where the splat shaders look a fragment's shadow up: 1 at w (FS), 2 at the
                 # centre (VS), 3 at w_beta (FS); 0 where nothing is looked up
                 where = {"pixel": 1, "center": 2, "blend": 3}[r.shadow_mode]
@@ -531,6 +536,7 @@ class GLRenderer:
                     with clock("opacity"):
                         out.opacity_maps[f] = opac.render(sim, lviews[f], steps[f],
                                                           out.particles[f])
+                        out.opacity_starts[f] = opac.d0
                         set_uniforms(self._mesh, **opac.uniforms)
                         set_uniforms(self._splat, **opac.uniforms)
                         opac.use()

@@ -2,14 +2,15 @@
 // One light-facing billboard fragment into the opacity layers (MODEL.md 8.4), blended ONE,
 // ONE: layer k (k = 1..K, four a colour attachment, attachment g holding k = 4g+1..4g+4)
 // gets kappa(q) f w_pk, w_pk = sat((d_k - (z_p - r_p)) / (2 r_p)) the particle's share in
-// front of d_k = d_0 + k Delta. In the order of jsmoke/_opacity.py (`layers`).
+// front of d_k = d_0 + k Delta, d_0 the texel's own (one value everywhere for uniform maps,
+// the texel's nearest smoke for deep ones). In the order of jsmoke/_opacity.py (`layers`).
 
 in vec2 g_q;
 flat in float g_z;
 flat in float g_radius;
 flat in float g_fade;
 
-uniform float u_opacity_d0;
+uniform sampler2D u_opacity_start;   // R32F d_0 per texel, row 0 at t = 0 (as this target)
 uniform float u_opacity_step;
 uniform int u_opacity_layers;
 
@@ -26,9 +27,10 @@ void main() {
     float q2 = g_q.x * g_q.x + g_q.y * g_q.y;
     float k = max(1.0 - q2, 0.0);
     float a = (k * k) * g_fade;
+    float d0 = texelFetch(u_opacity_start, ivec2(gl_FragCoord.xy), 0).r;
     float o[32];
     for (int i = 0; i < 32; ++i) {
-        float d = u_opacity_d0 + float(i + 1) * u_opacity_step;
+        float d = d0 + float(i + 1) * u_opacity_step;
         float w = clamp((d - (g_z - g_radius)) / (2.0 * g_radius), 0.0, 1.0);
         o[i] = i < u_opacity_layers ? a * w : 0.0;
     }

@@ -2,7 +2,8 @@
 // pass; include after shadow_taps.glsl, whose light uniforms it uses. The same arithmetic,
 // in the same order, as jsmoke/_opacity.py (`opacity_at`): the light projected by dot
 // products with its axes, the texel centres and edge clamp of shadow_taps, the 4 texels of
-// the two layers around the point's light depth read with texelFetch and weighted by hand.
+// each texel's two layers around the point's light depth read with texelFetch, interpolated
+// in depth from that texel's own d_0, and weighted by hand.
 
 uniform sampler2D u_opacity0;   // RGBA32F: layers 1-4; u_opacity1: 5-8; ...; row 0 at t = 0
 uniform sampler2D u_opacity1;
@@ -14,7 +15,7 @@ uniform sampler2D u_opacity6;
 uniform sampler2D u_opacity7;
 uniform int u_opacity_size;
 uniform int u_opacity_layers;     // K
-uniform float u_opacity_d0;       // d_0
+uniform sampler2D u_opacity_start;  // R32F d_0 per texel (row 0 at t = 0)
 uniform float u_opacity_step;     // Delta
 
 // GLSL 3.30 indexes sampler arrays by constants only: one branch a colour attachment
@@ -35,12 +36,19 @@ float opacity_layer(int k, ivec2 t) {
     return opacity_group((k - 1) / 4, t)[(k - 1) % 4];
 }
 
-float opacity_level(int k, ivec4 ij, vec4 w) {
-    return dot(w, vec4(opacity_layer(k, ij.xz), opacity_layer(k, ij.yz),
-                       opacity_layer(k, ij.xw), opacity_layer(k, ij.yw)));
+// texel t's column at light depth z: linear between its layers around z, from its own d_0
+float opacity_column(ivec2 t, float z) {
+    float kk = float(u_opacity_layers);
+    float d0 = texelFetch(u_opacity_start, t, 0).r;
+    float uz = clamp((z - d0) / u_opacity_step, 0.0, kk);
+    float k0 = min(floor(uz), kk - 1.0);
+    float frac = uz - k0;
+    int k = int(k0);
+    return (1.0 - frac) * opacity_layer(k, t) + frac * opacity_layer(k + 1, t);
 }
 
-// O(p): linear in light depth between the layers around p, bilinear over 4 texels; 0
+// O(p): at each of the 4 texels around p linear in light depth between its layers, then
+// bilinear over the 4; 0
 // outside the light's frustum
 float opacity_at(vec3 p) {
     vec3 d = p - u_light_eye;
@@ -64,10 +72,9 @@ float opacity_at(vec3 p) {
                      clamp(int(j0), 0, u_opacity_size - 1),
                      clamp(int(j0) + 1, 0, u_opacity_size - 1));
     vec4 w = vec4((1.0 - fu) * (1.0 - fv), fu * (1.0 - fv), (1.0 - fu) * fv, fu * fv);
-    float kk = float(u_opacity_layers);
-    float uz = clamp((z - u_opacity_d0) / u_opacity_step, 0.0, kk);
-    float k0 = min(floor(uz), kk - 1.0);
-    float frac = uz - k0;
-    int k = int(k0);
-    return (1.0 - frac) * opacity_level(k, ij, w) + frac * opacity_level(k + 1, ij, w);
+    float o = w.x * opacity_column(ij.xz, z);
+    o += w.y * opacity_column(ij.yz, z);
+    o += w.z * opacity_column(ij.xw, z);
+    o += w.w * opacity_column(ij.yw, z);
+    return o;
 }
