@@ -3,16 +3,19 @@ the smoke shadows itself and the meshes.
 
 From the light every particle is a billboard facing the light, with the camera splat's
 kernel kappa and life fade f. K layers at linear light depths d_k = d_0 + k Delta (k =
-1..K, d_0 and d_K bounding the live particles' depth extents, `_setup.opacity_depths`)
-hold, per texel of an S x S map,
+1..K) hold, per texel of an S x S map,
 
     O_k = sum_p kappa_p f_p w_pk,   w_pk = sat((d_k - (z_p - r_p)) / (2 r_p)),
 
 the share of particle p in front of d_k (each particle spread evenly over its depth extent
-[z_p - r_p, z_p + r_p]). At a point x of light depth z, O(x) interpolates O_0 = 0, O_1, ..,
-O_K linearly in depth (0 in front of d_0, O_K behind d_K) and bilinearly over the 4 texels
-around x (the shadow map's texel centres and edge clamp, `_shadow.texel_coords`); 0
-outside the light's frustum. The smoke lets through S(x) = exp(-density O(x)).
+[z_p - r_p, z_p + r_p]). Uniform maps (`opacity_maps = "uniform"`): one d_0 and d_K for
+every texel, bounding the live particles' depth extents (`_setup.opacity_depths`). Deep
+maps (`"deep"`, Yuksel & Keyser 2008): each texel's d_0 its own nearest smoke, Delta the
+thickest texel's extent over K (`extents`, `_setup.deep_opacity_depths`). At a point x of
+light depth z, O(x) interpolates each of the 4 texels around x linearly in depth between its
+O_0 = 0, O_1, .., O_K (0 in front of its d_0, O_K behind d_K), then bilinearly over the 4
+(the shadow map's texel centres and edge clamp, `_shadow.texel_coords`); 0 outside the
+light's frustum. The smoke lets through S(x) = exp(-density O(x)).
 
 Nothing of O depends on a fitted parameter: the layers, O at every mesh pixel and O at
 every smoke fragment are computed once per frame (`prepare`); a solver step evaluates

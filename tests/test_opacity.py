@@ -3,9 +3,11 @@ smoke shadowing itself and the meshes, both back ends.
 
 - the scene keys (one-line errors) and shadows = "none" building nothing;
 - hand-computed layers, O inside the smoke and the shadow on a wall, from an independent
-  float64 reference written from the text (a loop over texels and particles);
-- JAX-GL parity per buffer (opacity layers, mesh shading, smoke layer, frame) on two scenes,
-  both blends, both shadow modes, at the existing parity bars;
+  float64 reference written from the text (a loop over texels and particles), for uniform
+  and deep maps (each texel's layers from its own nearest smoke);
+- JAX-GL parity per buffer (opacity layers and their start depths, mesh shading, smoke
+  layer, frame) on two scenes, both blends, both shadow modes, uniform and deep maps, at the
+  existing parity bars;
 - float64 central differences vs jax.jacfwd vs jax.grad with the shadows on;
 - a fit that recovers the parameters from GL targets.
 
