@@ -28,11 +28,11 @@ from test_gradients import (
     check_frame_gradient,
     prepare_float32,
 )
-from test_over import COVERED, smoke_problems
+from test_over import check_rung_buffers
 
 import jsmoke
 from jsmoke import _fragcache, _over
-from jsmoke._compare import FINAL_FRAME, MESH_SHADING, SMOKE_LAYER, TRANSMITTANCE, jax_buffers
+from jsmoke._compare import jax_buffers
 from jsmoke._falloff import DIST2_FLOOR, falloff
 from jsmoke._fit import default_names, fit
 from jsmoke._params import PARAM_NAMES, ParamError, Params, perturbed
@@ -214,23 +214,10 @@ def test_parity_per_buffer(gl, name):
     jx = jax_buffers(scene, prep)
     off = jax_buffers(jsmoke.load_scene(SCENES / path, ov + GAIN))
     assert np.abs(off["smoke"] - jx["smoke"]).max() > 0.02       # the falloff shows
-    over = prep.cfg.blend == "over"
+    if prep.cfg.has_mesh:
+        assert np.abs(off["mesh"] - jx["mesh"]).max() > 0.02
     for k in range(prep.count):
-        bars = [("smoke", SMOKE_LAYER)]
-        if prep.cfg.has_mesh:
-            bars += [("mesh", MESH_SHADING), ("frames", FINAL_FRAME)]
-            assert np.abs(off["mesh"] - jx["mesh"]).max() > 0.02
-        else:
-            bars += [("frames", SMOKE_LAYER)]
-        if over:
-            bars += [("transmittance", TRANSMITTANCE)]
-        for buf, bar in bars:
-            missed = bar.failures(getattr(res, buf)[k], jx[buf][k])
-            assert not missed, f"{name} {buf} {k}: {missed}"
-        if over:
-            covered = jx["transmittance"][k] < COVERED
-            bad = smoke_problems(res.smoke[k], jx["smoke"][k], covered)
-            assert not bad, f"{name} smoke {k}: {bad}"
+        check_rung_buffers(name, prep, res, jx, k)
 
 
 # --- gradients ----------------------------------------------------------------------------------

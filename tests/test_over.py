@@ -34,7 +34,14 @@ from test_gradients import (
 
 import jsmoke
 from jsmoke import _over
-from jsmoke._compare import FINAL_FRAME, SMOKE_LAYER, ImageBar, jax_buffers
+from jsmoke._compare import (
+    FINAL_FRAME,
+    MESH_SHADING,
+    SMOKE_LAYER,
+    TRANSMITTANCE,
+    ImageBar,
+    jax_buffers,
+)
 from jsmoke._fit import fit
 from jsmoke._params import PARAM_NAMES, Params, perturbed
 from jsmoke._render import render, render_jit, render_params, smoke_layer
@@ -257,6 +264,25 @@ def smoke_problems(a, b, covered) -> list[str]:
     if m > SMOKE_MAX_ABS:
         out.append(f"max abs {m:.3g} > {SMOKE_MAX_ABS}")
     return out
+
+
+def check_rung_buffers(name, prep, res, jx, k):
+    """Image k of a rung's GL result `res` against the JAX buffers `jx`, buffer by buffer:
+    the smoke layer, the mesh and the frame where there is a mesh (else the frame at the
+    smoke's bar), and for over the transmittance and the smoke over the covered pixels."""
+    over = prep.cfg.blend == "over"
+    bars = [("smoke", SMOKE_LAYER)]
+    bars += [("mesh", MESH_SHADING), ("frames", FINAL_FRAME)] if prep.cfg.has_mesh else \
+        [("frames", SMOKE_LAYER)]
+    if over:
+        bars += [("transmittance", TRANSMITTANCE)]
+    for buf, bar in bars:
+        missed = bar.failures(getattr(res, buf)[k], jx[buf][k])
+        assert not missed, f"{name} {buf} {k}: {missed}"
+    if over:
+        covered = jx["transmittance"][k] < COVERED
+        bad = smoke_problems(res.smoke[k], jx["smoke"][k], covered)
+        assert not bad, f"{name} smoke {k}: {bad}"
 
 
 @pytest.mark.gl

@@ -29,11 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_over import COVERED, smoke_problems
+from test_over import check_rung_buffers
 
 import jsmoke
 from jsmoke import _loop, _opacity, _over, _prepare, _render, _wboit
-from jsmoke._compare import FINAL_FRAME, MESH_SHADING, SMOKE_LAYER, TRANSMITTANCE, jax_buffers
+from jsmoke._compare import jax_buffers
 from jsmoke._falloff import LightFactor, falloff, target_of
 from jsmoke._params import Params
 from jsmoke._render import render_jit
@@ -232,24 +232,10 @@ def test_parity_per_buffer(gl, name):
     jx = jax_buffers(scene, prep)
     no_cone = [s for s in ov if not s.startswith("light.spot_")]
     off = jax_buffers(jsmoke.load_scene(SCENES / path, SMALL + no_cone))
-    over = prep.cfg.blend == "over"
     for k in range(prep.count):
-        bars = [("smoke", SMOKE_LAYER)]
-        if prep.cfg.has_mesh:
-            _cut_across(jx["mesh"][k], off["mesh"][k], f"{name} mesh {k}")
-            bars += [("mesh", MESH_SHADING), ("frames", FINAL_FRAME)]
-        else:
-            _cut_across(jx["smoke"][k], off["smoke"][k], f"{name} smoke {k}")
-            bars += [("frames", SMOKE_LAYER)]
-        if over:
-            bars += [("transmittance", TRANSMITTANCE)]
-        for buf, bar in bars:
-            missed = bar.failures(getattr(res, buf)[k], jx[buf][k])
-            assert not missed, f"{name} {buf} {k}: {missed}"
-        if over:
-            covered = jx["transmittance"][k] < COVERED
-            bad = smoke_problems(res.smoke[k], jx["smoke"][k], covered)
-            assert not bad, f"{name} smoke {k}: {bad}"
+        buf = "mesh" if prep.cfg.has_mesh else "smoke"
+        _cut_across(jx[buf][k], off[buf][k], f"{name} {buf} {k}")
+        check_rung_buffers(name, prep, res, jx, k)
     # the smoke is lit in part: the cone reaches it (not only the floor)
     assert np.abs(jx["smoke"] - off["smoke"]).max() > 0.01
 
