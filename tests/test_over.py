@@ -427,28 +427,42 @@ def fit_case():
     return scene, prep, truth
 
 
-def _fit(prep, targets, truth, factors):
-    # every parameter, the lit gain too: under blend = over the transmittance fixes density
+def fit_every_parameter(prep, targets, truth, factors):
+    # every parameter, the lit gain too: where the smoke absorbs, its transmittance (or
+    # wboit's revealage, the same product) fixes density
     init = perturbed(truth, PARAM_NAMES, factors)
     return fit(prep, targets, PARAM_NAMES, init, truth, max_steps=MAX_STEPS)
 
 
-def test_fit_jax_targets(fit_case):
-    scene, prep, truth = fit_case
-    res = _fit(prep, render_params(prep, truth), truth, STARTS[0])
+def check_recovered_from_jax(case):
+    """An absorbing rung's fit case (scene, prep, truth) recovers every parameter from its
+    own JAX targets, from the first of STARTS."""
+    scene, prep, truth = case
+    res = fit_every_parameter(prep, render_params(prep, truth), truth, STARTS[0])
     assert not res.identifiability["unidentifiable"]
     assert_recovered(res, JAX_RTOL, PARAM_NAMES)
 
 
-@pytest.mark.gl
-def test_fit_gl_targets(gl, fit_case):
-    scene, prep, truth = fit_case
+def check_recovered_from_gl(gl, case, remaining):
+    """The same from GL targets, from each of STARTS; remaining(params, frame) [H, W] is
+    the light the smoke lets through (transmittance or revealage), which must show dense
+    smoke so that density is fixed by it."""
+    scene, prep, truth = case
     targets = np.asarray(gl.render_scene(scene, truth, mesh=prep.mesh).frames, np.float32)
-    assert float(_over.transmittance(Params.from_scene(scene), prep.frame(0)).min()) < 0.3
+    assert float(remaining(Params.from_scene(scene), prep.frame(0)).min()) < 0.3
     for factors in STARTS:
-        res = _fit(prep, targets, truth, factors)
+        res = fit_every_parameter(prep, targets, truth, factors)
         assert not res.identifiability["unidentifiable"]
         assert_recovered(res, GL_RTOL, PARAM_NAMES)
+
+
+def test_fit_jax_targets(fit_case):
+    check_recovered_from_jax(fit_case)
+
+
+@pytest.mark.gl
+def test_fit_gl_targets(gl, fit_case):
+    check_recovered_from_gl(gl, fit_case, _over.transmittance)
 
 
 # --- execution layouts ------------------------------------------------------------------------

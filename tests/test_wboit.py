@@ -25,9 +25,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference_formulas as ref
-from test_fit import GL_RTOL, JAX_RTOL, MAX_STEPS, STARTS, assert_recovered
 from test_gradients import as_float64, check_frame_gradient, prepare_float32
-from test_over import COVERED, check_image, composite_over, smoke_problems, still_particles
+from test_over import (
+    COVERED,
+    check_image,
+    check_recovered_from_gl,
+    check_recovered_from_jax,
+    composite_over,
+    smoke_problems,
+    still_particles,
+)
 
 import jsmoke
 from jsmoke import _over, _wboit
@@ -38,10 +45,9 @@ from jsmoke._compare import (
     SMOKE_LAYER,
     jax_buffers,
 )
-from jsmoke._fit import fit
 from jsmoke._frame import SmokeFrame, resolve_layout
-from jsmoke._params import PARAM_NAMES, Params, perturbed
-from jsmoke._render import render, render_jit, render_params, smoke_layer_jit
+from jsmoke._params import PARAM_NAMES, Params
+from jsmoke._render import render, render_jit, smoke_layer_jit
 from jsmoke._scene import SceneError
 
 SCENES = Path(__file__).resolve().parent / "scenes"
@@ -483,26 +489,10 @@ def fit_case():
     return scene, prep, truth
 
 
-def _fit(prep, targets, truth, factors):
-    # every parameter, the lit gain too: the revealage fixes density, as the over rung's
-    # transmittance does
-    init = perturbed(truth, PARAM_NAMES, factors)
-    return fit(prep, targets, PARAM_NAMES, init, truth, max_steps=MAX_STEPS)
-
-
 def test_fit_jax_targets(fit_case):
-    scene, prep, truth = fit_case
-    res = _fit(prep, render_params(prep, truth), truth, STARTS[0])
-    assert not res.identifiability["unidentifiable"]
-    assert_recovered(res, JAX_RTOL, PARAM_NAMES)
+    check_recovered_from_jax(fit_case)
 
 
 @pytest.mark.gl
 def test_fit_gl_targets(gl, fit_case):
-    scene, prep, truth = fit_case
-    targets = np.asarray(gl.render_scene(scene, truth, mesh=prep.mesh).frames, np.float32)
-    assert float(_wboit.revealage(Params.from_scene(scene), prep.frame(0)).min()) < 0.3
-    for factors in STARTS:
-        res = _fit(prep, targets, truth, factors)
-        assert not res.identifiability["unidentifiable"]
-        assert_recovered(res, GL_RTOL, PARAM_NAMES)
+    check_recovered_from_gl(gl, fit_case, _wboit.revealage)
