@@ -9,7 +9,8 @@ falloff and the one-sided weight, the rung the ladder chooses) and each blend: t
 forward frame and the forward frame + 5 Jacobian columns (jax.jacfwd, what an LM step
 costs) from a prepared scene, the GL frame (particles, shadow, opacity, mesh, smoke,
 readback) and its smoke pass, and the device frame loop's step (`jsmoke render --loop`,
-which builds the fragments, and for over sorts them, every frame; not with opacity maps):
+which builds the fragments, and for over sorts them, every frame; with opacity maps, their
+layers too):
 medians after warm-up and block_until_ready, compile apart,
 the two blends timed in turn `rounds` times (the median of all), as the machine's load
 drifts; and the error of wboit against over (RMSE and PSNR over the frame, and RMSE over the
@@ -89,10 +90,8 @@ def main(argv=None) -> int:
             gl_frames[blend] = res.frames[0]
             if blend == "wboit":
                 covered = np.asarray(_wboit.revealage(p, fr)) < 0.99
-            loop = None
-            if not prep.cfg.has_opacity:     # the frame loop does not build opacity maps
-                loop = make_loop(scene, 1)
-                jax.block_until_ready(loop.step(p, loop.initial))    # its compile
+            loop = make_loop(scene, 1)
+            jax.block_until_ready(loop.step(p, loop.initial))    # its compile
             runs[blend] = dict(scene=scene, mesh=prep.mesh, fwd=lambda f=fwd, p=p, fr=fr: f(p, fr),
                                jac=lambda j=jac_c, v=vec, fr=fr: j(v, fr), c_fwd=c_fwd,
                                c_jac=c_jac, loop=loop, p=p,
@@ -103,10 +102,9 @@ def main(argv=None) -> int:
                 r = runs[blend]
                 r["t"]["forward"].append(median_seconds(r["fwd"], a.repeats))
                 r["t"]["jac"].append(median_seconds(r["jac"], max(3, a.repeats // 2)))
-                if r["loop"] is not None:
-                    lp, pp = r["loop"], r["p"]
-                    r["t"]["loop"].append(median_seconds(
-                        lambda lp=lp, pp=pp: lp.step(pp, lp.initial)[1], a.repeats))
+                lp, pp = r["loop"], r["p"]
+                r["t"]["loop"].append(median_seconds(
+                    lambda lp=lp, pp=pp: lp.step(pp, lp.initial)[1], a.repeats))
                 for _ in range(max(3, a.repeats // 2)):
                     s = gl.render_scene(r["scene"], mesh=r["mesh"]).seconds
                     r["t"]["gl_frame"].append(sum(s.get(k, 0.0) for k in GL_FRAME))

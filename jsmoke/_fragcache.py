@@ -36,7 +36,7 @@ from ._shadow import (
     per_fragment,
     shadow_point,
     shadow_taps,
-    soft_step,
+    soft_step_and_slope,
 )
 from ._splat import coverage, patches
 
@@ -216,10 +216,7 @@ build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_s
 def _fragment_values(cache: FragmentCache, softness):
     """Per-fragment kappa f phi lit and its derivative with respect to softness, [C] each
     ([S], per slab, in the slab layout)."""
-    s = jnp.maximum(softness, SOFTNESS_FLOOR)
-    sig = soft_step(cache.margin, softness)
-    # d sigma(m / s) / ds = -sigma (1 - sigma) m / s^2; 0 below the floor, where s is clamped
-    dsig = jnp.where(softness > SOFTNESS_FLOOR, -sig * (1.0 - sig) * cache.margin / (s * s), 0.0)
+    sig, dsig = soft_step_and_slope(cache.margin, softness)
     if cache.taps is None:          # pixel mode: [C], or [S] summed over each slab
         axes = tuple(range(1, cache.weight.ndim))
         return jnp.sum(cache.weight * sig, axes), jnp.sum(cache.weight * dsig, axes)

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _opacity
 from . import _particles as particles
 from ._falloff import falloff_sum, target_of
 from ._frame import FrameData, RenderConfig, SmokeFrame, render_config, resolve_layout
@@ -76,6 +77,20 @@ def _class_slots(cls, buckets):
     return jnp.concatenate(out).astype(jnp.int32)
 
 
+def _into_classes(view, height: int, buckets: tuple, pos, radius, fade):
+    """The particles sorted into the view's footprint classes, padded with invisible ones at
+    the eye (as `_buckets.bucketed`): (pos [M, 3], radius [M], fade [M], order [M])."""
+    fp = footprint_px(view, height, pos, radius)
+    cls = jnp.zeros(fp.shape, jnp.int32)
+    for k, (b, _) in enumerate(buckets):   # the smallest class that holds the footprint
+        cls = jnp.where(fp <= b - 2, k, cls)
+    order = _class_slots(cls, buckets)
+    take = jnp.maximum(order, 0)
+    pad = order < 0
+    return (jnp.where(pad[:, None], view.eye[None], pos[take]), jnp.where(pad, 1.0, radius[take]),
+            jnp.where(pad, 0.0, fade[take]), order)
+
+
 def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLoop:
     """Everything the frames share, computed once, and the compiled step."""
     r = scene.render
@@ -114,9 +129,6 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
         raise SceneError(f"{scene.path}: the frame loop draws smoke; this scene has none "
                          "(render it with jsmoke render)")
     sm = scene.smoke
-    if cfg.has_opacity:
-        raise SceneError(f"{scene.path}: the frame loop does not build opacity shadow maps "
-                         "(smoke.shadows = \"opacity\"); render without --loop")
     consts = particles.make_consts(sm, r.dt)
     last = int(steps[-1])
     noise = jnp.asarray(draw_noise(sm, r, nframes)) if last > 0 else \
@@ -127,13 +139,17 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
     bound, buckets, _ = footprint_classes(scene, (sim.pos, radius, fade), {view: cam},
                                           [(f, view) for f in range(nframes)])
     cfg = replace(cfg, splat_bound=bound, buckets=buckets)
-    if cfg.blend in ("over", "wboit") and needs_fragments(cfg):
-        # the sorted fragments are built in the step; their count is bounded by every
-        # patch pixel of every slot (prepare measures the frames instead: nothing is
-        # measured ahead here)
-        cfg = replace(cfg, over_capacity=-(-sum(b * b * cap for b, cap in buckets) // 1024)
-                      * 1024)
-    sizes = tuple(b for b, _ in buckets)
+    # the fragments (over, wboit, opacity maps) are built in the step; their count is bounded
+    # by every patch pixel of every slot (prepare measures the frames instead: nothing is
+    # measured ahead here)
+    capacity = -(-sum(b * b * cap for b, cap in buckets) // 1024) * 1024
+    if cfg.blend in ("over", "wboit") and needs_fragments(cfg) and not cfg.has_opacity:
+        cfg = replace(cfg, over_capacity=capacity)
+    if cfg.has_opacity:
+        # the light's footprint classes over the frames, as prepare's (`_opacity.light_buckets`)
+        lviews = [light_view(scene, light_pos[0 if still else f]) for f in range(nframes)]
+        obuckets, _ = _opacity.light_buckets(scene, (sim.pos, radius), lviews)
+        cfg = replace(cfg, opacity_buckets=obuckets, opacity_capacity=capacity)
     target = target_of(cfg)
 
     warm = r.warmup_steps
@@ -159,16 +175,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
         else:
             ps = st.particles
         rad, fad = particles.radius_and_fade(particles.age(ps, consts), sm)
-        fp = footprint_px(cam, r.height, ps.pos, rad)
-        cls = jnp.zeros(fp.shape, jnp.int32)
-        for k, b in enumerate(sizes):      # the smallest class that holds the footprint
-            cls = jnp.where(fp <= b - 2, k, cls)
-        order = _class_slots(cls, buckets)
-        take = jnp.maximum(order, 0)
-        pad = order < 0
-        pos = jnp.where(pad[:, None], cam.eye[None], ps.pos[take])
-        rr = jnp.where(pad, 1.0, rad[take])
-        ff = jnp.where(pad, 0.0, fad[take])
+        pos, rr, ff, order = _into_classes(cam, r.height, buckets, ps.pos, rad, fad)
 
         # the light's path is a table of the frames' positions and views (host float64, as
         # prepare makes them), so that an orbiting light is where prepare puts it
@@ -178,10 +185,23 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
         if cfg.has_shadow and fixed_map is None:
             smap = shadow_map(lview, occ, scene.light.shadow_map_size, max_per_tile=map_budget,
                               tile=lay.raster_tile, chunk=lay.raster_chunk)
+        maps = None
+        if cfg.has_opacity:      # the layers from the light, this frame's (MODEL.md 8.4)
+            size = cfg.opacity_size
+            lp, lr, lf, _ = _into_classes(lview, size, cfg.opacity_buckets, ps.pos, rad, fad)
+            d0, dstep = _opacity.depths_in_step(lview, size, cfg.opacity_layers,
+                                                cfg.opacity_deep, cfg.opacity_buckets, lp, lr,
+                                                lf)
+            maps = _opacity.OpacityMaps(_opacity.layers(
+                lview, size, cfg.opacity_layers, cfg.opacity_buckets, lp, lr, lf, d0, dstep),
+                d0, dstep)
         layer = None
         if mesh is not None:
             layer = mesh_layer(cam, r.width, r.height, gbuf, marr, lpos, intensity, lview,
-                               smap, cfg.bias, cfg.background, target)
+                               smap, cfg.bias, cfg.background, target,
+                               split_direct=cfg.has_opacity)
+            if cfg.has_opacity:
+                layer = _opacity.mesh_opacity(layer, gbuf, marr["triangles"], lview, maps)
         depth = layer.depth if layer is not None else \
             jnp.full((r.height, r.width), cam.far, jnp.float32)
         cov = splat_sum(cam, r.width, r.height, buckets, pos, rr, ff, depth,
@@ -191,7 +211,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
             lit = falloff_sum(cam, lview, target, r.width, r.height, buckets, pos, rr, ff,
                               depth, cfg.soft_fade_distance, cfg.shadow_mode, cfg.shadow_blend)
         frame = FrameData(cam, lview, intensity, layer, smap,
-                          SmokeFrame(pos, rr, ff, order, cov, falloff_sum=lit))
+                          SmokeFrame(pos, rr, ff, order, cov, falloff_sum=lit), maps)
         img = render(params, frame, cfg)
         return LoopState(ps, f + 1), img
 

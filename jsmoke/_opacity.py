@@ -19,12 +19,14 @@ light's frustum. The smoke lets through S(x) = exp(-density O(x)).
 
 Nothing of O depends on a fitted parameter: the layers, O at every mesh pixel and O at
 every smoke fragment are computed once per frame (`prepare`); a solver step evaluates
-exp(-density O) and one sum (`smoke_layer`), differentiated by plain autodiff.
+exp(-density O) and one sum (`smoke_layer`), whose custom JVP forms the derivative images in
+the same pass.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -41,7 +43,7 @@ from ._shadow import (
     per_fragment,
     shadow_point,
     shadow_taps,
-    soft_step,
+    soft_step_and_slope,
     texel_coords,
 )
 from ._splat import accumulate, auto_bound, coverage, footprint_px_jit, patches
@@ -115,6 +117,27 @@ def extents(light, size: int, buckets: tuple, pos, radius, fade):
 
 
 extents_jit = jax.jit(extents, static_argnames=("size", "buckets"))
+
+
+def depths_in_step(light, size: int, count: int, deep: bool, buckets: tuple, pos, radius,
+                   fade):
+    """(d0 [S, S], step []) of one frame's layers, on the device, for the frame loop (whose
+    particles never visit the host): what prepare's host stage gives (`opacity_maps`:
+    `_setup.opacity_depths` in float64, or `deep_opacity_depths` of `extents`), here in
+    float32, so equal to within float32 rounding. pos, radius, fade sorted into the light's
+    footprint classes `buckets` (padding slots have fade 0)."""
+    if deep:
+        front, back = extents(light, size, buckets, pos, radius, fade)
+        covered = back > 0
+        thick = jnp.max(jnp.where(covered, back - front, 0.0))
+        return front, jnp.where(jnp.any(covered), thick / count, 1.0)
+    z = (pos - light.eye[None]) @ light.forward
+    live = (fade > 0) & (z > light.near) & (z < light.far)
+    d0 = jnp.min(jnp.where(live, z - radius, jnp.inf))
+    dk = jnp.max(jnp.where(live, z + radius, -jnp.inf))
+    any_live = jnp.any(live)
+    step = jnp.where(any_live, (dk - d0) / count, 1.0)
+    return jnp.full((size, size), jnp.where(any_live, d0, 0.0), pos.dtype), step
 
 
 def opacity_at(light, maps: OpacityMaps, points):
@@ -355,27 +378,89 @@ def _fragments_of(frame, cfg) -> OpacityFragments:
     return frags
 
 
-def _lit_shadowed(params, frags):
-    """Per fragment F lit S [C]: the lit term's factor, S = exp(-density O)."""
-    val = jnp.exp(-params.density * frags.opacity)
+def _shadowed(frags, density, softness):
+    """Per fragment the lit term's factor F lit S [C], S = exp(-density O), and its
+    derivatives in density (-O F lit S) and in softness (F S d lit / d softness)."""
+    s = jnp.exp(-density * frags.opacity)
+    val, dval_s = s, jnp.zeros_like(s)
     if frags.taps is not None:
-        lit = jnp.sum(frags.taps * soft_step(frags.margin, params.softness), -1)
-        val = val * jnp.where(frags.inside, lit, 1.0)
+        sig, dsig = soft_step_and_slope(frags.margin, softness)
+        val = val * jnp.where(frags.inside, jnp.sum(frags.taps * sig, -1), 1.0)
+        dval_s = s * jnp.where(frags.inside, jnp.sum(frags.taps * dsig, -1), 0.0)
     if frags.falloff is not None:
-        val = val * frags.falloff
-    return val
+        val, dval_s = val * frags.falloff, dval_s * frags.falloff
+    return val, -frags.opacity * val, dval_s
+
+
+def _scatter(values, index, width, height):
+    """Fragments [C, k], sorted by pixel, summed into [H, W, k]; index H*W is dropped."""
+    out = jnp.zeros((width * height, values.shape[1]), values.dtype)
+    return out.at[index].add(values, mode="drop", indices_are_sorted=True).reshape(
+        height, width, values.shape[1])
+
+
+def _lit_terms(frags, density, softness, blend):
+    """Per fragment the lit sum's term v [C] (F lit S T_f alpha_f for over, F lit S kappa f
+    phi for additive) and its derivatives in density and softness."""
+    val, dval_d, dval_s = _shadowed(frags, density, softness)
+    if blend != "over":
+        return val * frags.cov, dval_d * frags.cov, dval_s * frags.cov
+    t = jnp.exp(-density * frags.front)
+    a = -jnp.expm1(-density * frags.cov)
+    # d (T a) / d density = T (cov (1 - a) - P a), as `_over._weights`
+    dta = t * (frags.cov * (1.0 - a) - frags.front * a)
+    return val * t * a, dval_d * t * a + val * dta, dval_s * t * a
+
+
+# The sums below have custom JVPs, as the other rungs' (`_over._lit_sum`, `_wboit._sums`):
+# only density and softness reach them (the fragments are constants of the frame), so every
+# tangent a jacfwd pushes comes from one pass that sums the derivative images beside the
+# value. Plain autodiff pushed each tangent through the scatter of its own, and XLA:CPU ran
+# the batched tangents 8x slower than one.
+
+@partial(jax.custom_jvp, nondiff_argnums=(3, 4, 5))
+def _lit_sum(density, softness, frags, width, height, blend):
+    v, _, _ = _lit_terms(frags, density, softness, blend)
+    return _scatter(v[:, None], frags.index, width, height)[..., 0]
+
+
+@_lit_sum.defjvp
+def _lit_sum_jvp(width, height, blend, primals, tangents):
+    density, softness, frags = primals
+    out = _scatter(jnp.stack(_lit_terms(frags, density, softness, blend), -1), frags.index,
+                   width, height)
+    return out[..., 0], out[..., 1] * tangents[0] + out[..., 2] * tangents[1]
+
+
+def _wboit_terms(frags, density, softness):
+    """Per fragment a_f w_f, a_f w_f F lit S and the derivatives: [C, 5] = (w, w v, dw/d
+    density, d (w v) / d density, d (w v) / d softness)."""
+    a = -jnp.expm1(-density * frags.cov)
+    w = a * a * frags.depth_weight
+    dw = 2.0 * a * frags.cov * (1.0 - a) * frags.depth_weight   # da/d density = cov (1 - a)
+    v, dv_d, dv_s = _shadowed(frags, density, softness)
+    return jnp.stack([w, w * v, dw, dw * v + w * dv_d, w * dv_s], -1)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3, 4))
+def _wboit_sums(density, softness, frags, width, height):
+    return _scatter(_wboit_terms(frags, density, softness)[:, :2], frags.index, width, height)
+
+
+@_wboit_sums.defjvp
+def _wboit_sums_jvp(width, height, primals, tangents):
+    density, softness, frags = primals
+    out = _scatter(_wboit_terms(frags, density, softness), frags.index, width, height)
+    dd, ds = tangents[0], tangents[1]
+    return out[..., :2], jnp.stack([out[..., 2] * dd, out[..., 3] * dd + out[..., 4] * ds], -1)
 
 
 def wboit_sums(params, frame, cfg):
     """blend = wboit's (A, L) [H, W] (`_wboit.sums`) with the smoke's own shadow: sum_f a_f
-    w_f and sum_f a_f w_f F_f lit_f S_f, by plain autodiff."""
-    frags = _fragments_of(frame, cfg)
-    a = -jnp.expm1(-params.density * frags.cov)
-    w = a * a * frags.depth_weight
-    val = jnp.stack([w, w * _lit_shadowed(params, frags)], -1)
-    hw = cfg.width * cfg.height
-    out = jnp.zeros((hw, 2), val.dtype).at[frags.index].add(val, mode="drop").reshape(
-        cfg.height, cfg.width, 2)
+    w_f and sum_f a_f w_f F_f lit_f S_f. Differentiable in density and softness (custom
+    JVP)."""
+    out = _wboit_sums(params.density, params.softness, _fragments_of(frame, cfg), cfg.width,
+                      cfg.height)
     return out[..., 0], out[..., 1]
 
 
@@ -388,17 +473,9 @@ def smoke_layer(params, frame, cfg):
     if cfg.blend == "wboit":
         raise ValueError("blend = wboit: the smoke layer is _wboit.smoke_layer")
     sm = frame.smoke
-    frags = _fragments_of(frame, cfg)
-    val = _lit_shadowed(params, frags)
-    if cfg.blend == "over":
-        val = val * jnp.exp(-params.density * frags.front) * -jnp.expm1(-params.density
-                                                                        * frags.cov)
-    else:
-        val = val * frags.cov
-    hw = cfg.width * cfg.height
-    lit_sum = jnp.zeros(hw, val.dtype).at[frags.index].add(val, mode="drop").reshape(
-        cfg.height, cfg.width)
-    albedo = lead(jnp.asarray(cfg.smoke_albedo, val.dtype), 3)
+    lit_sum = _lit_sum(params.density, params.softness, _fragments_of(frame, cfg), cfg.width,
+                       cfg.height, cfg.blend)
+    albedo = lead(jnp.asarray(cfg.smoke_albedo, lit_sum.dtype), 3)
     li = lead(params.lit_gain * frame.light_intensity, 3)
     if cfg.blend == "over":
         opacity = -jnp.expm1(-params.density * sm.coverage_sum)        # 1 - T

@@ -38,12 +38,11 @@ from . import _fragcache, _oit_weight
 from ._camera import lead, to_view_space
 from ._falloff import factor_on, falloff, target_of
 from ._shadow import (
-    SOFTNESS_FLOOR,
     one_sided_margin,
     per_fragment,
     shadow_point,
     shadow_taps,
-    soft_step,
+    soft_step_and_slope,
 )
 from ._splat import coverage, patches
 
@@ -307,10 +306,7 @@ def with_over_fragments(items: list, cfg, budget_mb):
 
 def _lit(cache: OverCache, softness):
     """Per fragment lit_f (times F with falloff on) and its derivative in softness, [C]."""
-    s = jnp.maximum(softness, SOFTNESS_FLOOR)
-    sig = soft_step(cache.margin, softness)
-    # d sigma(m / s) / ds = -sigma (1 - sigma) m / s^2; 0 below the floor, where s is clamped
-    dsig = jnp.where(softness > SOFTNESS_FLOOR, -sig * (1.0 - sig) * cache.margin / (s * s), 0.0)
+    sig, dsig = soft_step_and_slope(cache.margin, softness)
     lit = jnp.where(cache.inside, jnp.sum(cache.taps * sig, -1), 1.0)
     dlit = jnp.where(cache.inside, jnp.sum(cache.taps * dsig, -1), 0.0)
     if cache.particle is not None:

@@ -122,6 +122,17 @@ def soft_step(margin, softness, one_sided: bool = False):
     return jax.nn.sigmoid(margin / jnp.maximum(softness, SOFTNESS_FLOOR))
 
 
+def soft_step_and_slope(margin, softness):
+    """(sigma(margin / s), d sigma / d softness) elementwise: the soft weight of a cache's
+    stored margins and its derivative, which the caches' custom JVPs sum beside it. d
+    sigma(m / s) / ds = -sigma (1 - sigma) m / s^2; 0 below SOFTNESS_FLOOR, where s is
+    clamped."""
+    s = jnp.maximum(softness, SOFTNESS_FLOOR)
+    sig = soft_step(margin, softness)
+    dsig = jnp.where(softness > SOFTNESS_FLOOR, -sig * (1.0 - sig) * margin / (s * s), 0.0)
+    return sig, dsig
+
+
 def one_sided_margin(margin):
     """(min(margin, 0), 2): the one-sided weight written as the centred one, gain *
     sigma(margin' / softness), so that the caches (which store margins and tap weights,

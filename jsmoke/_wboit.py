@@ -16,8 +16,8 @@ fragment's coverage, depth weight or lit-side inputs depends on a fitted paramet
 over rung's fragment cache holds them (`_over.build(..., blend="wboit")`: grouped by pixel,
 no depth order); a solver step evaluates a_f, the soft weight and two sums in one pass,
 with a custom JVP that gives d/d density and d/d softness as three more images of that pass
-(`sums`). With opacity shadow maps the same two sums come from `_opacity`'s fragments, by
-plain autodiff.
+(`sums`). With opacity shadow maps the same two sums come from `_opacity`'s fragments,
+with a custom JVP of the same shape (`_opacity.wboit_sums`).
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """The device frame loop (`_loop`): frame k of the compiled step is frame k of `prepare` +
-`render`, for a still and an orbiting light, the three blends, falloff on and off, and the
-CLI's `render --loop` writes what the prepared path writes."""
+`render`, for a still and an orbiting light, the three blends, falloff on and off, opacity
+shadow maps (uniform and deep), and the CLI's `render --loop` writes what the prepared path
+writes."""
 
 from __future__ import annotations
 
@@ -31,6 +32,13 @@ CASES = {
     # weighted blended OIT: its fragments built in the step, as the over rung's
     "orbit, wboit, centre mode": (ROOT / "data/scenes/orbit.toml",
                                   ['smoke.blend="wboit"', 'render.shadow_mode="center"']),
+    # opacity shadow maps: the layers from the light drawn in the step, every frame
+    "orbit, over, opacity maps": (ROOT / "data/scenes/orbit.toml", [
+        'smoke.blend="over"', 'smoke.shadows="opacity"', "smoke.opacity_map_size=32",
+        "smoke.opacity_layers=4", "params.density=0.2"]),
+    "still light, additive, deep opacity maps": (ROOT / "data/scenes/default.toml", [
+        'smoke.shadows="opacity"', 'smoke.opacity_maps="deep"', "smoke.opacity_map_size=32",
+        "smoke.opacity_layers=4", "params.density=0.2"]),
 }
 
 
