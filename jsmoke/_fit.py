@@ -42,13 +42,8 @@ from ._params import check_names as _check_names
 from ._params import check_params as _check_params
 from ._render import render_stack
 from ._report import FitResult
-
-SOLVERS = ("lm", "gn", "dogleg", "bfgs", "nelder-mead")
-# Each solver's default step budget: least squares converge in ~10 steps from anywhere they
-# converge at all; BFGS needs a few dozen; Nelder-Mead stops by itself (its simplex
-# collapses) well before 1000 (fitting/basin.py's runs).
-MAX_STEPS = {"lm": 50, "gn": 50, "dogleg": 50, "bfgs": 200, "nelder-mead": 1000}
-_LEAST_SQUARES = ("lm", "gn", "dogleg")
+from ._solvers import LEAST_SQUARES as _LEAST_SQUARES
+from ._solvers import MAX_STEPS, SOLVERS
 
 # Python-side trace counters: each increments only while JAX traces (= compiles) the
 # function, so tests can assert that a new target does not recompile.

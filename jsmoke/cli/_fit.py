@@ -22,7 +22,7 @@ START_FACTOR = 1.5
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    from .._fit import SOLVERS
+    from .._solvers import SOLVERS
     p = subparsers.add_parser(
         "fit", help="fit density, softness and the SCAO constants to target images",
         description="Fit the model's parameters to target images with optimistix. Without "
