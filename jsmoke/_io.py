@@ -288,8 +288,6 @@ def write_frames(path: str | Path, frames, fps: float = 30.0,
     (`color` does not apply: the file is for further processing, not for display).
     `fps` is for GIF and MP4 only. Raises OutputError, one line.
     """
-    import imageio.v3 as iio
-
     p = Path(path)
     arr = np.asarray(frames)
     if arr.ndim == 3:
@@ -297,41 +295,80 @@ def write_frames(path: str | Path, frames, fps: float = 30.0,
     if arr.ndim != 4 or arr.shape[-1] != 3:
         raise OutputError(f"{p}: frames must be (H, W, 3) or (F, H, W, 3) RGB, got shape "
                           f"{tuple(np.shape(frames))}")
+    stream_frames(p, iter(arr), arr.shape[0], fps, color)
+
+
+def stream_frames(path: str | Path, frames, count: int, fps: float = 30.0,
+                  color: ColorSettings | None = None):
+    """`write_frames` for `count` frames (H, W, 3) that an iterable yields one at a time (the
+    frame loop's, as they are drawn), each encoded as it comes: an MP4's frames go to the
+    encoder one by one and are not kept; a GIF keeps their 8-bit values until the end (its
+    encoder takes them together), not the float frames. The file appears only once the
+    last frame is in (`atomic_write`): an error or an interrupt on the way leaves `path` as
+    it was. Raises OutputError, one line."""
+    import imageio.v3 as iio
+
+    p = Path(path)
     suffix = p.suffix.lower()
     if suffix not in STILL + ANIMATION:
         raise OutputError(f"{p}: unsupported output type {suffix or '(none)'}; "
                           f"use one of {', '.join(STILL + ANIMATION)}")
-    if suffix in STILL and arr.shape[0] > 1:
-        raise OutputError(f"{p}: {arr.shape[0]} frames need an animation (.gif or .mp4)")
+    if suffix in STILL and count > 1:
+        raise OutputError(f"{p}: {count} frames need an animation (.gif or .mp4)")
+
+    def checked():
+        n = 0
+        for f in frames:
+            a = np.asarray(f)
+            if a.ndim != 3 or a.shape[-1] != 3:
+                raise OutputError(f"{p}: a frame must be (H, W, 3) RGB, got shape "
+                                  f"{tuple(a.shape)}")
+            n += 1
+            if n > count:
+                raise OutputError(f"{p}: more than the {count} frame(s) announced")
+            yield a
+        if n < count:
+            raise OutputError(f"{p}: {n} of the {count} frame(s) announced")
+
+    def even(data):   # yuv420p wants even sizes; pad by edge replication rather than crop
+        h, w = data.shape[:2]
+        return np.pad(data, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+
+    def mp4(t):
+        import imageio.v2 as iio2
+
+        # imageio-ffmpeg; macro_block_size=1 keeps the frame size (even sizes suffice for
+        # yuv420p, see `even`) instead of resizing to multiples of 16
+        w = iio2.get_writer(t, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=1)
+        try:
+            for a in checked():
+                w.append_data(even(to_8bit(a, color)))
+        finally:
+            w.close()
+
     try:
         if suffix in HDR:
             reason = _exr_unavailable()
             if reason:
                 raise OutputError(f"{p}: cannot write .exr: {reason}")
+            (a,) = list(checked())
             try:
-                blob = _encode_exr(np.asarray(arr[0], np.float32))
+                blob = _encode_exr(np.asarray(a, np.float32))
             except RuntimeError as e:
                 raise OutputError(f"{p}: cannot write: {e}") from None
             atomic_write(p, lambda t: Path(t).write_bytes(blob))
-            return
-        data = to_8bit(arr, color)
-        if suffix == ".png":
-            atomic_write(p, lambda t: iio.imwrite(t, data[0]))
+        elif suffix == ".png":
+            (a,) = list(checked())
+            atomic_write(p, lambda t: iio.imwrite(t, to_8bit(a, color)))
         elif suffix in (".jpg", ".jpeg"):
-            atomic_write(p, lambda t: iio.imwrite(t, data[0], quality=JPEG_QUALITY))
+            (a,) = list(checked())
+            atomic_write(p, lambda t: iio.imwrite(t, to_8bit(a, color), quality=JPEG_QUALITY))
         elif suffix == ".gif":
-            atomic_write(p, lambda t: iio.imwrite(t, data, duration=1000.0 / fps, loop=0))
+            atomic_write(p, lambda t: iio.imwrite(
+                t, np.stack([to_8bit(a, color) for a in checked()]), duration=1000.0 / fps,
+                loop=0))
         elif suffix == ".mp4":
-            # yuv420p wants even sizes; pad by edge replication rather than crop
-            h, w = data.shape[1:3]
-            pad = ((0, 0), (0, h % 2), (0, w % 2), (0, 0))
-            data = np.pad(data, pad, mode="edge")
-            import imageio.v2 as iio2
-
-            # imageio-ffmpeg; macro_block_size=1 keeps the frame size (even sizes suffice
-            # for yuv420p, see the padding above) instead of resizing to multiples of 16
-            atomic_write(p, lambda t: iio2.mimwrite(t, data, format="FFMPEG", fps=fps,
-                                                    codec="libx264", macro_block_size=1))
+            atomic_write(p, mp4)
     except OSError as e:
         raise OutputError(f"{p}: cannot write: {e.strerror or e}") from None
 

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 
@@ -81,6 +82,13 @@ def test_render_loop_cli_matches_the_prepared_render(tmp_path):
         assert p.returncode == 0, p.stderr
     np.testing.assert_allclose(np.load(tmp_path / "loop.npy"), np.load(tmp_path / "prep.npy"),
                                rtol=1e-5, atol=2e-5)
+    # without --raw the loop's frames go to the writer as they are drawn: the same GIF
+    p = subprocess.run(base + ["--loop", "-o", str(tmp_path / "stream.gif")],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    kept, streamed = (iio.imread(tmp_path / f"{n}.gif") for n in ("loop", "stream"))
+    assert streamed.shape == kept.shape and streamed.shape[0] == 2
+    np.testing.assert_array_equal(streamed, kept)
 
 
 def test_render_loop_refuses_the_gl_backend():

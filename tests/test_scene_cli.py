@@ -3,6 +3,7 @@
 import subprocess
 import sys
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 
@@ -247,3 +248,28 @@ def test_readme_scene_table_gives_every_key_and_its_default():
                 assert float(shown) == pytest.approx(d, rel=1e-5), (sec, key, shown, d)
             elif isinstance(d, str):
                 assert shown.strip('"') == d, (sec, key, shown, d)
+
+
+def test_stream_frames_leaves_nothing_on_a_failure_and_counts_the_frames(tmp_path):
+    from jsmoke._io import OutputError, stream_frames
+
+    frame = np.full((6, 8, 3), 0.5, np.float32)
+
+    def broken():
+        yield frame
+        raise RuntimeError("the renderer failed")
+
+    for name in ("a.gif", "a.mp4"):
+        with pytest.raises(RuntimeError, match="renderer failed"):
+            stream_frames(tmp_path / name, broken(), 2, fps=10)
+    assert list(tmp_path.iterdir()) == []           # no file, no temporary left
+    with pytest.raises(OutputError, match="1 of the 3 frame"):
+        stream_frames(tmp_path / "b.gif", iter([frame]), 3)
+    with pytest.raises(OutputError, match="more than the 1 frame"):
+        stream_frames(tmp_path / "b.png", iter([frame, frame]), 1)
+    with pytest.raises(OutputError, match="2 frames need an animation"):
+        stream_frames(tmp_path / "b.png", iter([frame, frame]), 2)
+    assert list(tmp_path.iterdir()) == []
+    stream_frames(tmp_path / "c.gif", iter([frame, 0.25 * frame]), 2, fps=10)
+    got = iio.imread(tmp_path / "c.gif")
+    assert got.shape[0] == 2 and got[0, 0, 0, 0] == 128 and got[1, 0, 0, 0] == 32

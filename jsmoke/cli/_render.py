@@ -33,7 +33,7 @@ def add_parser(sub):
 def cmd_render(args) -> int:
     from tqdm import tqdm
 
-    from .._io import check_writable, write_frames, write_raw
+    from .._io import check_writable, stream_frames, write_frames, write_raw
     from .._params import Params
 
     scene, frames = load(args)
@@ -48,16 +48,24 @@ def cmd_render(args) -> int:
     if args.loop and args.backend != "jax":
         from ._common import UserError
         raise UserError("--loop is the JAX path's frame loop; drop --backend gl")
-    if args.loop:
-        imgs, stats = loop_frames(scene, params, frames, progress=tqdm)
+    fps = 1.0 / (scene.render.dt * scene.render.steps_per_frame)
+    if args.loop and not args.raw:
+        # each frame goes to the writer as the loop draws it; none is kept as floats
+        stats = {}
+        stream_frames(out, loop_frames(scene, params, frames, progress=tqdm, stats=stats),
+                      frames, fps=fps, color=scene.color())
     else:
-        imgs, stats = render_frames(scene, params, frames, args.backend, progress=tqdm)
-    if args.verbose and "layout" in stats:
-        print(stats["layout"])
-    write_frames(out, imgs, fps=1.0 / (scene.render.dt * scene.render.steps_per_frame),
-                 color=scene.color())
-    if args.raw:
-        write_raw(args.raw, imgs[0] if frames == 1 else imgs)
+        if args.loop:   # --raw wants every float frame: kept
+            stats = {}
+            imgs = np.stack(list(loop_frames(scene, params, frames, progress=tqdm,
+                                             stats=stats)))
+        else:
+            imgs, stats = render_frames(scene, params, frames, args.backend, progress=tqdm)
+        if args.verbose and "layout" in stats:
+            print(stats["layout"])
+        write_frames(out, imgs, fps=fps, color=scene.color())
+        if args.raw:
+            write_raw(args.raw, imgs[0] if frames == 1 else imgs)
     r = scene.render
     if args.loop:
         print(f"jax loop: {frames} frame(s) at {r.width}x{r.height}, {scene.smoke.count} "
@@ -136,18 +144,23 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
                            "layout": layout}
 
 
-def loop_frames(scene, params, frames: int, progress=None):
-    """Render `frames` frames of camera 0 with the compiled frame loop (`_loop`): ([F, H,
-    W, 3] float32, timings: setup (what the frames share), first (the first frame, its
-    compile included), per_frame (median of the later frames, or of 5 reruns of the first
-    when there is one))."""
+def loop_frames(scene, params, frames: int, progress=None, stats: dict | None = None):
+    """Yield `frames` frames [H, W, 3] float32 of camera 0, each on the host as soon as the
+    compiled frame loop (`_loop`) has drawn it. When the last is out, `stats` (a dict, if
+    given) holds the timings: setup (what the frames share), first (the first frame, its
+    compile included), per_frame (median of the later frames' step and transfer, what the
+    consumer does with a frame not counted; or of 5 reruns of the first when there is
+    one)."""
     from .._loop import make_loop
+    stats = {} if stats is None else stats
     t0 = time.perf_counter()
     lp = make_loop(scene, frames)
     t1 = time.perf_counter()
     st, img = lp.step(params, lp.initial)
-    out = [np.asarray(img)]      # on the host: the frame is ready
+    first = np.asarray(img)      # on the host: the frame is ready
     t2 = time.perf_counter()
+    stats.update(setup=t1 - t0, first=t2 - t1)
+    yield first
     times = []
     it = range(1, frames)
     if progress is not None and frames > 1:
@@ -155,12 +168,12 @@ def loop_frames(scene, params, frames: int, progress=None):
     for _ in it:
         ta = time.perf_counter()
         st, img = lp.step(params, st)
-        out.append(np.asarray(img))
+        frame = np.asarray(img)
         times.append(time.perf_counter() - ta)
+        yield frame
     if frames == 1:
         for _ in range(5):
             ta = time.perf_counter()
             np.asarray(lp.step(params, lp.initial)[1])
             times.append(time.perf_counter() - ta)
-    return np.stack(out), {"setup": t1 - t0, "first": t2 - t1,
-                           "per_frame": float(np.median(times)), "timed": len(times)}
+    stats.update(per_frame=float(np.median(times)), timed=len(times))
