@@ -75,9 +75,6 @@ def run(width: int, kparticles: int, frames: int, sets=()) -> dict:
     return out
 
 
-GL_PASSES = ("particles", "shadow", "opacity", "mesh", "smoke")
-
-
 def gl_frames(scene, frames: int) -> dict:
     """The GL back end's whole frame on the same machine: the same scene and frames, every
     pass on the GPU (transform-feedback particles, the orbiting light's shadow map, mesh,
@@ -90,11 +87,10 @@ def gl_frames(scene, frames: int) -> dict:
         return {}
     with GLRenderer() as gl:
         gl.render_scene(scene, frames=2)
-        s = gl.render_scene(scene, frames=frames).seconds
+        res = gl.render_scene(scene, frames=frames)
         info = gl.info
-    draw = sum(s.get(k, 0.0) for k in GL_PASSES)
-    return {"gl_frame_ms": 1e3 * draw / frames,
-            "gl_readback_ms": 1e3 * s.get("readback", 0.0) / frames,
+    return {"gl_frame_ms": 1e3 * res.frame_seconds(readback=False) / frames,
+            "gl_readback_ms": 1e3 * res.seconds.get("readback", 0.0) / frames,
             "gl_renderer": info}
 
 

@@ -39,9 +39,6 @@ CASES = (
 BLENDS = ("over", "wboit")
 #: The GL frame's passes (`GLResult.seconds`), as `jsmoke bench` counts them; the over rung's
 #: smoke pass includes its host sort, wboit's its composite.
-GL_FRAME = ("particles", "shadow", "opacity", "mesh", "smoke", "readback")
-
-
 def errors(a, b, covered) -> dict:
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
     mse = float(np.mean(d * d))
@@ -106,9 +103,9 @@ def main(argv=None) -> int:
                 r["t"]["loop"].append(median_seconds(
                     lambda lp=lp, pp=pp: lp.step(pp, lp.initial)[1], a.repeats))
                 for _ in range(max(3, a.repeats // 2)):
-                    s = gl.render_scene(r["scene"], mesh=r["mesh"]).seconds
-                    r["t"]["gl_frame"].append(sum(s.get(k, 0.0) for k in GL_FRAME))
-                    r["t"]["gl_smoke"].append(s["smoke"])
+                    res = gl.render_scene(r["scene"], mesh=r["mesh"])
+                    r["t"]["gl_frame"].append(res.frame_seconds())
+                    r["t"]["gl_smoke"].append(res.seconds["smoke"])
         for blend in BLENDS:
             r = runs[blend]
             ms = {k: 1e3 * float(np.median(v)) if v else None for k, v in r["t"].items()}

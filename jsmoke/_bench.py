@@ -110,10 +110,9 @@ def _gl_times(gl, scene, repeats: int):
     res = None
     for _ in range(repeats):
         res = gl.render_scene(scene)
-        s = res.seconds
-        frame.append(sum(s.get(k, 0.0) for k in ("particles", "shadow", "mesh", "smoke",
-                                                  "readback")))
-        smoke.append(s.get("smoke", 0.0))
+        # every pass of the frame, the opacity maps' included
+        frame.append(res.frame_seconds())
+        smoke.append(res.seconds.get("smoke", 0.0))
     return 1e3 * float(np.median(frame)), 1e3 * float(np.median(smoke)), res
 
 

@@ -348,3 +348,16 @@ def test_cli_render_backend_gl_and_compare(gl, tmp_path, capsys):
     assert diff.is_file()
     # exit 0 exactly when every buffer meets its bar
     assert (rc == 0) == ("FAIL" not in out)
+
+
+def test_frame_seconds_counts_every_pass_of_the_frame():
+    """The benchmarks' GL frame: every pass that draws it, the opacity maps' included, with
+    or without the readback; never the scene's loading and upload."""
+    from jsmoke.gl._renderer import FRAME_PASSES, GLResult
+
+    secs = {"load": 100.0, "upload": 200.0, "particles": 1.0, "shadow": 2.0, "opacity": 4.0,
+            "mesh": 8.0, "smoke": 16.0, "readback": 32.0}
+    res = GLResult(*([None] * 9), seconds=secs)
+    assert res.frame_seconds() == 63.0
+    assert res.frame_seconds(readback=False) == 31.0
+    assert set(FRAME_PASSES) == set(secs) - {"load", "upload", "readback"}

@@ -89,6 +89,17 @@ class GLResult:
     accumulation: np.ndarray | None = None
     revealage: np.ndarray | None = None
 
+    def frame_seconds(self, readback: bool = True) -> float:
+        """Wall seconds of the frames' own passes: particles, shadow, opacity, mesh, smoke
+        (the passes a scene does not use are 0), with the readback to the host or not; not
+        the scene's loading and upload."""
+        keys = FRAME_PASSES + (("readback",) if readback else ())
+        return sum(self.seconds.get(k, 0.0) for k in keys)
+
+
+#: The passes of a frame, as `GLResult.seconds` names them.
+FRAME_PASSES = ("particles", "shadow", "opacity", "mesh", "smoke")
+
 
 def param_values(scene: Scene, params=None) -> dict[str, float]:
     """The fitted parameters as floats: the scene's, replaced by `params` (a jsmoke.Params
@@ -420,8 +431,7 @@ class GLRenderer:
         params: jsmoke.Params, a dict of (some of) PARAM_NAMES, or None for the scene's
         [params]. mesh: the scene's SceneMesh if already loaded (else loaded here)."""
         t_start = time.perf_counter()
-        clock = _Clock(self.ctx, ("load", "upload", "particles", "shadow", "opacity", "mesh",
-                                  "smoke", "readback"))
+        clock = _Clock(self.ctx, ("load", "upload") + FRAME_PASSES + ("readback",))
         ctx = self.ctx
         r = scene.render
         nframes = r.frames if frames is None else int(frames)
