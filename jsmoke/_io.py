@@ -346,22 +346,20 @@ def stream_frames(path: str | Path, frames, count: int, fps: float = 30.0,
         finally:
             w.close()
 
+    if suffix in HDR and _exr_unavailable():      # before any frame is drawn
+        raise OutputError(f"{p}: cannot write .exr: {_exr_unavailable()}")
     try:
-        if suffix in HDR:
-            reason = _exr_unavailable()
-            if reason:
-                raise OutputError(f"{p}: cannot write .exr: {reason}")
+        if suffix in STILL:
             (a,) = list(checked())
+        if suffix in HDR:
             try:
                 blob = _encode_exr(np.asarray(a, np.float32))
             except RuntimeError as e:
                 raise OutputError(f"{p}: cannot write: {e}") from None
             atomic_write(p, lambda t: Path(t).write_bytes(blob))
         elif suffix == ".png":
-            (a,) = list(checked())
             atomic_write(p, lambda t: iio.imwrite(t, to_8bit(a, color)))
         elif suffix in (".jpg", ".jpeg"):
-            (a,) = list(checked())
             atomic_write(p, lambda t: iio.imwrite(t, to_8bit(a, color), quality=JPEG_QUALITY))
         elif suffix == ".gif":
             atomic_write(p, lambda t: iio.imwrite(
