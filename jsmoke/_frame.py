@@ -34,6 +34,10 @@ class Layout:
     raster_chunk: candidates tested per step of the rasteriser's scan (unrolled in its body).
     raster_pair_slots: the binning sort gets one slot per (tile, triangle) pair instead of
       tiles x capacity.
+    raster_group: None (every tile tests the largest count, one scan), or G: the tiles are
+      sorted by their count and scanned G at a time, each group for as many candidates as
+      its fullest tile holds (`_raster.TileBudget`): far less work where counts are uneven,
+      for a loop a group.
     lit_sum: how the cached lit sum of `pixel` shadow mode is reduced: "slabs" (each pixel's
       fragments padded into slabs and summed by a vectorised reduction, then one scatter a
       slab), "kernel" (one Pallas kernel over the pixel-sorted fragments, float32 only;
@@ -45,6 +49,7 @@ class Layout:
     raster_tile: int
     raster_chunk: int
     raster_pair_slots: bool
+    raster_group: int | None
     lit_sum: str
     scatter_runs: bool
 
@@ -55,22 +60,26 @@ class Layout:
     def describe(self) -> str:
         return (f"layout on {self.platform}: raster tile {self.raster_tile}, "
                 f"{self.raster_chunk} candidates a scan step, "
-                f"{'pair' if self.raster_pair_slots else 'tile x capacity'} binning slots; "
-                f"lit sum by {self.lit_sum}"
+                f"{'pair' if self.raster_pair_slots else 'tile x capacity'} binning slots"
+                + (f", tiles scanned {self.raster_group} a group"
+                   if self.raster_group else "")
+                + f"; lit sum by {self.lit_sum}"
                 + (" (run sums before scatters)" if self.scatter_runs else ""))
 
 
 def resolve_layout(platform: str | None = None) -> Layout:
     """The layout for `platform` (default: JAX's default backend). The choices were measured
     (docs/bench/HISTORY.md): on a CPU 16-pixel tiles, 8 candidates a step (as fast as 16,
-    faster to compile), pair slots and slabs; on a GPU, which is bound by the scan's steps
-    and launches, 8-pixel tiles, 32 candidates a step, the Pallas lit-sum kernel and run
-    sums before scatters."""
+    faster to compile), pair slots, the grouped scan of 16 tiles a group (the orbit scene's
+    512^2 shadow map: 306 -> 17 ms, the same compile time) and slabs; on a GPU, which is
+    bound by the scan's steps and launches, 8-pixel tiles, 32 candidates a step, one
+    uniform scan, the Pallas lit-sum kernel and run sums before scatters."""
     platform = jax.default_backend() if platform is None else platform
     if platform == "gpu":
         return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,
-                      lit_sum="kernel", scatter_runs=True)
+                      raster_group=None, lit_sum="kernel", scatter_runs=True)
     return Layout(platform, raster_tile=16, raster_chunk=8, raster_pair_slots=True,
+                  raster_group=16,
                   lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False)
 
 

@@ -118,7 +118,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
                  for f in range(1 if still else nframes)]
         map_budget = tile_budget(*(tile_counts(v, occ, size, size, bottom_up=True,
                                                tile=lay.raster_tile) for v in views),
-                                 pairs=lay.raster_pair_slots)
+                                 pairs=lay.raster_pair_slots, group=lay.raster_group)
         if still:
             fixed_map = shadow_map(views[0], occ, size, max_per_tile=map_budget,
                                    tile=lay.raster_tile, chunk=lay.raster_chunk)

@@ -82,7 +82,7 @@ def shadow_maps(scene: Scene, mesh: SceneMesh, light_views: list, cfg: RenderCon
     uniq = [0] if scene.light.orbit is None else list(range(n))
     budget = tile_budget(*(tile_counts(light_views[f], occ, size, size, bottom_up=True,
                                        tile=lay.raster_tile) for f in uniq),
-                         pairs=lay.raster_pair_slots)
+                         pairs=lay.raster_pair_slots, group=lay.raster_group)
     maps = {f: shadow_map_jit(light_views[f], occ, size, max_per_tile=budget,
                               tile=lay.raster_tile, chunk=lay.raster_chunk) for f in uniq}
     return [maps[f if f in maps else 0] for f in range(n)]
@@ -97,7 +97,7 @@ def gbuffers(mesh: SceneMesh | None, cams: dict, cfg: RenderConfig) -> dict:
     out = {}
     for v, cv in cams.items():
         budget = tile_budget(tile_counts(cv, tris, cfg.width, cfg.height, tile=lay.raster_tile),
-                             pairs=lay.raster_pair_slots)
+                             pairs=lay.raster_pair_slots, group=lay.raster_group)
         out[v] = rasterize_jit(cv, tris, width=cfg.width, height=cfg.height,
                                max_per_tile=budget, tile=lay.raster_tile, chunk=lay.raster_chunk)
     return out

@@ -30,8 +30,12 @@ dropped. Each tile gets a fixed-capacity list of `max_per_tile` candidates in in
 face order (one sort of all (tile, triangle) pairs), and a `lax.scan` over chunks of that
 list tests each tile's pixels against its candidates only: memory O(pixels), work
 O(pixels * max_per_tile). A `TileBudget` (`tile_budget`) can give the binning sort one slot
-per (tile, triangle) pair instead of tiles x max_per_tile (about 10x fewer for a real mesh);
-whether it does is the execution layout's choice (`_frame.Layout.raster_pair_slots`).
+per (tile, triangle) pair instead of tiles x max_per_tile (about 10x fewer for a real mesh),
+and can scan the tiles in groups, fullest first, each group for as many candidates as its
+fullest tile holds (a loop with a trip count of its own, one compiled body): work close to
+O(pixels * the mean count) where candidate counts are uneven (a mesh's silhouette tiles hold
+~9x the average). Whether it does either is the execution layout's choice
+(`_frame.Layout.raster_pair_slots`, `raster_groups`).
 
 `rasterize` assumes max_per_tile >= tile_capacity(...) (or a budget from `tile_budget`) for
 the same arguments: a tile with more candidates than that keeps only its lowest-indexed
@@ -176,24 +180,36 @@ def tile_counts(view: View, triangles: Triangles, width: int, height: int, *,
 
 
 class TileBudget(NamedTuple):
-    """The static work budget of `rasterize`: every tile tests `capacity` candidates; pairs:
-    slots for all (tile, triangle) pairs of the binning sort (>= their total; None: tiles x
-    capacity)."""
+    """The static work budget of `rasterize`: every tile holds up to `capacity` candidates;
+    pairs: slots for all (tile, triangle) pairs of the binning sort (>= their total; None:
+    tiles x capacity); group: None (every tile tests `capacity` candidates, one scan), or
+    tiles sorted by their count and scanned `group` at a time, each group for as many
+    candidates as its fullest tile holds."""
     capacity: int
     pairs: int | None
+    group: int | None = None
 
 
-def tile_budget(*counts: np.ndarray, pairs: bool = False) -> TileBudget:
+def tile_budget(*counts: np.ndarray, pairs: bool = False, group: int | None = None
+                ) -> TileBudget:
     """The `TileBudget` for one or more `tile_counts` (e.g. one per frame or view, for one
-    compiled raster that serves them all): the largest count, and with `pairs` one binning
-    slot per (tile, triangle) pair (rounded up to 1024) instead of tiles x capacity."""
+    compiled raster that serves them all): the largest count, with `pairs` one binning
+    slot per (tile, triangle) pair (rounded up to 1024) instead of tiles x capacity, and
+    with `group` the grouped scan (`TileBudget`).
+
+    The grouped scan does the work of the counts (rounded up per group) instead of tiles x
+    capacity, for a loop a group: on a CPU it pays for a raster drawn every frame (the
+    frame loop's orbiting light, 10x on its shadow map); a GPU, bound by the scan's steps
+    and launches, is faster with one uniform scan (docs/bench/HISTORY.md)."""
     top = max(int(c.max()) if len(c) else 0 for c in counts)
     capacity = max(8, -(-top // 8) * 8)   # as tile_capacity: multiples of 8 share compiles
     slots = None
     if pairs:
         total = max(int(_envelope(counts).sum()), 1)
         slots = -(-total // 1024) * 1024
-    return TileBudget(capacity, slots)
+    if group is not None and operator.index(group) < 1:
+        raise ValueError(f"group must be >= 1, got {group}")
+    return TileBudget(capacity, slots, group)
 
 
 def _envelope(counts) -> np.ndarray:
@@ -390,12 +406,14 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     highest-indexed candidates. Sizes need not be multiples of `tile`.
 
     max_per_tile: an int (every tile tests that many candidates) or a `TileBudget` from
-    `tile_budget` (its capacity, and as many binning slots as there are pairs). chunk:
+    `tile_budget` (its capacity, as many binning slots as there are pairs, and the grouped
+    scan if it has a group: the same image, less work). chunk:
     candidates tested per scan step (`_frame.Layout.raster_chunk`).
     """
-    pairs = None
+    pairs = group = None
     if isinstance(max_per_tile, TileBudget):
         pairs = None if max_per_tile.pairs is None else operator.index(max_per_tile.pairs)
+        group = None if max_per_tile.group is None else operator.index(max_per_tile.group)
         max_per_tile = max_per_tile.capacity
     dt = jnp.result_type(view.eye)
     tri = jnp.asarray(triangles, dt)
@@ -458,18 +476,28 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     inf = jnp.asarray(jnp.inf, dt)
     no_face = jnp.asarray(f_count, jnp.int32)
 
-    def nearest(d, dnorm, cand):
-        """(best_z, best_f) [T, P] of T tiles' rays d (3 x [T, P]) against cand [T, K]."""
+    def nearest(d, dnorm, origin, cand):
+        """(best_z, best_f) [T, P] of T tiles' rays d (3 x [T, P]), first pixels origin
+        (2 x [T, 1]), against all of cand [T, K] (K a multiple of chunk)."""
         t, kk = cand.shape
-        ch = min(chunk, kk)
-        kk = -(-kk // ch) * ch
-        cand = jnp.pad(cand, ((0, 0), (0, kk - cand.shape[1])), constant_values=f_count)
-        cand = cand.reshape(t, kk // ch, ch).transpose(1, 2, 0)  # (K / C, C, T)
+        cand = cand.reshape(t, kk // chunk, chunk).transpose(1, 2, 0)  # (K / C, C, T)
         init = (jnp.full((t, npx), inf), jnp.full((t, npx), no_face))
-        step = functools.partial(_step, d, dnorm, ch)
+        step = functools.partial(_step, d, dnorm, origin, chunk)
         return lax.scan(step, init, cand)[0]
 
-    def _step(d, dnorm, chunk, carry, cidx):  # cidx: (C, T) face indices
+    def nearest_grouped(tiles, count):
+        """(best_z, best_f) [G, P] of the tiles `tiles` [G] (nt: padding) against their
+        first ceil(max(count) / chunk) chunks of candidates only: a trip count per group."""
+        at = jnp.minimum(tiles, nt - 1)
+        dg, ng, og = tuple(x[at] for x in d), dnorm[at], tuple(o[at] for o in origin)
+        cg = jnp.where((tiles < nt)[:, None], cand[at], f_count)   # [G, K]
+        cg = cg.reshape(-1, k // chunk, chunk).transpose(1, 2, 0)  # (K / C, C, G)
+        steps = (jnp.max(count) + chunk - 1) // chunk
+        init = (jnp.full((tiles.shape[0], npx), inf), jnp.full((tiles.shape[0], npx), no_face))
+        body = lambda i, carry: _step(dg, ng, og, chunk, carry, cg[i])[0]
+        return lax.fori_loop(0, steps, body, init)
+
+    def _step(d, dnorm, origin, chunk, carry, cidx):  # cidx: (C, T) face indices
         kc = coef[cidx][:, :, None, :]  # (C, T, 1, _NCOEF)
         # One candidate at a time, elementwise over (NT, P): XLA fuses the chunk into one
         # loop over pixels that keeps the running nearest hit in registers (a reduction
@@ -491,7 +519,20 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
             best_f = jnp.where(take, cidx[j][:, None], best_f)
         return (best_z, best_f), None
 
-    best_z, best_f = nearest(d, dnorm, cand)
+    if group is None or group >= nt:
+        best_z, best_f = nearest(d, dnorm, origin, cand)
+    else:
+        # fullest tiles first, so that a group's tiles hold similar counts; padded with
+        # tile index nt (no candidates, dropped on the way back)
+        count = jnp.sum(cand < f_count, axis=1)
+        ngroups = -(-nt // group)
+        order = jnp.argsort(-count, stable=True).astype(jnp.int32)
+        order = jnp.pad(order, (0, ngroups * group - nt), constant_values=nt)
+        count = jnp.pad(count, (0, ngroups * group - nt))[order.clip(0, nt)]
+        bz, bf = lax.map(lambda a: nearest_grouped(*a),
+                         (order.reshape(ngroups, group), count.reshape(ngroups, group)))
+        best_z = jnp.full((nt, npx), inf).at[order].set(bz.reshape(-1, npx), mode="drop")
+        best_f = jnp.full((nt, npx), no_face).at[order].set(bf.reshape(-1, npx), mode="drop")
 
     # Barycentrics of the winner only, from the same edge functions.
     e0, e1, e2, s = dots(d, coef[best_f])  # (NT, P)

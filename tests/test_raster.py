@@ -287,17 +287,23 @@ def test_tile_capacity_bounds_true_overlap(scene):
 @pytest.mark.parametrize("tile, chunk", [(8, 32), (16, 8)])   # the GPU's and the CPU's layout
 def test_tile_budgets_give_the_uniform_image(scene, tile, chunk):
     """A budget sized for several views at once (the envelope of their counts), with or
-    without pair slots, and either scan chunk reproduce the uniform-capacity raster bit for
-    bit."""
+    without pair slots, scanned uniformly or in groups of tiles (fullest first, a trip count
+    a group; a group size that does not divide the tiles pads the last group), and either
+    scan chunk reproduce the uniform-capacity raster bit for bit."""
     view, tris, w, h, _ = scene
     other = make_view([-1.5, 2.0, 2.5], [0.4, 0.0, 0.0], [0, 1, 0], 50.0, w / h, 0.1, 20.0)
     t = jnp.asarray(tris)
     counts = [tile_counts(v, t, w, h, tile=tile) for v in (view, other)]
-    budgets = [tile_budget(*counts, pairs=pr) for pr in (True, False)]
+    budgets = [tile_budget(*counts, pairs=pr, group=g)
+               for pr, g in ((True, None), (False, None), (True, 16), (False, 3), (True, 1))]
     cap = max(tile_capacity(v, t, w, h, tile=tile) for v in (view, other))
-    assert budgets[0].capacity == budgets[1].capacity == cap
+    assert all(b.capacity == cap for b in budgets)
     assert budgets[0].pairs >= int(np.maximum(*counts).sum())
     assert budgets[1].pairs is None
+    # the counts are uneven (what the grouped scan is for), and some group's fullest tile
+    # is not a multiple of the chunk (its last step is a partial one)
+    assert counts[0].max() >= 2 * counts[0].mean()
+    assert (counts[0][counts[0] > 0] % chunk != 0).any()
     for v in (view, other):
         a = _raster(v, tris, w, h, tile=tile)
         for budget in budgets:
