@@ -8,15 +8,29 @@ def pytest_configure(config):
     # A compilation cache of the run's own (here and in the CLI subprocesses): programs
     # compiled by other runs, or left half written by a process that was killed, are never
     # read, so a test's outcome does not depend on what ran before it on the machine.
+    # Under pytest-xdist each worker process gets a folder of its own inside the run's, so
+    # that two processes never write one cache entry at once.
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
     if "JSMOKE_CACHE_DIR" not in os.environ:
         import tempfile
         os.environ["JSMOKE_CACHE_DIR"] = tempfile.mkdtemp(prefix="jsmoke-test-cache-")
+        os.environ["JSMOKE_TEST_CACHE_ROOT"] = os.environ["JSMOKE_CACHE_DIR"]
         config._jsmoke_cache = os.environ["JSMOKE_CACHE_DIR"]
+    elif worker and os.environ.get("JSMOKE_TEST_CACHE_ROOT") == os.environ["JSMOKE_CACHE_DIR"]:
+        os.environ["JSMOKE_CACHE_DIR"] = os.path.join(os.environ["JSMOKE_CACHE_DIR"], worker)
+        os.makedirs(os.environ["JSMOKE_CACHE_DIR"], exist_ok=True)
     # Strict numerics, as optimistix's tests run: an implicit rank promotion (a [3] vector
     # broadcast against [H, W, 3] without saying so) is an error, here and in the `jsmoke`
     # subprocesses the CLI tests start (they read the environment variable).
     os.environ["JAX_NUMPY_RANK_PROMOTION"] = "raise"
     jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def pytest_xdist_auto_num_workers(config):
+    """Workers for `-n auto`: one a core, at most 4. Each worker mostly compiles (one core
+    a compile) and runs its programs on every core, and holds its own JAX and GL state, so
+    more workers than that buy little and cost memory."""
+    return max(1, min(len(os.sched_getaffinity(0)), 4))
 
 
 def pytest_unconfigure(config):
