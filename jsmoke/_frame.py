@@ -69,16 +69,17 @@ class Layout:
 
 def resolve_layout(platform: str | None = None) -> Layout:
     """The layout for `platform` (default: JAX's default backend). The choices were measured
-    (docs/bench/HISTORY.md): on a CPU 16-pixel tiles, 8 candidates a step (as fast as 16,
-    faster to compile), pair slots, the grouped scan of 16 tiles a group (the orbit scene's
-    512^2 shadow map: 306 -> 17 ms, the same compile time) and slabs; on a GPU, which is
+    (docs/bench/HISTORY.md): on a CPU 16-pixel tiles, pair slots, the grouped scan of 16
+    tiles a group (the orbit scene's 512^2 shadow map: 306 -> 17 ms, the same compile time)
+    with 4 candidates a step (there as fast as 8 or faster, and quicker to compile) and
+    slabs; on a GPU, which is
     bound by the scan's steps and launches, 8-pixel tiles, 32 candidates a step, one
     uniform scan, the Pallas lit-sum kernel and run sums before scatters."""
     platform = jax.default_backend() if platform is None else platform
     if platform == "gpu":
         return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,
                       raster_group=None, lit_sum="kernel", scatter_runs=True)
-    return Layout(platform, raster_tile=16, raster_chunk=8, raster_pair_slots=True,
+    return Layout(platform, raster_tile=16, raster_chunk=4, raster_pair_slots=True,
                   raster_group=16,
                   lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False)
 

@@ -284,7 +284,7 @@ def test_tile_capacity_bounds_true_overlap(scene):
     assert k % 8 == 0 and true_max <= k <= -(-tris.shape[0] // 8) * 8
 
 
-@pytest.mark.parametrize("tile, chunk", [(8, 32), (16, 8)])   # the GPU's and the CPU's layout
+@pytest.mark.parametrize("tile, chunk", [(8, 32), (16, 4)])   # the GPU's and the CPU's layout
 def test_tile_budgets_give_the_uniform_image(scene, tile, chunk):
     """A budget sized for several views at once (the envelope of their counts), with or
     without pair slots, scanned uniformly or in groups of tiles (fullest first, a trip count
