@@ -72,9 +72,9 @@ def resolve_layout(platform: str | None = None) -> Layout:
     (docs/bench/HISTORY.md): on a CPU 16-pixel tiles, pair slots, the grouped scan of 16
     tiles a group (the orbit scene's 512^2 shadow map: 306 -> 17 ms, the same compile time)
     with 4 candidates a step (there as fast as 8 or faster, and quicker to compile) and
-    slabs; on a GPU, which is
-    bound by the scan's steps and launches, 8-pixel tiles, 32 candidates a step, one
-    uniform scan, the Pallas lit-sum kernel and run sums before scatters."""
+    slabs; on a GPU, which is bound by the scan's steps and launches, 8-pixel tiles, 32
+    candidates a step, one uniform scan, the Pallas lit-sum kernel and run sums before
+    scatters."""
     platform = jax.default_backend() if platform is None else platform
     if platform == "gpu":
         return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,

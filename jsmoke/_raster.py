@@ -35,7 +35,7 @@ and can scan the tiles in groups, fullest first, each group for as many candidat
 fullest tile holds (a loop with a trip count of its own, one compiled body): work close to
 O(pixels * the mean count) where candidate counts are uneven (a mesh's silhouette tiles hold
 ~9x the average). Whether it does either is the execution layout's choice
-(`_frame.Layout.raster_pair_slots`, `raster_groups`).
+(`_frame.Layout.raster_pair_slots`, `raster_group`).
 
 `rasterize` assumes max_per_tile >= tile_capacity(...) (or a budget from `tile_budget`) for
 the same arguments: a tile with more candidates than that keeps only its lowest-indexed
@@ -198,9 +198,9 @@ def tile_budget(*counts: np.ndarray, pairs: bool = False, group: int | None = No
     with `group` the grouped scan (`TileBudget`).
 
     The grouped scan does the work of the counts (rounded up per group) instead of tiles x
-    capacity, for a loop a group: on a CPU it pays for a raster drawn every frame (the
-    frame loop's orbiting light, 10x on its shadow map); a GPU, bound by the scan's steps
-    and launches, is faster with one uniform scan (docs/bench/HISTORY.md)."""
+    capacity, for a loop a group at the same compile time: on a CPU it takes the orbit
+    scene's 512^2 shadow map from 306 to 17 ms; a GPU, bound by the scan's steps and
+    launches, keeps one uniform scan (docs/bench/HISTORY.md)."""
     top = max(int(c.max()) if len(c) else 0 for c in counts)
     capacity = max(8, -(-top // 8) * 8)   # as tile_capacity: multiples of 8 share compiles
     slots = None
