@@ -37,8 +37,8 @@ CASES = (
         "params.lit_gain=0.45"]),
 )
 BLENDS = ("over", "wboit")
-#: The GL frame's passes (`GLResult.seconds`), as `jsmoke bench` counts them; the over rung's
-#: smoke pass includes its host sort, wboit's its composite.
+
+
 def errors(a, b, covered) -> dict:
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
     mse = float(np.mean(d * d))
@@ -103,6 +103,8 @@ def main(argv=None) -> int:
                 r["t"]["loop"].append(median_seconds(
                     lambda lp=lp, pp=pp: lp.step(pp, lp.initial)[1], a.repeats))
                 for _ in range(max(3, a.repeats // 2)):
+                    # every pass of the frame, as `jsmoke bench` counts them; the over
+                    # rung's smoke pass includes its host sort, wboit's its composite
                     res = gl.render_scene(r["scene"], mesh=r["mesh"])
                     r["t"]["gl_frame"].append(res.frame_seconds())
                     r["t"]["gl_smoke"].append(res.seconds["smoke"])
