@@ -368,7 +368,7 @@ def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
 
     from ._camera import make_view
     from ._frame import resolve_layout
-    from ._raster import rasterize, tile_budget, tile_counts
+    from ._raster import rasterize, tile_counts
     from ._raster import shadow_map as raster_shadow_map
 
     lay = resolve_layout() if layout is None else layout
@@ -379,10 +379,9 @@ def bench_raster(size: int = 512, shadow_map: int = 512, repeats: int = 10,
     cam = make_view((0, 0.5, 4.5), (0, 0, 0), (0, 1, 0), 45.0, 1.0, 0.1, 20.0)
     light = make_view((3, 4, 3), (0, 0, 0), (0, 1, 0), 60.0, 1.0, 0.5, 20.0)
     tile, chunk = lay.raster_tile, lay.raster_chunk
-    kc = tile_budget(tile_counts(cam, tris, size, size, tile=tile), pairs=lay.raster_pair_slots,
-                     group=lay.raster_group)
-    kl = tile_budget(tile_counts(light, tris, shadow_map, shadow_map, bottom_up=True,
-                                 tile=tile), pairs=lay.raster_pair_slots, group=lay.raster_group)
+    kc = lay.tile_budget(tile_counts(cam, tris, size, size, tile=tile))
+    kl = lay.tile_budget(tile_counts(light, tris, shadow_map, shadow_map, bottom_up=True,
+                                     tile=tile))
 
     def both(tris):
         g = rasterize(cam, tris, size, size, max_per_tile=kc, tile=tile, chunk=chunk)
@@ -405,7 +404,7 @@ def bench_raster_scene(scene, repeats: int = 10) -> dict:
     less a steady one."""
     from ._frame import render_config, resolve_layout
     from ._mesh import load_meshes
-    from ._raster import rasterize_jit, shadow_map_jit, tile_budget, tile_counts
+    from ._raster import rasterize_jit, shadow_map_jit, tile_counts
     from ._setup import camera_view, light_position, light_view
 
     r = scene.render
@@ -416,10 +415,9 @@ def bench_raster_scene(scene, repeats: int = 10) -> dict:
     cam = camera_view(scene, 0)
     light = light_view(scene, light_position(scene, 0))
     size = scene.light.shadow_map_size
-    kc = tile_budget(tile_counts(cam, tris, r.width, r.height, tile=lay.raster_tile),
-                     pairs=lay.raster_pair_slots, group=lay.raster_group)
-    kl = tile_budget(tile_counts(light, occ, size, size, bottom_up=True, tile=lay.raster_tile),
-                     pairs=lay.raster_pair_slots, group=lay.raster_group)
+    kc = lay.tile_budget(tile_counts(cam, tris, r.width, r.height, tile=lay.raster_tile))
+    kl = lay.tile_budget(tile_counts(light, occ, size, size, bottom_up=True,
+                                     tile=lay.raster_tile))
 
     def both():
         g = rasterize_jit(cam, tris, width=r.width, height=r.height, max_per_tile=kc,

@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from ._camera import View
+from ._raster import tile_budget
 from ._shading import MeshLayer
 
 if TYPE_CHECKING:
@@ -56,6 +57,12 @@ class Layout:
     def __post_init__(self):
         if self.lit_sum not in LIT_SUMS:
             raise ValueError(f"lit_sum must be one of {', '.join(LIT_SUMS)}, got {self.lit_sum!r}")
+
+    def tile_budget(self, *counts):
+        """The rasteriser's `TileBudget` for these `_raster.tile_counts` in this layout: its
+        binning slots and its scan (one place, so that every raster a stage draws is laid
+        out alike)."""
+        return tile_budget(*counts, pairs=self.raster_pair_slots, group=self.raster_group)
 
     def describe(self) -> str:
         return (f"layout on {self.platform}: raster tile {self.raster_tile}, "

@@ -28,7 +28,7 @@ from ._mesh import load_meshes
 from ._over import needs_fragments
 from ._params import Params
 from ._prepare import footprint_classes, gbuffers, mesh_arrays
-from ._raster import shadow_map, tile_budget, tile_counts
+from ._raster import shadow_map, tile_counts
 from ._render import render
 from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
@@ -116,9 +116,8 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
         size = scene.light.shadow_map_size
         views = [light_view(scene, light_pos[0 if still else f])
                  for f in range(1 if still else nframes)]
-        map_budget = tile_budget(*(tile_counts(v, occ, size, size, bottom_up=True,
-                                               tile=lay.raster_tile) for v in views),
-                                 pairs=lay.raster_pair_slots, group=lay.raster_group)
+        map_budget = lay.tile_budget(*(tile_counts(v, occ, size, size, bottom_up=True,
+                                                   tile=lay.raster_tile) for v in views))
         if still:
             fixed_map = shadow_map(views[0], occ, size, max_per_tile=map_budget,
                                    tile=lay.raster_tile, chunk=lay.raster_chunk)

@@ -29,7 +29,7 @@ from ._frame import (
     resolve_layout,
 )
 from ._mesh import SceneMesh, load_meshes
-from ._raster import rasterize_jit, shadow_map_jit, tile_budget, tile_counts
+from ._raster import rasterize_jit, shadow_map_jit, tile_counts
 from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
 from ._shading import mesh_layer
@@ -80,9 +80,8 @@ def shadow_maps(scene: Scene, mesh: SceneMesh, light_views: list, cfg: RenderCon
     occ = jnp.asarray(mesh.triangles[mesh.casts_shadow])
     size = scene.light.shadow_map_size
     uniq = [0] if scene.light.orbit is None else list(range(n))
-    budget = tile_budget(*(tile_counts(light_views[f], occ, size, size, bottom_up=True,
-                                       tile=lay.raster_tile) for f in uniq),
-                         pairs=lay.raster_pair_slots, group=lay.raster_group)
+    budget = lay.tile_budget(*(tile_counts(light_views[f], occ, size, size, bottom_up=True,
+                                           tile=lay.raster_tile) for f in uniq))
     maps = {f: shadow_map_jit(light_views[f], occ, size, max_per_tile=budget,
                               tile=lay.raster_tile, chunk=lay.raster_chunk) for f in uniq}
     return [maps[f if f in maps else 0] for f in range(n)]
@@ -96,8 +95,8 @@ def gbuffers(mesh: SceneMesh | None, cams: dict, cfg: RenderConfig) -> dict:
     tris = jnp.asarray(mesh.triangles)
     out = {}
     for v, cv in cams.items():
-        budget = tile_budget(tile_counts(cv, tris, cfg.width, cfg.height, tile=lay.raster_tile),
-                             pairs=lay.raster_pair_slots, group=lay.raster_group)
+        budget = lay.tile_budget(tile_counts(cv, tris, cfg.width, cfg.height,
+                                             tile=lay.raster_tile))
         out[v] = rasterize_jit(cv, tris, width=cfg.width, height=cfg.height,
                                max_per_tile=budget, tile=lay.raster_tile, chunk=lay.raster_chunk)
     return out
