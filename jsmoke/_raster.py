@@ -486,12 +486,12 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
         return lax.scan(step, init, cand)[0]
 
     def nearest_grouped(tiles, count):
-        """(best_z, best_f) [G, P] of the tiles `tiles` [G] (nt: padding) against their
-        first ceil(max(count) / chunk) chunks of candidates only: a trip count per group."""
+        """(best_z, best_f) [G, P] of the tiles `tiles` [G] against their first
+        ceil(max(count) / chunk) chunks of candidates only: a trip count per group. A
+        padding entry (tile nt, count 0) scans tile nt - 1's lists; its result is dropped."""
         at = jnp.minimum(tiles, nt - 1)
         dg, ng, og = tuple(x[at] for x in d), dnorm[at], tuple(o[at] for o in origin)
-        cg = jnp.where((tiles < nt)[:, None], cand[at], f_count)   # [G, K]
-        cg = cg.reshape(-1, k // chunk, chunk).transpose(1, 2, 0)  # (K / C, C, G)
+        cg = cand[at].reshape(-1, k // chunk, chunk).transpose(1, 2, 0)  # (K / C, C, G)
         steps = (jnp.max(count) + chunk - 1) // chunk
         init = (jnp.full((tiles.shape[0], npx), inf), jnp.full((tiles.shape[0], npx), no_face))
         body = lambda i, carry: _step(dg, ng, og, chunk, carry, cg[i])[0]
@@ -528,7 +528,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
         ngroups = -(-nt // group)
         order = jnp.argsort(-count, stable=True).astype(jnp.int32)
         order = jnp.pad(order, (0, ngroups * group - nt), constant_values=nt)
-        count = jnp.pad(count, (0, ngroups * group - nt))[order.clip(0, nt)]
+        count = jnp.pad(count, (0, ngroups * group - nt))[order]   # the padding's is 0
         bz, bf = lax.map(lambda a: nearest_grouped(*a),
                          (order.reshape(ngroups, group), count.reshape(ngroups, group)))
         best_z = jnp.full((nt, npx), inf).at[order].set(bz.reshape(-1, npx), mode="drop")
