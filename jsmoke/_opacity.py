@@ -43,10 +43,11 @@ from ._shadow import (
     per_fragment,
     shadow_point,
     shadow_taps,
+    soft_lit,
     soft_step_and_slope,
     texel_coords,
 )
-from ._splat import accumulate, auto_bound, coverage, footprint_px_jit, patches
+from ._splat import accumulate, auto_bound, coverage, footprint_px_jit, patches, splat_sum
 
 
 class OpacityMaps(NamedTuple):
@@ -464,6 +465,35 @@ def wboit_sums(params, frame, cfg):
     return out[..., 0], out[..., 1]
 
 
+def _direct_lit_sum(params, frame, cfg):
+    """The additive lit sum sum kappa f phi F lit S [H, W] splatted straight from the
+    particles, for a frame whose fragments are not stored (the frame loop; prepare over the
+    fragment budget). The additive sum needs no order, so the fragments are neither built
+    nor sorted: per fragment the same factors as `build` and `_shadowed` (S at the shadow
+    point, the taps' soft weight, F), summed by `splat_sum`. Differentiated by autodiff."""
+    sm = frame.smoke
+    light, target = frame.light_view, target_of(cfg)
+    one_sided = cfg.soft_weight == "one_sided"
+
+    def at_points(x):       # F lit S at world points x [..., 3]
+        v = jnp.exp(-params.density * opacity_at(light, frame.opacity, x))
+        if frame.shadow_map is not None:
+            v = v * soft_lit(shadow_taps(light, frame.shadow_map, x), cfg.bias,
+                             params.softness, one_sided)
+        if target is not None:
+            v = v * falloff(x, light.eye, target)
+        return v
+
+    if per_fragment(cfg.shadow_mode):
+        weight = lambda pt, sl: at_points(shadow_point(pt.world, sm.pos[sl], cfg.shadow_mode,
+                                                       cfg.shadow_blend))
+    else:   # one value per particle, at its centre
+        centre = at_points(sm.pos)
+        weight = lambda pt, sl: centre[sl][:, None, None]
+    return splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
+                     sm.fade, build_args(frame, cfg)[12], cfg.soft_fade_distance, weight)
+
+
 def smoke_layer(params, frame, cfg):
     """The smoke layer [H, W, 3] with the smoke's own shadow: the lit term of every fragment
     times S = exp(-density O). Additive: density rho_s (A_s sum kappa f phi + g I_L sum
@@ -473,8 +503,11 @@ def smoke_layer(params, frame, cfg):
     if cfg.blend == "wboit":
         raise ValueError("blend = wboit: the smoke layer is _wboit.smoke_layer")
     sm = frame.smoke
-    lit_sum = _lit_sum(params.density, params.softness, _fragments_of(frame, cfg), cfg.width,
-                       cfg.height, cfg.blend)
+    if cfg.blend == "additive" and sm.opacity is None:
+        lit_sum = _direct_lit_sum(params, frame, cfg)
+    else:
+        lit_sum = _lit_sum(params.density, params.softness, _fragments_of(frame, cfg),
+                           cfg.width, cfg.height, cfg.blend)
     albedo = lead(jnp.asarray(cfg.smoke_albedo, lit_sum.dtype), 3)
     li = lead(params.lit_gain * frame.light_intensity, 3)
     if cfg.blend == "over":

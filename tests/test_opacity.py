@@ -350,25 +350,36 @@ GRAD_SMALL = ["render.width=32", "render.height=32", "smoke.per_slot=12",
               "smoke.shadows=opacity", "smoke.opacity_map_size=32", "smoke.opacity_layers=6"]
 
 
-@pytest.mark.parametrize("blend, shadow_mode", [("additive", "pixel"), ("over", "center")])
-def test_gradient_with_opacity_shadows(x64, blend, shadow_mode):
+@pytest.mark.parametrize("blend, shadow_mode, cached", [
+    ("additive", "pixel", True), ("over", "center", True),
+    # without stored fragments the additive sum is splatted from the particles (autodiff)
+    ("additive", "center", False)])
+def test_gradient_with_opacity_shadows(x64, blend, shadow_mode, cached):
 
     ov = GRAD_SMALL + [f"smoke.blend={blend}", f"render.shadow_mode={shadow_mode}"]
+    if not cached:
+        ov.append("render.fragment_cache_mb=0")
     scene = jsmoke.load_scene(SCENES / "fit_softness.toml", ov)
     prep = prepare_float32(scene)
     fr, cfg = as_float64(prep.frame(0)), prep.cfg
     assert cfg.has_opacity and cfg.has_shadow
+    assert (fr.smoke.opacity is not None) == cached
     assert float(jnp.max(fr.opacity.layers)) * scene.params.density > 1.0   # the shade shows
     check_frame_gradient(scene, fr, cfg,
                          ("density", "softness", "smoke_ambient", "scao_ambient"), 11)
 
 
-def test_uncached_is_the_same_function():
-    """Over the fragment budget the fragments are built inside render: the same image."""
-    scene = jsmoke.load_scene(SCENES / "fit_softness.toml", GRAD_SMALL)
+@pytest.mark.parametrize("sets", [
+    [], ['render.shadow_mode="center"', 'light.falloff="inverse_square"'],
+    ['render.shadow_mode="blend"', 'render.soft_weight="one_sided"'],
+    ['smoke.blend="over"']], ids=["pixel", "center_falloff", "blend_one_sided", "over"])
+def test_uncached_is_the_same_function(sets):
+    """Over the fragment budget the fragments are built inside render (over) or the lit sum
+    is splatted from the particles (additive): the same image."""
+    scene = jsmoke.load_scene(SCENES / "fit_softness.toml", GRAD_SMALL + sets)
     cached = jsmoke.prepare(scene)
-    plain = jsmoke.prepare(jsmoke.load_scene(SCENES / "fit_softness.toml",
-                                             GRAD_SMALL + ["render.fragment_cache_mb=0"]))
+    plain = jsmoke.prepare(jsmoke.load_scene(
+        SCENES / "fit_softness.toml", GRAD_SMALL + sets + ["render.fragment_cache_mb=0"]))
     assert cached.frames.smoke.opacity is not None and plain.frames.smoke.opacity is None
     p = Params.from_scene(scene)
     a = np.asarray(render_jit(p, cached.frame(0), cached.cfg))
