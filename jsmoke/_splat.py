@@ -147,21 +147,46 @@ def accumulate(values, index, width: int, height: int):
     return out.reshape((height, width) + tail)
 
 
+#: A footprint class of more patch pixels than this is splatted a chunk of particles at a
+#: time (under lax.scan), so that a frame's live memory is bounded whatever its particle
+#: count: each patch pixel holds ~50 bytes of intermediates (world point, taps, weights)
+#: while its class is summed, and at 512^2 with 65k particles one class alone was 10.9 GB.
+SPLAT_CHUNK_PIXELS = 1 << 22
+
+
 def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Positions,
               radius: PerParticle, fade: PerParticle, depth: DepthImage, fade_distance,
-              weight=None):
-    """Sum over particles and fragments of kappa*f*phi [* weight(patches, slice)] as an
+              weight=None, chunk_pixels: int = SPLAT_CHUNK_PIXELS):
+    """Sum over particles and fragments of kappa*f*phi [* weight(patches, sel)] as an
     [H, W] image, one footprint class ((B, capacity), see `_buckets`) at a time, each with
-    its own patch size B. weight(pt, sl) -> [n, B, B] for the particles `sl` of a class."""
+    its own patch size B. weight(pt, sel) -> [n, B, B] for the particles `sel` of a class
+    (a slice, or an int32 [n] index array for a class summed in chunks: index per-particle
+    arrays with it, arr[sel]). A class of more than chunk_pixels patch pixels is summed in
+    chunks of chunk_pixels // B^2 particles (the same sum, in another order)."""
+    def class_sum(bound, sel, keep=None):
+        pt = patches(view, width, height, bound, pos[sel], radius[sel])
+        cov = coverage(pt, fade[sel], depth, fade_distance)
+        if weight is not None:
+            cov = cov * weight(pt, sel)
+        if keep is not None:     # a chunk's padding slots (repeats of a real particle)
+            cov = jnp.where(keep[:, None, None], cov, 0.0)
+        return accumulate(cov, pt.index, width, height)
+
     total = jnp.zeros((height, width), pos.dtype)
     start = 0
     for bound, cap in buckets:
-        sl = slice(start, start + cap)
-        pt = patches(view, width, height, bound, pos[sl], radius[sl])
-        cov = coverage(pt, fade[sl], depth, fade_distance)
-        if weight is not None:
-            cov = cov * weight(pt, sl)
-        total = total + accumulate(cov, pt.index, width, height)
+        per = max(1, int(chunk_pixels) // (bound * bound))
+        if cap <= per:
+            total = total + class_sum(bound, slice(start, start + cap))
+        else:
+            chunks = -(-cap // per)
+            idx = start + jnp.arange(chunks * per, dtype=jnp.int32).reshape(chunks, per)
+            keep = idx < start + cap
+            idx = jnp.minimum(idx, start + cap - 1)
+
+            def body(acc, xs, bound=bound):
+                return acc + class_sum(bound, *xs), None
+            total, _ = jax.lax.scan(body, total, (idx, keep))
         start += cap
     return total
 

@@ -50,6 +50,30 @@ def test_bucketed_splat_equals_one_class(prepared):
                                atol=1e-6)
 
 
+@pytest.mark.parametrize("chunk", [1, 500, 4096])
+def test_chunked_splat_equals_the_whole_class(prepared, chunk):
+    """A class of more patch pixels than chunk_pixels is summed a chunk of particles at a
+    time (lax.scan; the last chunk padded): the same sum, with a weight that reads the
+    particles by the chunk's indices. chunk 1: one particle a chunk; 500: chunks that do not
+    divide the classes; 4096: some classes whole, some chunked."""
+    scene, prep = prepared
+    fr, cfg = prep.frame(0), prep.cfg
+    sm = fr.smoke
+    # a weight that differs per particle and per fragment (and reads both by `sel`)
+    weight = lambda pt, sel: (1.0 + sm.radius[sel])[:, None, None] * pt.world[..., 1]
+    args = (fr.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius, sm.fade,
+            fr.mesh.depth, cfg.soft_fade_distance)
+    whole = splat_sum(*args, weight=weight)
+    assert any(b * b * cap > chunk for b, cap in cfg.buckets)
+    assert any(cap % max(1, chunk // (b * b)) for b, cap in cfg.buckets) or chunk == 1
+    got = jax.jit(lambda: splat_sum(*args, weight=weight, chunk_pixels=chunk))()
+    np.testing.assert_allclose(np.asarray(got), np.asarray(whole), rtol=2e-6, atol=1e-6)
+    assert float(jnp.abs(whole).max()) > 1.0
+    # the coverage alone too (no weight)
+    np.testing.assert_allclose(np.asarray(splat_sum(*args, chunk_pixels=chunk)),
+                               np.asarray(sm.coverage_sum), rtol=2e-6, atol=1e-6)
+
+
 def test_figure_shadow_falls_through_smoke_and_on_wall(prepared):
     scene, prep = prepared
     fr, cfg = prep.frame(0), prep.cfg
