@@ -19,6 +19,18 @@ def pytest_configure(config):
     elif worker and os.environ.get("JSMOKE_TEST_CACHE_ROOT") == os.environ["JSMOKE_CACHE_DIR"]:
         os.environ["JSMOKE_CACHE_DIR"] = os.path.join(os.environ["JSMOKE_CACHE_DIR"], worker)
         os.makedirs(os.environ["JSMOKE_CACHE_DIR"], exist_ok=True)
+    # XLA compiles the suite's CPU programs at LLVM's optimisation level 0: the suite is
+    # mostly compiling (every scene setting has programs of its own), and at level 0 it ran
+    # 20-40% faster per module, the programs' run time included. The images differ from the
+    # default level's by float rounding (4e-5 of values up to 2 in the default frame at 96²),
+    # inside every bar; comparisons bit for bit are between programs of one level.
+    # JSMOKE_TEST_XLA_OPT=default tests at the level users run; a GPU build is left alone.
+    import importlib.util
+    if os.environ.get("JSMOKE_TEST_XLA_OPT", "0") != "default" and \
+            "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "") and \
+            importlib.util.find_spec("jax_cuda12_plugin") is None:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   " --xla_backend_optimization_level=0").strip()
     # Strict numerics, as optimistix's tests run: an implicit rank promotion (a [3] vector
     # broadcast against [H, W, 3] without saying so) is an error, here and in the `jsmoke`
     # subprocesses the CLI tests start (they read the environment variable).
