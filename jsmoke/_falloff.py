@@ -26,7 +26,7 @@ import numpy as np
 
 from ._camera import lead
 from ._shadow import per_fragment, shadow_point
-from ._splat import splat_sum
+from ._splat import SPLAT_CHUNK_PIXELS, splat_sum
 
 #: Floor of |x - p_L|^2 (scene units^2): no sane scene puts a lit point on the light, but
 #: a point there gets a large finite F, never inf or NaN.
@@ -123,11 +123,12 @@ def factor_on(cfg) -> bool:
 
 
 def falloff_sum(view, light_view, target, width, height, buckets, pos, radius, fade, depth,
-                fade_distance, mode, beta=None):
+                fade_distance, mode, beta=None, chunk_pixels=SPLAT_CHUNK_PIXELS):
     """sum over fragments of kappa f phi F, [H, W]: the lit sum where nothing casts a shadow
     (lit = 1). F at the fragment's world point w (`mode` "pixel"), at w_beta ("blend", beta
     = `render.shadow_blend`, `_shadow.shadow_point`) or at its particle's centre
-    ("center"), as the lit term is evaluated in that mode."""
+    ("center"), as the lit term is evaluated in that mode. chunk_pixels: the layout's splat
+    chunk (`_splat.splat_sum`)."""
     eye = light_view.eye
     if per_fragment(mode):
         weight = lambda pt, sl: falloff(shadow_point(pt.world, pos[sl], mode, beta), eye,
@@ -136,8 +137,8 @@ def falloff_sum(view, light_view, target, width, height, buckets, pos, radius, f
         f_c = falloff(pos, eye, target)
         weight = lambda pt, sl: f_c[sl][:, None, None]
     return splat_sum(view, width, height, buckets, pos, radius, fade, depth, fade_distance,
-                     weight)
+                     weight, chunk_pixels)
 
 
 falloff_sum_jit = jax.jit(falloff_sum, static_argnames=("width", "height", "buckets", "mode",
-                                                       "beta"))
+                                                       "beta", "chunk_pixels"))

@@ -18,6 +18,7 @@ import numpy as np
 from ._camera import View
 from ._raster import tile_budget
 from ._shading import MeshLayer
+from ._splat import SPLAT_CHUNK_PIXELS
 
 if TYPE_CHECKING:
     from ._mesh import SceneMesh
@@ -45,7 +46,10 @@ class Layout:
       other dtypes fall back to "scatter"), "scatter" (one scatter-add a fragment).
     scatter_runs: scatter-adds are preceded by sums over runs of one pixel (a GPU's atomics
       serialise on a pixel with thousands of fragments; a CPU's scatter is a serial loop
-      that runs would only add work to)."""
+      that runs would only add work to).
+    splat_chunk_pixels: a footprint class of more patch pixels than this is splatted a chunk
+      of particles at a time (`_splat.splat_sum`), bounding a frame's memory (~50 bytes a
+      patch pixel while its class is summed)."""
     platform: str
     raster_tile: int
     raster_chunk: int
@@ -53,6 +57,7 @@ class Layout:
     raster_group: int | None
     lit_sum: str
     scatter_runs: bool
+    splat_chunk_pixels: int = SPLAT_CHUNK_PIXELS
 
     def __post_init__(self):
         if self.lit_sum not in LIT_SUMS:
@@ -71,7 +76,8 @@ class Layout:
                 + (f", tiles scanned {self.raster_group} a group"
                    if self.raster_group else "")
                 + f"; lit sum by {self.lit_sum}"
-                + (" (run sums before scatters)" if self.scatter_runs else ""))
+                + (" (run sums before scatters)" if self.scatter_runs else "")
+                + f"; splat chunks of {self.splat_chunk_pixels:,} patch pixels")
 
 
 def resolve_layout(platform: str | None = None) -> Layout:
@@ -81,11 +87,15 @@ def resolve_layout(platform: str | None = None) -> Layout:
     with 4 candidates a step (there as fast as 8 or faster, and quicker to compile) and
     slabs; on a GPU, which is bound by the scan's steps and launches, 8-pixel tiles, 32
     candidates a step, one uniform scan, the Pallas lit-sum kernel and run sums before
-    scatters."""
+    scatters. Splat chunks: 4 M patch pixels on a CPU (the 15,488-particle loop frame as
+    fast as unchunked; 512^2 with 65k particles, one of whose classes took 10.9 GB whole,
+    fits 24 GB); 64 M on a GPU (~3 GB live; not measured there: a bound on memory for 1024^2
+    with 262k particles, 16x the patch pixels of 512^2 with 65k)."""
     platform = jax.default_backend() if platform is None else platform
     if platform == "gpu":
         return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,
-                      raster_group=None, lit_sum="kernel", scatter_runs=True)
+                      raster_group=None, lit_sum="kernel", scatter_runs=True,
+                      splat_chunk_pixels=1 << 26)
     return Layout(platform, raster_tile=16, raster_chunk=4, raster_pair_slots=True,
                   raster_group=16,
                   lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False)

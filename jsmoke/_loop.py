@@ -204,11 +204,12 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
         depth = layer.depth if layer is not None else \
             jnp.full((r.height, r.width), cam.far, jnp.float32)
         cov = splat_sum(cam, r.width, r.height, buckets, pos, rr, ff, depth,
-                        cfg.soft_fade_distance)
+                        cfg.soft_fade_distance, chunk_pixels=lay.splat_chunk_pixels)
         lit = None
         if target is not None and cfg.blend == "additive" and not cfg.has_shadow:
             lit = falloff_sum(cam, lview, target, r.width, r.height, buckets, pos, rr, ff,
-                              depth, cfg.soft_fade_distance, cfg.shadow_mode, cfg.shadow_blend)
+                              depth, cfg.soft_fade_distance, cfg.shadow_mode, cfg.shadow_blend,
+                              chunk_pixels=lay.splat_chunk_pixels)
         frame = FrameData(cam, lview, intensity, layer, smap,
                           SmokeFrame(pos, rr, ff, order, cov, falloff_sum=lit), maps)
         img = render(params, frame, cfg)

@@ -491,7 +491,8 @@ def _direct_lit_sum(params, frame, cfg):
         centre = at_points(sm.pos)
         weight = lambda pt, sl: centre[sl][:, None, None]
     return splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
-                     sm.fade, build_args(frame, cfg)[12], cfg.soft_fade_distance, weight)
+                     sm.fade, build_args(frame, cfg)[12], cfg.soft_fade_distance, weight,
+                     cfg.layout.splat_chunk_pixels)
 
 
 def smoke_layer(params, frame, cfg):

@@ -168,14 +168,16 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
             depth = layer.depth if layer is not None else \
                 jnp.full((r.height, r.width), cv.far, jnp.float32)
             cov = splat_sum_jit(cv, r.width, r.height, cfg.buckets, pos, rad, fade, depth,
-                                cfg.soft_fade_distance)
+                                cfg.soft_fade_distance,
+                                chunk_pixels=cfg.layout.splat_chunk_pixels)
             lit = None
             if target is not None and cfg.blend == "additive" and not cfg.has_shadow \
                     and not cfg.has_opacity:
                 lit = falloff_sum_jit(cv, light_views[f], target, r.width, r.height,
                                       cfg.buckets, pos, rad, fade, depth,
                                       cfg.soft_fade_distance, cfg.shadow_mode,
-                                      cfg.shadow_blend)
+                                      cfg.shadow_blend,
+                                      chunk_pixels=cfg.layout.splat_chunk_pixels)
             sm = SmokeFrame(pos, rad, fade, order, cov, falloff_sum=lit)
         items.append(FrameData(cv, light_views[f], intensity, layer, maps[f], sm, opacity[f]))
     return items

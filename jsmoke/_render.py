@@ -56,7 +56,8 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
                 lit_c = lit_c * falloff(sm.pos, eye, target)
             weight = lambda pt, sl: lit_c[sl][:, None, None]
         lit_sum = splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
-                            sm.fade, frame.mesh.depth, cfg.soft_fade_distance, weight)
+                            sm.fade, frame.mesh.depth, cfg.soft_fade_distance, weight,
+                            cfg.layout.splat_chunk_pixels)
     elif sm.falloff_sum is not None:
         lit_sum = sm.falloff_sum  # lit = 1, F from prepare
     else:

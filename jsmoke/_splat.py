@@ -191,5 +191,6 @@ def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Position
     return total
 
 
-splat_sum_jit = jax.jit(splat_sum, static_argnames=("width", "height", "buckets"))
+splat_sum_jit = jax.jit(splat_sum, static_argnames=("width", "height", "buckets",
+                                                   "chunk_pixels"))
 footprint_px_jit = jax.jit(footprint_px, static_argnames=("height",))

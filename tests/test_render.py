@@ -74,6 +74,27 @@ def test_chunked_splat_equals_the_whole_class(prepared, chunk):
                                np.asarray(sm.coverage_sum), rtol=2e-6, atol=1e-6)
 
 
+def test_layout_splat_chunks_give_the_same_frame():
+    """The layout's splat chunk reaches prepare's coverage sums and the uncached lit sum:
+    tiny chunks (every class summed a few particles at a time) give the same frame."""
+    from dataclasses import replace
+
+    from jsmoke._frame import resolve_layout
+    from jsmoke._render import render_jit
+    scene = jsmoke.load_scene(None, SMALL + ["render.fragment_cache_mb=0"])
+    lay = resolve_layout()
+    frames = {}
+    for chunk in (lay.splat_chunk_pixels, 500):
+        prep = jsmoke.prepare(scene, layout=replace(lay, splat_chunk_pixels=chunk))
+        assert not prep.cfg.cached
+        assert any(b * b * cap > 500 for b, cap in prep.cfg.buckets)
+        frames[chunk] = np.asarray(render_jit(Params.from_scene(scene), prep.frame(0),
+                                              prep.cfg))
+    a, b = frames.values()
+    np.testing.assert_allclose(b, a, rtol=2e-6, atol=2e-6)
+    assert a.max() > 0.5
+
+
 def test_figure_shadow_falls_through_smoke_and_on_wall(prepared):
     scene, prep = prepared
     fr, cfg = prep.frame(0), prep.cfg
