@@ -637,7 +637,7 @@ MUTANTS = (
     M("gl_wboit_no_depth_weight", "8.6", "gl", "jsmoke/gl/shaders/splat.frag",
       "float w = a * depth_weight(g_depth);",
       "float w = a;",
-      k(WBOIT, "parity_sees_the_weight")),
+      k(WBOIT, "parity_accumulation or parity_sees_the_weight")),
 )
 
 # Mutants that no test can kill, because they compute the same numbers on every input the

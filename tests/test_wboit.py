@@ -323,8 +323,9 @@ SMALL_DEFAULT = ["render.width=64", "render.height=64", "smoke.per_slot=16",
                  "light.shadow_map_size=64", "params.density=0.28"]
 PARITY = {
     "box_sphere_pixel": ("over_box_sphere.toml", WBOIT),
+    # (with a lit gain other than 1, so that the gain's uniform is seen)
     "box_sphere_center_falloff": ("over_box_sphere.toml", WBOIT + [
-        "render.shadow_mode=center", 'light.falloff="inverse_square"']),
+        "render.shadow_mode=center", 'light.falloff="inverse_square"', "params.lit_gain=1.4"]),
     # an orbiting light, two frames from two cameras
     "orbit_torus": ("gl_orbit_torus.toml", WBOIT + ["params.density=0.3"]),
     # the default scene (the figure's shadow through the smoke) at 8 x its density
