@@ -184,6 +184,13 @@ def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Position
             keep = idx < start + cap
             idx = jnp.minimum(idx, start + cap - 1)
 
+            # the carry in the chunks' dtype (a float64 weight promotes, as a whole class
+            # does); each chunk rematerialised under reverse mode, so that a gradient
+            # does not keep every chunk's intermediates either
+            part = jax.eval_shape(lambda: class_sum(bound, idx[0], keep[0]))
+            total = total.astype(jnp.promote_types(total.dtype, part.dtype))
+
+            @jax.checkpoint
             def body(acc, xs, bound=bound):
                 return acc + class_sum(bound, *xs), None
             total, _ = jax.lax.scan(body, total, (idx, keep))

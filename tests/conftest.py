@@ -25,10 +25,11 @@ def pytest_configure(config):
     # default level's by float rounding (4e-5 of values up to 2 in the default frame at 96²),
     # inside every bar; comparisons bit for bit are between programs of one level.
     # JSMOKE_TEST_XLA_OPT=default tests at the level users run; a GPU build is left alone.
-    import importlib.util
-    if os.environ.get("JSMOKE_TEST_XLA_OPT", "0") != "default" and \
-            "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "") and \
-            importlib.util.find_spec("jax_cuda12_plugin") is None:
+    import importlib.metadata
+    accelerated = any((d.metadata["Name"] or "").lower().replace("_", "-").startswith(
+        ("jax-cuda", "jax-rocm")) for d in importlib.metadata.distributions())
+    if os.environ.get("JSMOKE_TEST_XLA_OPT", "0") != "default" and not accelerated and \
+            "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    " --xla_backend_optimization_level=0").strip()
     # Strict numerics, as optimistix's tests run: an implicit rank promotion (a [3] vector

@@ -74,6 +74,28 @@ def test_chunked_splat_equals_the_whole_class(prepared, chunk):
                                np.asarray(sm.coverage_sum), rtol=2e-6, atol=1e-6)
 
 
+def test_chunked_splat_takes_the_weights_dtype(prepared, x64):
+    """A float64 weight over a float32 frame promotes the sum, chunked as whole, and a
+    reverse-mode gradient through the chunks is the whole class's."""
+    scene, prep = prepared
+    fr, cfg = prep.frame(0), prep.cfg
+    sm = fr.smoke
+    args = (fr.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius, sm.fade,
+            fr.mesh.depth, cfg.soft_fade_distance)
+
+    def total(g, chunk):
+        weight = lambda pt, sel: jnp.exp(-g * pt.world[..., 1].astype(jnp.float64))
+        return jnp.sum(splat_sum(*args, weight=weight, chunk_pixels=chunk))
+
+    g = jnp.float64(0.7)
+    whole, chunked = total(g, 1 << 22), total(g, 500)
+    assert whole.dtype == chunked.dtype == jnp.float64
+    np.testing.assert_allclose(float(chunked), float(whole), rtol=1e-6)
+    dw, dc = jax.grad(total)(g, 1 << 22), jax.grad(total)(g, 500)
+    assert abs(float(dw)) > 1e-3
+    np.testing.assert_allclose(float(dc), float(dw), rtol=1e-6)
+
+
 def test_layout_splat_chunks_give_the_same_frame():
     """The layout's splat chunk reaches prepare's coverage sums and the uncached lit sum:
     tiny chunks (every class summed a few particles at a time) give the same frame."""
