@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._camera import lead
-from ._shadow import per_fragment, shadow_point
+from ._shadow import splat_weight
 from ._splat import SPLAT_CHUNK_PIXELS, splat_sum
 
 #: Floor of |x - p_L|^2 (scene units^2): no sane scene puts a lit point on the light, but
@@ -130,12 +130,7 @@ def falloff_sum(view, light_view, target, width, height, buckets, pos, radius, f
     ("center"), as the lit term is evaluated in that mode. chunk_pixels: the layout's splat
     chunk (`_splat.splat_sum`)."""
     eye = light_view.eye
-    if per_fragment(mode):
-        weight = lambda pt, sl: falloff(shadow_point(pt.world, pos[sl], mode, beta), eye,
-                                        target)
-    else:
-        f_c = falloff(pos, eye, target)
-        weight = lambda pt, sl: f_c[sl][:, None, None]
+    weight = splat_weight(lambda x: falloff(x, eye, target), pos, mode, beta)
     return splat_sum(view, width, height, buckets, pos, radius, fade, depth, fade_distance,
                      weight, chunk_pixels)
 

@@ -45,6 +45,7 @@ from ._shadow import (
     shadow_taps,
     soft_lit,
     soft_step_and_slope,
+    splat_weight,
     texel_coords,
 )
 from ._splat import accumulate, auto_bound, coverage, footprint_px_jit, patches, splat_sum
@@ -484,12 +485,7 @@ def _direct_lit_sum(params, frame, cfg):
             v = v * falloff(x, light.eye, target)
         return v
 
-    if per_fragment(cfg.shadow_mode):
-        weight = lambda pt, sl: at_points(shadow_point(pt.world, sm.pos[sl], cfg.shadow_mode,
-                                                       cfg.shadow_blend))
-    else:   # one value per particle, at its centre
-        centre = at_points(sm.pos)
-        weight = lambda pt, sl: centre[sl][:, None, None]
+    weight = splat_weight(at_points, sm.pos, cfg.shadow_mode, cfg.shadow_blend)
     return splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
                      sm.fade, build_args(frame, cfg)[12], cfg.soft_fade_distance, weight,
                      cfg.layout.splat_chunk_pixels)

@@ -16,7 +16,7 @@ from ._falloff import falloff, target_of
 from ._frame import FrameData, Prepared, RenderConfig
 from ._params import Params, check_params
 from ._shading import mesh_color
-from ._shadow import per_fragment, shadow_point, shadow_taps, soft_lit
+from ._shadow import shadow_taps, soft_lit, splat_weight
 from ._splat import splat_sum
 from ._types import Image
 
@@ -42,19 +42,13 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
         taps = lambda x: shadow_taps(frame.light_view, frame.shadow_map, x)
         target, eye = target_of(cfg), frame.light_view.eye
         one_sided = cfg.soft_weight == "one_sided"
-        lit_at = lambda x: soft_lit(taps(x), cfg.bias, params.softness, one_sided)
-        if per_fragment(cfg.shadow_mode):   # at w (pixel) or w_beta (blend)
-            at = lambda pt, sl: shadow_point(pt.world, sm.pos[sl], cfg.shadow_mode,
-                                             cfg.shadow_blend)
-            if target is None:
-                weight = lambda pt, sl: lit_at(at(pt, sl))
-            else:
-                weight = lambda pt, sl: lit_at(x := at(pt, sl)) * falloff(x, eye, target)
-        else:  # one lookup per particle, at its centre
-            lit_c = lit_at(sm.pos)
-            if target is not None:
-                lit_c = lit_c * falloff(sm.pos, eye, target)
-            weight = lambda pt, sl: lit_c[sl][:, None, None]
+
+        def lit_at(x):      # lit [x F] at world points x [..., 3]
+            lit = soft_lit(taps(x), cfg.bias, params.softness, one_sided)
+            return lit if target is None else lit * falloff(x, eye, target)
+
+        # at w (pixel), w_beta (blend) or once per particle at its centre
+        weight = splat_weight(lit_at, sm.pos, cfg.shadow_mode, cfg.shadow_blend)
         lit_sum = splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
                             sm.fade, frame.mesh.depth, cfg.soft_fade_distance, weight,
                             cfg.layout.splat_chunk_pixels)

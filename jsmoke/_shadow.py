@@ -104,6 +104,17 @@ def shadow_point(world, centre, mode: str, beta=None):
     return world * (1 - b) + centre[:, None, None, :] * b
 
 
+def splat_weight(at_points, pos, mode: str, beta=None):
+    """A `_splat.splat_sum` weight (pt, sel) -> [n, B, B] that evaluates at_points (world
+    points [..., 3] -> [...]) where the mode looks up the shadow: at each fragment's
+    `shadow_point` in "pixel" and "blend" modes, once per particle at its centre pos [M, 3]
+    in "center" (evaluated here, then read per class)."""
+    if per_fragment(mode):
+        return lambda pt, sel: at_points(shadow_point(pt.world, pos[sel], mode, beta))
+    at_centre = at_points(pos)
+    return lambda pt, sel: at_centre[sel][:, None, None]
+
+
 # Softness is clamped at this floor (scene units) inside the sigmoid. Below it the weight is
 # the hard test to float precision anyway (a depth margin is 0 or at least ~1e-7 of a scene
 # unit in float32), but d/d softness carries 1/softness^2, which overflows float32 below
