@@ -3,8 +3,8 @@
 #   OUT=gpu-out bash benchmarks/gpu.sh [SIZES...]     (default sizes 256:16 512:64)
 # It prints the device, checks the rasteriser's GL rules there (JAX against hand-computed
 # coverage, and against the GPU's own OpenGL driver, which may round or break ties its own
-# way), then runs the frame-loop benchmark (benchmarks/loop.py; loop.json), again with opacity
-# shadow maps, and with RUNGS=1 the rung sweep of `jsmoke bench` (rungs/).
+# way), then runs the frame-loop benchmark (benchmarks/loop.py; loop.json), with RUNGS=1 the rung
+# sweep of `jsmoke bench` (rungs/), and last the loop again with opacity shadow maps.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-gpu-out}
@@ -16,11 +16,11 @@ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader || true
 python3 -m pytest -q -p no:cacheprovider tests/test_raster.py \
     -k "edge_rule or snap or perpendicular or brute_force or gl_bit" 2>&1 | tail -15 | tee "$OUT/raster.log"
 python3 benchmarks/loop.py --sizes "${sizes[@]}" --frames 24 --out "$OUT" 2>&1 | tee "$OUT/loop.log"
-# the loop with the smoke's own shadow (opacity maps, drawn every frame) at the middle size
-python3 benchmarks/loop.py --sizes 512:64 --frames 24 --set smoke.shadows=opacity \
-    --out "$OUT/opacity" 2>&1 | tee "$OUT/loop_opacity.log"
 # the rungs of the model ladder (`jsmoke bench --knobs rung`), when RUNGS=1
 if [ "${RUNGS:-0}" = 1 ]; then
     python3 -m jsmoke bench --knobs rung --no-solvers --repeats 5 --out "$OUT/rungs" 2>&1 \
         | tee "$OUT/rungs.log"
 fi
+# the loop with the smoke's own shadow (opacity maps, drawn every frame) at the middle size
+python3 benchmarks/loop.py --sizes 512:64 --frames 24 --set smoke.shadows=opacity \
+    --out "$OUT/opacity" 2>&1 | tee "$OUT/loop_opacity.log"
