@@ -352,6 +352,20 @@ MUTANTS = (
     M("gl_kernel_not_clamped", "4", "gl", "jsmoke/gl/shaders/splat.frag",
       "float k = max(1.0 - q2, 0.0);", "float k = 1.0 - q2;",
       k(GL, "parity_smoke_layer")),
+    M("stored_jit_lapack_unbound", "4", "jax", "jsmoke/_stored_jit.py",
+      "        linalg.initialize_lapack()", "        pass",
+      k("tests/test_stored_jit.py", "read_back_in_a_new_process")),
+    M("stored_jit_equinox_sentinel_by_value", "4", "jax", "jsmoke/_stored_jit.py",
+      'return "equinox.MISSING" if obj is _missing() and obj is not None else None',
+      "return None", k("tests/test_stored_jit.py", "equinox")),
+    M("stored_jit_key_without_settings", "4", "jax", "jsmoke/_stored_jit.py",
+      "text = repr((_settings(), name, statics, str(treedef), avals))",
+      "text = repr((name, statics, str(treedef), avals))",
+      k("tests/test_stored_jit.py", "x64")),
+    M("stored_jit_key_without_statics", "4", "jax", "jsmoke/_stored_jit.py",
+      "text = repr((_settings(), name, statics, str(treedef), avals))",
+      "text = repr((_settings(), name, str(treedef), avals))",
+      k("tests/test_stored_jit.py", "new_file")),
     M("splat_chunk_counts_its_padding", "4", "jax", "jsmoke/_splat.py",
       "keep = idx < start + cap", "keep = idx < start + cap + 1",
       k("tests/test_render.py", "chunk")),
@@ -754,6 +768,8 @@ def make_env(copy: Path, cache_dir: str | None) -> dict:
                                          env.get("PYTHONPATH", "").split(os.pathsep) if p])
     env["PYTHONDONTWRITEBYTECODE"] = "1"   # no .pyc of a mutant can outlive it
     env["JSMOKE_MUTATE_COPY"] = str(copy)
+    # each mutant is new source, so a stored executable would never be read again
+    env["JSMOKE_STORED_EXECUTABLES"] = "off"
     if cache_dir is not None:
         env["JSMOKE_CACHE_DIR"] = cache_dir
     return env

@@ -2,7 +2,8 @@
 
 `jax.jit` keeps its own cache, but does not say whether a call compiled or how long that
 took; a fit reports its compile time apart from its solve time, so it compiles explicitly
-(`lower(...).compile()`) and keeps the executables here.
+(`lower(...).compile()`) and keeps the executables here, and on disk through `_stored_jit`
+(the seconds reported are then those of reading it back).
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import functools
 import time
 
 import jax
+
+from . import _stored_jit
 
 COMPILED: dict = {}
 COMPILED_MAX = 32   # executables kept (each holds a compiled scene); oldest dropped first
@@ -31,7 +34,11 @@ def compiled(kind: str, fun, args, static: dict):
     t0 = time.perf_counter()
     run = functools.partial(fun, **static)
     run.__name__ = kind   # the program's name in JAX's logs and cache: jit_solve, ...
-    exe = jax.jit(run).lower(*args).compile()
+    leaves, treedef = jax.tree.flatten(args)
+    # kept on disk too (`_stored_jit`): a second run loads it instead of tracing and lowering
+    exe, _ = _stored_jit.load_or_compile(
+        f"{fun.__module__}.{fun.__qualname__}", lambda: jax.jit(run).lower(*args),
+        repr(tuple(sorted(static.items()))), leaves, treedef)
     while len(COMPILED) >= COMPILED_MAX:
         COMPILED.pop(next(iter(COMPILED)))
     COMPILED[key] = exe

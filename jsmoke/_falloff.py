@@ -27,6 +27,7 @@ import numpy as np
 from ._camera import lead
 from ._shadow import splat_weight
 from ._splat import SPLAT_CHUNK_PIXELS, splat_sum
+from ._stored_jit import stored_jit
 
 #: Floor of |x - p_L|^2 (scene units^2): no sane scene puts a lit point on the light, but
 #: a point there gets a large finite F, never inf or NaN.
@@ -135,5 +136,5 @@ def falloff_sum(view, light_view, target, width, height, buckets, pos, radius, f
                      weight, chunk_pixels)
 
 
-falloff_sum_jit = jax.jit(falloff_sum, static_argnames=("width", "height", "buckets", "mode",
-                                                       "beta", "chunk_pixels"))
+falloff_sum_jit = stored_jit(falloff_sum, static_argnames=("width", "height", "buckets",
+                                                          "mode", "beta", "chunk_pixels"))

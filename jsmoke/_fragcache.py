@@ -28,7 +28,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _litsum_gpu
 from ._falloff import falloff
 from ._shadow import (
     SOFTNESS_FLOOR,
@@ -39,6 +38,7 @@ from ._shadow import (
     soft_step_and_slope,
 )
 from ._splat import coverage, patches
+from ._stored_jit import stored_jit
 
 
 class FragmentCache(NamedTuple):
@@ -209,8 +209,9 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
 
 
 _STATIC = ("width", "height", "buckets", "mode")
-count_jit = jax.jit(count, static_argnames=_STATIC)
-build_jit = jax.jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"))
+count_jit = stored_jit(count, static_argnames=_STATIC)
+build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided",
+                                                        "beta"))
 
 
 def _fragment_values(cache: FragmentCache, softness):
@@ -260,13 +261,17 @@ def _scatter(val, index, width, height, layout):
 def _kernel_applies(cache: FragmentCache, layout) -> bool:
     # pixel mode in float32 where the layout says so: one Pallas kernel (see _litsum_gpu);
     # center mode's gather of the particle's lit and float64 (the gradient tests) keep the
-    # XLA path
-    return (cache.taps is None and layout.lit_sum == "kernel"
-            and cache.weight.ndim == 2 and cache.weight.dtype == jnp.float32
+    # XLA path. The kernel's module is imported only where it runs: importing Pallas costs a
+    # CPU run's start-up 0.15 s.
+    if cache.taps is not None or layout.lit_sum != "kernel":
+        return False
+    from . import _litsum_gpu
+    return (cache.weight.ndim == 2 and cache.weight.dtype == jnp.float32
             and cache.index.shape[0] % _litsum_gpu.BLOCK == 0)
 
 
 def _kernel_sums(cache, softness, width, height, deriv):
+    from . import _litsum_gpu
     out = _litsum_gpu.lit_sums(softness, SOFTNESS_FLOOR, cache.weight, cache.margin,
                                cache.index, width * height, deriv=deriv)
     return tuple(o.reshape(height, width) for o in out)

@@ -19,6 +19,7 @@ from ._camera import View
 from ._raster import tile_budget
 from ._shading import MeshLayer
 from ._splat import SPLAT_CHUNK_PIXELS
+from ._stored_jit import stored_jit
 
 if TYPE_CHECKING:
     from ._mesh import SceneMesh
@@ -222,7 +223,7 @@ class Prepared:
         return _item(self.frames, k)
 
 
-@jax.jit
+@stored_jit
 def _item(frames, k):
     # one program for all the arrays of a frame: indexed one by one, each shape and dtype
     # would compile a program of its own (a few dozen, ~1 s on a 2-core CPU)

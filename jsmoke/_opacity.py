@@ -49,6 +49,7 @@ from ._shadow import (
     texel_coords,
 )
 from ._splat import accumulate, auto_bound, coverage, footprint_px_jit, patches, splat_sum
+from ._stored_jit import stored_jit
 
 
 class OpacityMaps(NamedTuple):
@@ -92,7 +93,7 @@ def layers(light, size: int, count: int, buckets: tuple, pos, radius, fade, d0, 
     return jnp.transpose(total[::-1], (2, 0, 1))
 
 
-layers_jit = jax.jit(layers, static_argnames=("size", "count", "buckets"))
+layers_jit = stored_jit(layers, static_argnames=("size", "count", "buckets"))
 
 
 def extents(light, size: int, buckets: tuple, pos, radius, fade):
@@ -118,7 +119,7 @@ def extents(light, size: int, buckets: tuple, pos, radius, fade):
     return flip(front), flip(back)
 
 
-extents_jit = jax.jit(extents, static_argnames=("size", "buckets"))
+extents_jit = stored_jit(extents, static_argnames=("size", "buckets"))
 
 
 def depths_in_step(light, size: int, count: int, deep: bool, buckets: tuple, pos, radius,
@@ -207,7 +208,7 @@ def _mesh_opacity(frags, triangles, light, maps):
     return jnp.where(hit, opacity_at(light, maps, x), 0.0)
 
 
-_mesh_opacity_jit = jax.jit(_mesh_opacity)
+_mesh_opacity_jit = stored_jit(_mesh_opacity)
 
 
 def mesh_opacity(layer, frags, triangles, light, maps):
@@ -303,7 +304,7 @@ def build(view, light, shadow_map, maps, bias, width, height, buckets, pos, radi
     return out
 
 
-build_jit = jax.jit(build, static_argnames=("width", "height", "buckets", "mode", "blend",
+build_jit = stored_jit(build, static_argnames=("width", "height", "buckets", "mode", "blend",
                                             "capacity", "one_sided", "beta"))
 
 
@@ -368,7 +369,7 @@ def _live(view, width, height, buckets, pos, radius, fade, depth, fade_distance)
     return n
 
 
-_live_jit = jax.jit(_live, static_argnames=("width", "height", "buckets"))
+_live_jit = stored_jit(_live, static_argnames=("width", "height", "buckets"))
 
 
 # --- what a solver step evaluates --------------------------------------------------------------

@@ -45,6 +45,7 @@ from ._shadow import (
     soft_step_and_slope,
 )
 from ._splat import coverage, patches
+from ._stored_jit import stored_jit
 
 
 class OverCache(NamedTuple):
@@ -229,8 +230,8 @@ def build_slabs(*args, capacity, slab=None, target=None, one_sided=False,
     return cache if slab is None else to_slabs(cache, width * height, *slab)
 
 
-build_jit = jax.jit(build_slabs, static_argnums=(4, 5, 6, 13),
-                    static_argnames=("capacity", "slab", "one_sided", "blend", "beta"))
+build_jit = stored_jit(build_slabs, static_argnums=(4, 5, 6, 13),
+                       static_argnames=("capacity", "slab", "one_sided", "blend", "beta"))
 
 
 def bytes_per_fragment(mode: str, falloff: bool = False) -> int:

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 
 from ._scene import SmokeSettings
 from ._setup import life_steps, particle_slots, phases
+from ._stored_jit import stored_jit
 from ._types import Noise, PerParticle, Positions, Velocities
 
 UP = (0.0, 1.0, 0.0)
@@ -114,4 +115,5 @@ def simulate(c: ParticleConsts, noise, warmup: int, steps_per_frame: int,
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state, states)
 
 
-simulate_jit = jax.jit(simulate, static_argnames=("warmup", "steps_per_frame", "frames"))
+simulate_jit = stored_jit(simulate, static_argnames=("warmup", "steps_per_frame",
+                                                    "frames"))

@@ -55,6 +55,7 @@ import numpy as np
 from jax import lax
 
 from ._camera import View, pixel_rays, texel_rays, to_view_space
+from ._stored_jit import stored_jit
 from ._types import Barycentric, DepthImage, FaceIndex, ShadowMap, Triangles
 
 #: GL's sub-pixel precision: window coordinates are snapped to 1/SUBPIXEL of a pixel (Mesa's
@@ -147,7 +148,7 @@ def _tile_ranges(view: View, tri, width: int, height: int, bottom_up: bool, tile
     return j0 // tile, j1 // tile, i0 // tile, i1 // tile, live
 
 
-@functools.partial(jax.jit, static_argnames=("width", "height", "bottom_up", "tile"))
+@stored_jit(static_argnames=("width", "height", "bottom_up", "tile"))
 def _tile_counts(view, tri, width, height, bottom_up, tile):
     """(NT,) int32: the number of (near-clipped) triangle boxes meeting each tile."""
     ntx, nty = _tile_grid(width, height, tile)
@@ -552,7 +553,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     return Fragments(untile(face), untile(bary.astype(dt)), untile(depth.astype(dt)))
 
 
-rasterize_jit = jax.jit(
+rasterize_jit = stored_jit(
     rasterize, static_argnames=("width", "height", "max_per_tile", "bottom_up", "tile", "chunk"))
 
 
@@ -565,4 +566,5 @@ def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_til
                      bottom_up=True, tile=tile, chunk=chunk).depth
 
 
-shadow_map_jit = jax.jit(shadow_map, static_argnames=("size", "max_per_tile", "tile", "chunk"))
+shadow_map_jit = stored_jit(shadow_map, static_argnames=("size", "max_per_tile", "tile",
+                                                        "chunk"))

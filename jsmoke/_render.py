@@ -18,6 +18,7 @@ from ._params import Params, check_params
 from ._shading import mesh_color
 from ._shadow import shadow_taps, soft_lit, splat_weight
 from ._splat import splat_sum
+from ._stored_jit import stored_jit
 from ._types import Image
 
 
@@ -79,8 +80,8 @@ def render(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
     return img
 
 
-render_jit = jax.jit(render, static_argnames=("cfg",))
-smoke_layer_jit = jax.jit(smoke_layer, static_argnames=("cfg",))
+render_jit = stored_jit(render, static_argnames=("cfg",))
+smoke_layer_jit = stored_jit(smoke_layer, static_argnames=("cfg",))
 
 
 def render_stack(params: Params, frames: FrameData, cfg: RenderConfig):
@@ -88,7 +89,7 @@ def render_stack(params: Params, frames: FrameData, cfg: RenderConfig):
     return jax.lax.map(lambda fr: render(params, fr, cfg), frames)
 
 
-render_stack_jit = jax.jit(render_stack, static_argnames=("cfg",))
+render_stack_jit = stored_jit(render_stack, static_argnames=("cfg",))
 
 
 def render_params(prepared: Prepared, params: dict) -> np.ndarray:

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._camera import View, focal_px, lead, to_view_space
+from ._stored_jit import stored_jit
 from ._types import DepthImage, PerParticle, Positions
 
 
@@ -198,6 +199,6 @@ def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Position
     return total
 
 
-splat_sum_jit = jax.jit(splat_sum, static_argnames=("width", "height", "buckets",
-                                                   "chunk_pixels"))
-footprint_px_jit = jax.jit(footprint_px, static_argnames=("height",))
+splat_sum_jit = stored_jit(splat_sum, static_argnames=("width", "height", "buckets",
+                                                      "chunk_pixels"))
+footprint_px_jit = stored_jit(footprint_px, static_argnames=("height",))

@@ -32,6 +32,7 @@ from . import _opacity, _over
 from ._camera import lead
 from ._falloff import target_of
 from ._oit_weight import depth_weight, particle_depth_weight  # noqa: F401 (this rung's API)
+from ._stored_jit import stored_jit
 
 #: The composite's floor on the weight sum A. It only keeps 0 / 0 finite (no fragment: accum
 #: = A = 0, and 1 - R = 0 multiplies it): a pixel with 0 < A < EPSILON has every a_f below
@@ -110,7 +111,7 @@ def accumulation(params, frame, cfg):
     return jnp.concatenate([accum, a[..., None]], -1)
 
 
-accumulation_jit = jax.jit(accumulation, static_argnames=("cfg",))
+accumulation_jit = stored_jit(accumulation, static_argnames=("cfg",))
 
 
 def revealage(params, frame):

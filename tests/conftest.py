@@ -61,6 +61,8 @@ def _release_compiled_programs():
     later compile fails inside XLA (a segfault or an abort), far from its cause."""
     yield
     jax.clear_caches()
+    from jsmoke import _stored_jit
+    _stored_jit.clear()
 
 
 @pytest.fixture

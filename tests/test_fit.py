@@ -368,11 +368,13 @@ def test_chunked_solve_equals_the_solve_with_a_progress_callback(softness_case, 
     assert seen == emitted
 
 
-def test_the_solve_is_kept_by_the_persistent_cache(smoke_only_case, caplog):
+def test_the_solve_is_kept_by_the_persistent_cache(smoke_only_case, caplog, monkeypatch):
     """JAX writes no program with a host callback to its persistent cache; the solve has
     none: compiled again after the executables in memory are dropped, it is read from the
-    cache."""
+    cache. (Without the stored level, which would read the whole executable back and
+    compile nothing; tests/test_stored_jit.py has it.)"""
     import logging
+    monkeypatch.setenv("JSMOKE_STORED_EXECUTABLES", "off")
 
     from jsmoke import _cache, _executables
     if _cache.enable() is None:     # only where the user turned it off: CI runs with it on

@@ -178,6 +178,8 @@ def test_no_cone_is_todays_frame_bit_for_bit(monkeypatch, name, sets):
     now = np.asarray(render_jit(p, prep.frame(0), prep.cfg))
     for mod in (_loop, _opacity, _over, _prepare, _render, _wboit):
         monkeypatch.setattr(mod, "target_of", _today_target_of)
+    # a patched function is not in a stored program's key: compile afresh
+    monkeypatch.setenv("JSMOKE_STORED_EXECUTABLES", "off")
     jax.clear_caches()     # render_jit keys on cfg alone: trace it again with the old path
     try:
         old = jsmoke.prepare(scene)

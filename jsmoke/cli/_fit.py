@@ -388,6 +388,9 @@ def cmd_fit(args) -> int:
         rep.update(scene=str(scene.path), frames=frames, views=views,
                    size=[r.width, r.height], targets=source, mask=args.mask,
                    noise_floor=floor or None)
+        from .._stored_jit import stats as stored
+        # this process's compiled programs: read back from disk, or compiled (and written)
+        rep["stored_executables"] = dict(stored)
         write_report(report_path, rep)
         print(f"wrote {report_path}")
     if out_dir is not None:

@@ -63,6 +63,10 @@ def cmd_render(args) -> int:
             imgs, stats = render_frames(scene, params, frames, args.backend, progress=tqdm)
         if args.verbose and "layout" in stats:
             print(stats["layout"])
+        if args.verbose and args.backend == "jax":
+            from .._stored_jit import stats as stored
+            print(f"stored executables: {stored['loaded']} read back, {stored['compiled']} "
+                  f"compiled ({stored['stored']} written)")
         write_frames(out, imgs, fps=fps, color=scene.color())
         if args.raw:
             write_raw(args.raw, imgs[0] if frames == 1 else imgs)

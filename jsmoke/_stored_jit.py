@@ -1,0 +1,295 @@
+"""Compiled programs kept on disk whole, so that a second run neither traces nor lowers them.
+
+JAX's persistent compilation cache (`_cache`) saves XLA's compile, but a warm `jsmoke
+render` still traced each of its programs to a jaxpr and lowered it to StableHLO only to
+find the compiled code in that cache: two thirds of a warm `prepare` (about 2 s of 3 on a
+2-core CPU). `stored_jit` is `jax.jit` with one more level: the first call for a set of
+input shapes and static values reads the serialized executable back from
+`<compilation cache>/jsmoke-executables/<environment>/`, or compiles as `jax.jit` would and
+writes it there; later calls in the process reuse it. It is on where the compilation cache
+is (`JSMOKE_CACHE_DIR`, `jsmoke --cache-dir`) and the backend is the CPU;
+`JSMOKE_STORED_EXECUTABLES=off` turns this level alone off. (On a GPU the Pallas kernel's
+custom call has not been tried read back, so there only the compilation cache serves.)
+
+What a stored program depends on is all in its folder's name and its file's (SHA-256):
+- the folder: the source of every jsmoke module (any change to the code makes new keys;
+  a function patched at run time is not seen, so a test that patches one turns this level
+  off), jax and jaxlib versions, the backend and its devices, `XLA_FLAGS`; the newest
+  KEEP_VERSIONS folders are kept, older ones deleted;
+- the file: the function (module and name), the static arguments' `repr` (a static whose
+  repr names an address, `<... at 0x...>`, is not stable across runs: such a call is
+  compiled as plain `jax.jit` would, not stored), the dynamic arguments' tree, shapes,
+  dtypes and weak types, and the JAX settings that change how a program traces (x64, rank
+  and dtype promotion, matmul precision, PRNG).
+Calls with tracers among their arguments (under an outer jit, grad or vmap) and arrays laid
+over several devices are `jax.jit`'s. A file that cannot be read back is deleted and the
+program compiled again.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import inspect
+import io
+import os
+import pickle
+import shutil
+import tempfile
+import weakref
+from pathlib import Path
+
+import jax
+from jax.experimental import serialize_executable
+
+from . import _cache
+
+ENV = "JSMOKE_STORED_EXECUTABLES"
+SUBDIR = "jsmoke-executables"
+# the JAX settings that change what a function traces to
+_CONFIG = ("jax_enable_x64", "jax_numpy_rank_promotion", "jax_numpy_dtype_promotion",
+           "jax_default_matmul_precision", "jax_default_prng_impl")
+
+KEEP_VERSIONS = 3  # environment folders kept (module docstring)
+MEMORY_MAX = 32   # executables a function keeps in the process (each may hold a scene)
+stats = {"loaded": 0, "stored": 0, "compiled": 0}
+
+
+def folder() -> Path | None:
+    """Where this environment's executables are kept, or None when this level is off."""
+    if os.environ.get(ENV, "").strip().lower() in ("0", "off", "none", "false"):
+        return None
+    if jax.default_backend() != "cpu" or not _lapack_ready():
+        return None
+    base = _cache.enable()
+    return None if base is None else _environment_folder(base / SUBDIR)
+
+
+@functools.lru_cache(maxsize=8)
+def _environment_folder(root: Path) -> Path:
+    # one folder per environment (code, versions, flags): a new version of the code makes new
+    # keys, and the executables of old ones are never read again; the newest KEEP_VERSIONS
+    # folders are kept (two versions in use by turns still find theirs), older ones deleted
+    digest = hashlib.sha256(repr(_environment()).encode()).hexdigest()[:16]
+    here = root / digest
+    try:
+        here.mkdir(parents=True, exist_ok=True)
+        os.utime(here)
+        others = sorted((p for p in root.iterdir() if p.is_dir() and p != here),
+                        key=lambda p: p.stat().st_mtime, reverse=True)
+        for old in others[KEEP_VERSIONS - 1:]:
+            shutil.rmtree(old, ignore_errors=True)
+    except OSError:
+        pass
+    return here
+
+
+@functools.lru_cache(maxsize=1)
+def _lapack_ready() -> bool:
+    # An XLA:CPU program that solves a linear system calls LAPACK through handlers that JAX
+    # binds to SciPy's LAPACK when it first lowers such a program. A program read back
+    # unlowered finds them unbound and crashes (a segfault in the fit's solve), so they are
+    # bound here first, as jax.export does when it reads a program back; without that hook
+    # nothing is stored.
+    try:
+        from jax._src.lax import linalg
+        linalg.initialize_lapack()
+    except Exception:
+        return False
+    return True
+
+
+@functools.lru_cache(maxsize=1)
+def _source_digest() -> str:
+    h = hashlib.sha256()
+    root = Path(__file__).parent
+    for p in sorted(root.rglob("*")):
+        if p.suffix in (".py", ".glsl", ".vert", ".frag", ".geom") and p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _environment() -> tuple:
+    # what stays fixed in a process: the folder's name
+    import jaxlib
+    devices = tuple(d.device_kind for d in jax.devices())
+    return (jax.__version__, jaxlib.__version__, jax.default_backend(), devices,
+            os.environ.get("XLA_FLAGS", ""), _source_digest())
+
+
+def _settings() -> tuple:
+    # what a process may change between calls (the gradient tests turn x64 on and off)
+    return tuple(str(getattr(jax.config, k, None)) for k in _CONFIG)
+
+
+def _aval(x) -> tuple:
+    a = jax.typeof(x) if hasattr(jax, "typeof") else jax.core.get_aval(x)
+    return (tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False)))
+
+
+def file_key(name: str, statics: str, treedef, avals: tuple) -> str | None:
+    """The file name of one program, or None when its statics are not stable across runs."""
+    if " at 0x" in statics:
+        return None
+    text = repr((_settings(), name, statics, str(treedef), avals))   # the folder: the rest
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _missing():
+    # equinox marks an absent field with one sentinel object, which its unflatten compares by
+    # identity: a tree definition pickled by value would bring back a copy that is not it
+    # (the fit's solver state is an equinox module), so the sentinel travels by name
+    try:
+        from equinox._module._flatten import MISSING
+    except ImportError:
+        return None
+    return MISSING
+
+
+class _Pickler(pickle.Pickler):
+    def persistent_id(self, obj):
+        return "equinox.MISSING" if obj is _missing() and obj is not None else None
+
+
+class _Unpickler(pickle.Unpickler):
+    def persistent_load(self, pid):
+        if pid == "equinox.MISSING" and _missing() is not None:
+            return _missing()
+        raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
+
+
+def load(path: Path):
+    """A stored executable, or None (a missing or unreadable file; the latter is removed)."""
+    try:
+        blob = path.read_bytes()
+    except OSError:
+        return None
+    try:
+        payload, in_tree, out_tree = _Unpickler(io.BytesIO(blob)).load()
+        exe = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+    except Exception:   # a half-written or foreign file: compile again
+        path.unlink(missing_ok=True)
+        return None
+    stats["loaded"] += 1
+    return exe
+
+
+def store(path: Path, compiled) -> None:
+    """Write one executable atomically; a program that cannot be serialized is not kept."""
+    try:
+        payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+        buf = io.BytesIO()
+        _Pickler(buf).dump((payload, in_tree, out_tree))
+        blob = buf.getvalue()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        os.replace(tmp, path)
+    except Exception:
+        return
+    stats["stored"] += 1
+
+
+def _spread(leaves) -> bool:
+    # arrays laid over several devices: their shardings are part of the program, and are
+    # not in the key, so such calls are not stored
+    return any(isinstance(x, jax.Array) and len(x.sharding.device_set) > 1 for x in leaves)
+
+
+def load_or_compile(name: str, lower, statics: str, leaves, treedef):
+    """The executable of one call with these dynamic argument leaves: from disk if stored,
+    else `lower().compile()` and stored. Returns (executable, compiled now: bool)."""
+    base = folder()
+    key = None
+    if base is not None and not _spread(leaves):
+        key = file_key(name, statics, treedef, tuple(_aval(x) for x in leaves))
+    path = None if key is None else base / f"{key}.bin"
+    if path is not None:
+        exe = load(path)
+        if exe is not None:
+            return exe, False
+    exe = lower().compile()
+    stats["compiled"] += 1
+    if path is not None:
+        store(path, exe)
+    return exe, True
+
+
+_INSTANCES: weakref.WeakSet = weakref.WeakSet()
+
+
+def clear() -> None:
+    """Forget the executables held in this process (as `jax.clear_caches` does for jit's);
+    the files stay."""
+    for f in list(_INSTANCES):
+        f._mem.clear()
+
+
+class StoredJit:
+    """`jax.jit(fun, static_argnames=..., static_argnums=...)` whose programs are kept on
+    disk (module docstring). Calls take the same arguments as the jitted function."""
+
+    def __init__(self, fun, static_argnames=(), static_argnums=()):
+        if isinstance(static_argnames, str):
+            static_argnames = (static_argnames,)
+        if isinstance(static_argnums, int):
+            static_argnums = (static_argnums,)
+        # None, not (), where unset: jax.jit then infers each from the other by the signature
+        self.jitted = jax.jit(fun, static_argnames=static_argnames or None,
+                              static_argnums=static_argnums or None)
+        params = list(inspect.signature(fun).parameters.values())
+        # the parameters a call may pass by position (up to any *args), as jax.jit maps
+        # static names to positions and back
+        positional = []
+        for p in params:
+            if p.kind not in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD):
+                break
+            positional.append(p.name)
+        self._static_pos = frozenset(static_argnums) | {
+            positional.index(n) for n in static_argnames if n in positional}
+        self._static_names = frozenset(static_argnames) | {
+            positional[i] for i in static_argnums if i < len(positional)}
+        self._defaults = {p.name: p.default for p in params if p.name in self._static_names
+                          and p.default is not inspect.Parameter.empty}
+        self._names = positional
+        self._name = f"{fun.__module__}.{fun.__qualname__}"
+        self._mem: dict = {}
+        functools.update_wrapper(self, fun)
+        _INSTANCES.add(self)
+
+    def lower(self, *args, **kwargs):
+        return self.jitted.lower(*args, **kwargs)
+
+    def __call__(self, *args, **kwargs):
+        if jax.config.jax_disable_jit or folder() is None:
+            return self.jitted(*args, **kwargs)
+        dyn_args = tuple(a for i, a in enumerate(args) if i not in self._static_pos)
+        dyn_kw = {k: v for k, v in kwargs.items() if k not in self._static_names}
+        leaves, treedef = jax.tree.flatten((dyn_args, dyn_kw))
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return self.jitted(*args, **kwargs)
+        statics = dict(self._defaults)
+        statics.update({self._names[i] if i < len(self._names) else str(i): a
+                        for i, a in enumerate(args) if i in self._static_pos})
+        statics.update({k: v for k, v in kwargs.items() if k in self._static_names})
+        statics = tuple(sorted(statics.items()))
+        avals = tuple(_aval(x) for x in leaves)
+        mem_key = (treedef, avals, statics)
+        exe = self._mem.get(mem_key)
+        if exe is None:
+            exe, _ = load_or_compile(self._name, lambda: self.jitted.lower(*args, **kwargs),
+                                     repr(statics), leaves, treedef)
+            while len(self._mem) >= MEMORY_MAX:
+                self._mem.pop(next(iter(self._mem)))
+            self._mem[mem_key] = exe
+        return exe(*dyn_args, **dyn_kw)
+
+
+def stored_jit(fun=None, *, static_argnames=(), static_argnums=()):
+    """Decorator or call, as `jax.jit`: `stored_jit(f, static_argnames=("cfg",))`."""
+    if fun is None:
+        return functools.partial(stored_jit, static_argnames=static_argnames,
+                                 static_argnums=static_argnums)
+    return StoredJit(fun, static_argnames=static_argnames, static_argnums=static_argnums)

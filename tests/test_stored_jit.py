@@ -1,0 +1,197 @@
+"""Compiled programs kept on disk whole (`jsmoke._stored_jit`): what a second run reads back
+is the program the first compiled, each thing that changes a program changes its key, and
+a file that cannot be read back costs a compile, never a wrong result or a crash."""
+
+import os
+import subprocess
+import sys
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jsmoke import _stored_jit
+from jsmoke._stored_jit import StoredJit, stored_jit
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch):
+    """The stored level pointed at a folder of the test's own, its counts from zero."""
+    monkeypatch.delenv(_stored_jit.ENV, raising=False)
+    monkeypatch.setattr(_stored_jit, "folder", lambda: tmp_path)
+    monkeypatch.setattr(_stored_jit, "stats", {"loaded": 0, "stored": 0, "compiled": 0})
+    return tmp_path
+
+
+def _affine(x, y, n, k=2):
+    return x * n + sum(jax.tree.leaves(y)) * k, jnp.sum(x)
+
+
+def _fresh():
+    # a new process's view of the same function: nothing held in memory
+    return StoredJit(_affine, static_argnames=("n", "k"))
+
+
+def test_a_second_process_reads_back_what_the_first_compiled(store):
+    x = np.arange(4, dtype=np.float32)
+    first = _fresh()(x, 1.5, n=3)
+    assert _stored_jit.stats == {"loaded": 0, "stored": 1, "compiled": 1}
+    assert len(list(store.glob("*.bin"))) == 1
+    again = _fresh()(x, 1.5, n=3)
+    assert _stored_jit.stats["loaded"] == 1 and _stored_jit.stats["compiled"] == 1
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(first[0]), x * 3 + 3.0)
+
+
+@pytest.mark.parametrize("call", [
+    lambda f, x: f(x, 1.5, n=4),                       # another static value
+    lambda f, x: f(x, 1.5, n=3, k=1),                  # a static left at its default before
+    lambda f, x: f(x[:3], 1.5, n=3),                   # another shape
+    lambda f, x: f(x.astype(np.int32), 1.5, n=3),      # another dtype
+    lambda f, x: f(x, np.float32(1.5), n=3),           # the same value, not weakly typed
+    lambda f, x: f(x, (1.5, 2.5), n=3),                # another tree
+])
+def test_each_change_of_the_program_is_a_new_file(store, call):
+    x = np.arange(4, dtype=np.float32)
+    _fresh()(x, 1.5, n=3)
+    out = call(_fresh(), x)
+    assert _stored_jit.stats["compiled"] == 2 and _stored_jit.stats["loaded"] == 0
+    assert len(list(store.glob("*.bin"))) == 2
+    assert np.all(np.isfinite(np.asarray(jax.tree.leaves(out)[0])))
+
+
+def test_x64_is_in_the_key(store, x64):
+    # the same int32 input traces to another program with x64 on: the half is float64
+    half = lambda: StoredJit(lambda x: x * 0.5)
+    x = np.arange(4, dtype=np.int32)
+    wide = half()(x)
+    jax.config.update("jax_enable_x64", False)
+    narrow = half()(x)
+    assert wide.dtype == jnp.float64 and narrow.dtype == jnp.float32
+    assert _stored_jit.stats["compiled"] == 2 and _stored_jit.stats["loaded"] == 0
+
+
+def test_unstable_statics_and_tracers_are_plain_jit(store):
+    class Opaque:          # hashable, but its repr is an address: not stable across runs
+        pass
+
+    f = StoredJit(lambda x, tag: x + 1.0, static_argnames=("tag",))
+    np.testing.assert_array_equal(np.asarray(f(np.ones(2, np.float32), tag=Opaque())), 2.0)
+    assert _stored_jit.stats["stored"] == 0 and not list(store.glob("*.bin"))
+    # under grad and an outer jit the arguments are tracers: jax.jit's own path
+    g = _fresh()
+    d = jax.grad(lambda x: g(x, 1.0, n=2)[1] * 3.0)(jnp.ones(3))
+    np.testing.assert_array_equal(np.asarray(d), 3.0)
+    assert float(jax.jit(lambda x: g(x, 1.0, n=2)[1])(jnp.ones(3))) == 3.0
+    assert _stored_jit.stats["stored"] == 0
+
+
+def test_an_unreadable_file_is_compiled_again(store):
+    x = np.arange(4, dtype=np.float32)
+    want = np.asarray(_fresh()(x, 1.5, n=3)[0])
+    (path,) = store.glob("*.bin")
+    path.write_bytes(b"not an executable")
+    got = np.asarray(_fresh()(x, 1.5, n=3)[0])
+    np.testing.assert_array_equal(got, want)
+    assert _stored_jit.stats["compiled"] == 2 and _stored_jit.stats["loaded"] == 0
+    assert path.read_bytes() != b"not an executable"     # written again, whole
+
+
+class _State(eqx.Module):
+    value: jax.Array
+    note: jax.Array | None = None
+
+
+def test_equinox_modules_travel_in_the_trees(store):
+    """equinox compares an absent field's sentinel by identity: a tree definition read back
+    by value would break its unflatten (the fit's solver state is such a module)."""
+    f = lambda: StoredJit(lambda s: _State(s.value * 2.0, s.note))
+    s = _State(jnp.arange(3.0))
+    a = f()(s)
+    b = f()(s)
+    assert _stored_jit.stats["loaded"] == 1
+    assert isinstance(b, _State) and b.note is None
+    np.testing.assert_array_equal(np.asarray(b.value), np.asarray(a.value))
+
+
+def test_decorator_with_static_argnums(store):
+    @stored_jit(static_argnums=1)
+    def power(x, n):
+        return x ** n
+    assert float(power(jnp.float32(2.0), 3)) == 8.0
+    assert _stored_jit.stats["stored"] == 1
+
+
+def test_varargs_with_positional_and_named_statics(store):
+    """As the over rung's fragment build: *args with statics by position, and keyword-only
+    statics by name (which have no position)."""
+    def build(*args, scale=1.0, shift):
+        x, width, y = args
+        return (x * width + y) * scale + shift
+    f = lambda: StoredJit(build, static_argnums=(1,), static_argnames=("scale", "shift"))
+    x = jnp.arange(3.0)
+    a = f()(x, 4, 2.0, scale=0.5, shift=1.0)
+    b = f()(x, 4, 2.0, scale=0.5, shift=1.0)
+    c = f()(x, 5, 2.0, scale=0.5, shift=1.0)
+    np.testing.assert_array_equal(np.asarray(a), (np.arange(3.0) * 4 + 2.0) * 0.5 + 1.0)
+    np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
+    np.testing.assert_array_equal(np.asarray(c), (np.arange(3.0) * 5 + 2.0) * 0.5 + 1.0)
+    assert _stored_jit.stats == {"loaded": 1, "stored": 2, "compiled": 2}
+
+
+def test_old_environments_are_pruned(tmp_path, monkeypatch):
+    root = tmp_path / _stored_jit.SUBDIR
+    for i in range(_stored_jit.KEEP_VERSIONS + 1):
+        (root / f"old{i}").mkdir(parents=True)
+        os.utime(root / f"old{i}", (1e9 + i, 1e9 + i))
+    _stored_jit._environment_folder.cache_clear()
+    try:
+        here = _stored_jit._environment_folder(root)
+    finally:
+        _stored_jit._environment_folder.cache_clear()
+    kept = sorted(p.name for p in root.iterdir())
+    newest = [f"old{i}" for i in range(_stored_jit.KEEP_VERSIONS + 1)][-(_stored_jit.KEEP_VERSIONS
+                                                                          - 1):]
+    assert kept == sorted([here.name, *newest])
+
+
+def _run(*args, cache):
+    env = dict(os.environ, JSMOKE_CACHE_DIR=str(cache))
+    env.pop(_stored_jit.ENV, None)
+    r = subprocess.run([sys.executable, "-m", "jsmoke", *args], capture_output=True, text=True,
+                       timeout=600, env=env)
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+def test_render_and_fit_read_back_in_a_new_process(tmp_path):
+    """The commands as a user runs them twice: the second process compiles nothing the
+    first compiled, and renders and fits the same numbers bit for bit (the fit's solve
+    calls LAPACK, which a program read back unlowered must find bound)."""
+    cache = tmp_path / "cache"
+    small = ["--set", "render.width=48", "--set", "render.height=48",
+             "--set", "smoke.per_slot=32"]
+    outs = []
+    for i in range(2):
+        out = _run("render", *small, "-v", "-o", str(tmp_path / f"r{i}.png"),
+                   "--raw", str(tmp_path / f"r{i}.npy"), cache=cache)
+        outs.append(out)
+    assert "0 read back" in outs[0] and ", 0 compiled" in outs[1], outs
+    np.testing.assert_array_equal(np.load(tmp_path / "r0.npy"), np.load(tmp_path / "r1.npy"))
+    import json
+    reports = []
+    for i in range(2):
+        _run("fit", *small, "--params", "density,softness", "--report",
+             str(tmp_path / f"fit{i}.json"), cache=cache)
+        reports.append(json.loads((tmp_path / f"fit{i}.json").read_text()))
+    assert reports[0]["params_fit"] == reports[1]["params_fit"]
+    assert reports[0]["num_steps"] == reports[1]["num_steps"] > 0
+    assert reports[0]["stored_executables"]["compiled"] > 0
+    assert reports[1]["stored_executables"]["compiled"] == 0
+    # the second reads back the solve and the Jacobian the first compiled, and prepare's
+    # programs, which the renders wrote
+    assert reports[1]["stored_executables"]["loaded"] > reports[0]["stored_executables"][
+        "compiled"]
