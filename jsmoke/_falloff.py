@@ -136,5 +136,5 @@ def falloff_sum(view, light_view, target, width, height, buckets, pos, radius, f
                      weight, chunk_pixels)
 
 
-falloff_sum_jit = stored_jit(falloff_sum, static_argnames=("width", "height", "buckets",
-                                                          "mode", "beta", "chunk_pixels"))
+falloff_sum_jit = stored_jit(falloff_sum, static_argnames=("width", "height", "buckets", "mode",
+                             "beta", "chunk_pixels"), one_shot=True)

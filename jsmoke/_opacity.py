@@ -93,7 +93,7 @@ def layers(light, size: int, count: int, buckets: tuple, pos, radius, fade, d0, 
     return jnp.transpose(total[::-1], (2, 0, 1))
 
 
-layers_jit = stored_jit(layers, static_argnames=("size", "count", "buckets"))
+layers_jit = stored_jit(layers, static_argnames=("size", "count", "buckets"), one_shot=True)
 
 
 def extents(light, size: int, buckets: tuple, pos, radius, fade):
@@ -119,7 +119,7 @@ def extents(light, size: int, buckets: tuple, pos, radius, fade):
     return flip(front), flip(back)
 
 
-extents_jit = stored_jit(extents, static_argnames=("size", "buckets"))
+extents_jit = stored_jit(extents, static_argnames=("size", "buckets"), one_shot=True)
 
 
 def depths_in_step(light, size: int, count: int, deep: bool, buckets: tuple, pos, radius,
@@ -208,7 +208,7 @@ def _mesh_opacity(frags, triangles, light, maps):
     return jnp.where(hit, opacity_at(light, maps, x), 0.0)
 
 
-_mesh_opacity_jit = stored_jit(_mesh_opacity)
+_mesh_opacity_jit = stored_jit(_mesh_opacity, one_shot=True)
 
 
 def mesh_opacity(layer, frags, triangles, light, maps):
@@ -305,7 +305,7 @@ def build(view, light, shadow_map, maps, bias, width, height, buckets, pos, radi
 
 
 build_jit = stored_jit(build, static_argnames=("width", "height", "buckets", "mode", "blend",
-                                            "capacity", "one_sided", "beta"))
+                       "capacity", "one_sided", "beta"), one_shot=True)
 
 
 def build_kwargs(cfg) -> dict:
@@ -369,7 +369,7 @@ def _live(view, width, height, buckets, pos, radius, fade, depth, fade_distance)
     return n
 
 
-_live_jit = stored_jit(_live, static_argnames=("width", "height", "buckets"))
+_live_jit = stored_jit(_live, static_argnames=("width", "height", "buckets"), one_shot=True)
 
 
 # --- what a solver step evaluates --------------------------------------------------------------

@@ -230,8 +230,8 @@ def build_slabs(*args, capacity, slab=None, target=None, one_sided=False,
     return cache if slab is None else to_slabs(cache, width * height, *slab)
 
 
-build_jit = stored_jit(build_slabs, static_argnums=(4, 5, 6, 13),
-                       static_argnames=("capacity", "slab", "one_sided", "blend", "beta"))
+build_jit = stored_jit(build_slabs, static_argnums=(4, 5, 6, 13), static_argnames=("capacity",
+                       "slab", "one_sided", "blend", "beta"), one_shot=True)
 
 
 def bytes_per_fragment(mode: str, falloff: bool = False) -> int:

@@ -36,18 +36,18 @@ from ._shadow import per_fragment
 from ._splat import auto_bound, check_footprint, footprint_px_jit, splat_sum_jit
 from ._stored_jit import stored_jit
 
-_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=("width", "height",
-                                                         "split_direct"))
+_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=("width", "height", "split_direct"),
+                             one_shot=True)
 
 
-@stored_jit(static_argnums=2)
+@stored_jit(static_argnums=2, one_shot=True)
 def _radius_fade(states, consts, smoke):
     """Billboard half-size and life fade [F, N] of the stacked states, from their ages."""
     ages = jax.vmap(particles.age, in_axes=(0, None))(states, consts)
     return particles.radius_and_fade(ages, smoke)
 
 
-@stored_jit
+@stored_jit(one_shot=True)
 def _stack(items):
     # one program for all the frames' arrays: stacked one by one, each shape and dtype would
     # compile a program of its own (a few dozen, ~1 s on a 2-core CPU)

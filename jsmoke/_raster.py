@@ -148,7 +148,7 @@ def _tile_ranges(view: View, tri, width: int, height: int, bottom_up: bool, tile
     return j0 // tile, j1 // tile, i0 // tile, i1 // tile, live
 
 
-@stored_jit(static_argnames=("width", "height", "bottom_up", "tile"))
+@stored_jit(static_argnames=("width", "height", "bottom_up", "tile"), one_shot=True)
 def _tile_counts(view, tri, width, height, bottom_up, tile):
     """(NT,) int32: the number of (near-clipped) triangle boxes meeting each tile."""
     ntx, nty = _tile_grid(width, height, tile)
@@ -553,8 +553,8 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     return Fragments(untile(face), untile(bary.astype(dt)), untile(depth.astype(dt)))
 
 
-rasterize_jit = stored_jit(
-    rasterize, static_argnames=("width", "height", "max_per_tile", "bottom_up", "tile", "chunk"))
+rasterize_jit = stored_jit(rasterize, static_argnames=("width", "height", "max_per_tile",
+                           "bottom_up", "tile", "chunk"), one_shot=True)
 
 
 def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_tile,
@@ -566,5 +566,5 @@ def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_til
                      bottom_up=True, tile=tile, chunk=chunk).depth
 
 
-shadow_map_jit = stored_jit(shadow_map, static_argnames=("size", "max_per_tile", "tile",
-                                                        "chunk"))
+shadow_map_jit = stored_jit(shadow_map, static_argnames=("size", "max_per_tile", "tile", "chunk"),
+                            one_shot=True)

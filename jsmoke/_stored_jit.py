@@ -52,6 +52,8 @@ _CONFIG = ("jax_enable_x64", "jax_numpy_rank_promotion", "jax_numpy_dtype_promot
 
 KEEP_VERSIONS = 3  # environment folders kept (module docstring)
 MEMORY_MAX = 32   # executables a function keeps in the process (each may hold a scene)
+# one-shot stages on a CPU (stored_jit's one_shot)
+ONE_SHOT_OPTIONS = {"xla_backend_optimization_level": 0}
 stats = {"loaded": 0, "stored": 0, "compiled": 0}
 
 
@@ -210,11 +212,29 @@ def load_or_compile(name: str, lower, statics: str, leaves, treedef):
         exe = load(path)
         if exe is not None:
             return exe, False
-    exe = lower().compile()
-    stats["compiled"] += 1
-    if path is not None:
+    if path is None:
+        exe = lower().compile()
+    else:
+        exe = _compile_fresh(lower)
         store(path, exe)
+    stats["compiled"] += 1
     return exe, True
+
+
+def _compile_fresh(lower):
+    # An executable that JAX read back from its persistent compilation cache serializes
+    # without some of its kernels: read back once more in a new process it fails ("Function
+    # compare_select_fusion not found"). So a program that is to be stored is compiled with
+    # that cache off (its stored file then serves in its place).
+    from jax.experimental.compilation_cache import compilation_cache
+    was = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()
+    try:
+        return lower().compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", was)
+        compilation_cache.reset_cache()
 
 
 _INSTANCES: weakref.WeakSet = weakref.WeakSet()
@@ -231,14 +251,16 @@ class StoredJit:
     """`jax.jit(fun, static_argnames=..., static_argnums=...)` whose programs are kept on
     disk (module docstring). Calls take the same arguments as the jitted function."""
 
-    def __init__(self, fun, static_argnames=(), static_argnums=()):
+    def __init__(self, fun, static_argnames=(), static_argnums=(), one_shot=False):
         if isinstance(static_argnames, str):
             static_argnames = (static_argnames,)
         if isinstance(static_argnums, int):
             static_argnums = (static_argnums,)
+        self._fun, self._one_shot = fun, one_shot
         # None, not (), where unset: jax.jit then infers each from the other by the signature
-        self.jitted = jax.jit(fun, static_argnames=static_argnames or None,
+        self._jit_args = dict(static_argnames=static_argnames or None,
                               static_argnums=static_argnums or None)
+        self._jitted = None
         params = list(inspect.signature(fun).parameters.values())
         # the parameters a call may pass by position (up to any *args), as jax.jit maps
         # static names to positions and back
@@ -258,6 +280,16 @@ class StoredJit:
         self._mem: dict = {}
         functools.update_wrapper(self, fun)
         _INSTANCES.add(self)
+
+    @property
+    def jitted(self):
+        # made at the first call, when the backend is known (not at import, which would
+        # start it): a one-shot stage compiles at XLA:CPU's optimisation level 0
+        if self._jitted is None:
+            options = ONE_SHOT_OPTIONS if self._one_shot and jax.default_backend() == "cpu" \
+                else None
+            self._jitted = jax.jit(self._fun, compiler_options=options, **self._jit_args)
+        return self._jitted
 
     def lower(self, *args, **kwargs):
         return self.jitted.lower(*args, **kwargs)
@@ -279,7 +311,8 @@ class StoredJit:
         mem_key = (treedef, avals, statics)
         exe = self._mem.get(mem_key)
         if exe is None:
-            exe, _ = load_or_compile(self._name, lambda: self.jitted.lower(*args, **kwargs),
+            exe, _ = load_or_compile(self._name + ("/one_shot" if self._one_shot else ""),
+                                     lambda: self.jitted.lower(*args, **kwargs),
                                      repr(statics), leaves, treedef)
             while len(self._mem) >= MEMORY_MAX:
                 self._mem.pop(next(iter(self._mem)))
@@ -287,9 +320,12 @@ class StoredJit:
         return exe(*dyn_args, **dyn_kw)
 
 
-def stored_jit(fun=None, *, static_argnames=(), static_argnums=()):
-    """Decorator or call, as `jax.jit`: `stored_jit(f, static_argnames=("cfg",))`."""
+def stored_jit(fun=None, *, static_argnames=(), static_argnums=(), one_shot=False):
+    """Decorator or call, as `jax.jit`: `stored_jit(f, static_argnames=("cfg",))`.
+    one_shot: a stage that runs once per prepare, whose compile costs more than its run: on a
+    CPU it compiles at XLA's backend optimisation level 0 (ONE_SHOT_OPTIONS)."""
     if fun is None:
         return functools.partial(stored_jit, static_argnames=static_argnames,
-                                 static_argnums=static_argnums)
-    return StoredJit(fun, static_argnames=static_argnames, static_argnums=static_argnums)
+                                 static_argnums=static_argnums, one_shot=one_shot)
+    return StoredJit(fun, static_argnames=static_argnames, static_argnums=static_argnums,
+                     one_shot=one_shot)

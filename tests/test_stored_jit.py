@@ -158,9 +158,11 @@ def test_old_environments_are_pruned(tmp_path, monkeypatch):
     assert kept == sorted([here.name, *newest])
 
 
-def _run(*args, cache):
+def _run(*args, cache, stored=True):
     env = dict(os.environ, JSMOKE_CACHE_DIR=str(cache))
     env.pop(_stored_jit.ENV, None)
+    if not stored:
+        env[_stored_jit.ENV] = "off"
     r = subprocess.run([sys.executable, "-m", "jsmoke", *args], capture_output=True, text=True,
                        timeout=600, env=env)
     assert r.returncode == 0, r.stderr
@@ -170,10 +172,13 @@ def _run(*args, cache):
 def test_render_and_fit_read_back_in_a_new_process(tmp_path):
     """The commands as a user runs them twice: the second process compiles nothing the
     first compiled, and renders and fits the same numbers bit for bit (the fit's solve
-    calls LAPACK, which a program read back unlowered must find bound)."""
+    calls LAPACK, which a program read back unlowered must find bound). A run without the
+    stored level fills JAX's compilation cache first: an executable read from that cache
+    and stored as it is would fail once read back again."""
     cache = tmp_path / "cache"
     small = ["--set", "render.width=48", "--set", "render.height=48",
              "--set", "smoke.per_slot=32"]
+    _run("render", *small, "-o", str(tmp_path / "plain.png"), cache=cache, stored=False)
     outs = []
     for i in range(2):
         out = _run("render", *small, "-v", "-o", str(tmp_path / f"r{i}.png"),
