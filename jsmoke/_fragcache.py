@@ -209,9 +209,8 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
 
 
 _STATIC = ("width", "height", "buckets", "mode")
-count_jit = stored_jit(count, static_argnames=_STATIC, one_shot=True)
-build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"),
-                       one_shot=True)
+count_jit = stored_jit(count, static_argnames=_STATIC)
+build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"))
 
 
 def _fragment_values(cache: FragmentCache, softness):

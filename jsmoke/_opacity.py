@@ -93,7 +93,7 @@ def layers(light, size: int, count: int, buckets: tuple, pos, radius, fade, d0, 
     return jnp.transpose(total[::-1], (2, 0, 1))
 
 
-layers_jit = stored_jit(layers, static_argnames=("size", "count", "buckets"), one_shot=True)
+layers_jit = stored_jit(layers, static_argnames=("size", "count", "buckets"))
 
 
 def extents(light, size: int, buckets: tuple, pos, radius, fade):
@@ -305,7 +305,7 @@ def build(view, light, shadow_map, maps, bias, width, height, buckets, pos, radi
 
 
 build_jit = stored_jit(build, static_argnames=("width", "height", "buckets", "mode", "blend",
-                       "capacity", "one_sided", "beta"), one_shot=True)
+                       "capacity", "one_sided", "beta"))
 
 
 def build_kwargs(cfg) -> dict:

@@ -231,7 +231,7 @@ def build_slabs(*args, capacity, slab=None, target=None, one_sided=False,
 
 
 build_jit = stored_jit(build_slabs, static_argnums=(4, 5, 6, 13), static_argnames=("capacity",
-                       "slab", "one_sided", "blend", "beta"), one_shot=True)
+                       "slab", "one_sided", "blend", "beta"))
 
 
 def bytes_per_fragment(mode: str, falloff: bool = False) -> int:

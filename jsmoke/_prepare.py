@@ -36,8 +36,7 @@ from ._shadow import per_fragment
 from ._splat import auto_bound, check_footprint, footprint_px_jit, splat_sum_jit
 from ._stored_jit import stored_jit
 
-_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=("width", "height", "split_direct"),
-                             one_shot=True)
+_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=("width", "height", "split_direct"))
 
 
 @stored_jit(static_argnums=2, one_shot=True)

@@ -566,5 +566,4 @@ def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_til
                      bottom_up=True, tile=tile, chunk=chunk).depth
 
 
-shadow_map_jit = stored_jit(shadow_map, static_argnames=("size", "max_per_tile", "tile", "chunk"),
-                            one_shot=True)
+shadow_map_jit = stored_jit(shadow_map, static_argnames=("size", "max_per_tile", "tile", "chunk"))

@@ -200,5 +200,5 @@ def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Position
 
 
 splat_sum_jit = stored_jit(splat_sum, static_argnames=("width", "height", "buckets",
-                           "chunk_pixels"), one_shot=True)
+                           "chunk_pixels"))
 footprint_px_jit = stored_jit(footprint_px, static_argnames=("height",), one_shot=True)
