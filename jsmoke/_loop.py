@@ -142,7 +142,8 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
     # by every patch pixel of every slot (prepare measures the frames instead: nothing is
     # measured ahead here)
     capacity = -(-sum(b * b * cap for b, cap in buckets) // 1024) * 1024
-    if cfg.blend in ("over", "wboit") and needs_fragments(cfg) and not cfg.has_opacity:
+    # (wboit's two sums are splatted straight from the particles: `_wboit._direct_sums`)
+    if cfg.blend == "over" and needs_fragments(cfg) and not cfg.has_opacity:
         cfg = replace(cfg, over_capacity=capacity)
     if cfg.has_opacity:
         # the light's footprint classes over the frames, as prepare's (`_opacity.light_buckets`)

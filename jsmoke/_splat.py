@@ -157,23 +157,29 @@ SPLAT_CHUNK_PIXELS = 1 << 22
 
 def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Positions,
               radius: PerParticle, fade: PerParticle, depth: DepthImage, fade_distance,
-              weight=None, chunk_pixels: int = SPLAT_CHUNK_PIXELS):
+              weight=None, chunk_pixels: int = SPLAT_CHUNK_PIXELS, values=None):
     """Sum over particles and fragments of kappa*f*phi [* weight(patches, sel)] as an
     [H, W] image, one footprint class ((B, capacity), see `_buckets`) at a time, each with
     its own patch size B. weight(pt, sel) -> [n, B, B] for the particles `sel` of a class
     (a slice, or an int32 [n] index array for a class summed in chunks: index per-particle
-    arrays with it, arr[sel]). A class of more than chunk_pixels patch pixels is summed in
-    chunks of chunk_pixels // B^2 particles (the same sum, in another order)."""
+    arrays with it, arr[sel]). values(cov, pt, sel) -> [n, B, B, k], in place of weight:
+    the fragments' values as any function of their coverage, summed into [H, W, k]. A class
+    of more than chunk_pixels patch pixels is summed in chunks of chunk_pixels // B^2
+    particles (the same sum, in another order)."""
     def class_sum(bound, sel, keep=None):
         pt = patches(view, width, height, bound, pos[sel], radius[sel])
         cov = coverage(pt, fade[sel], depth, fade_distance)
         if weight is not None:
             cov = cov * weight(pt, sel)
+        if values is not None:
+            cov = values(cov, pt, sel)
         if keep is not None:     # a chunk's padding slots (repeats of a real particle)
-            cov = jnp.where(keep[:, None, None], cov, 0.0)
+            cov = jnp.where(keep.reshape(keep.shape + (1,) * (cov.ndim - 1)), cov, 0.0)
         return accumulate(cov, pt.index, width, height)
 
-    total = jnp.zeros((height, width), pos.dtype)
+    tail = () if values is None else jax.eval_shape(
+        lambda: class_sum(buckets[0][0], slice(0, 1))).shape[2:] if buckets else ()
+    total = jnp.zeros((height, width) + tail, pos.dtype)
     start = 0
     for bound, cap in buckets:
         per = max(1, int(chunk_pixels) // (bound * bound))

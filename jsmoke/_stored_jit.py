@@ -260,7 +260,7 @@ class StoredJit:
         # None, not (), where unset: jax.jit then infers each from the other by the signature
         self._jit_args = dict(static_argnames=static_argnames or None,
                               static_argnums=static_argnums or None)
-        self._jitted = None
+        self._jitted = self._nested = None
         params = list(inspect.signature(fun).parameters.values())
         # the parameters a call may pass by position (up to any *args), as jax.jit maps
         # static names to positions and back
@@ -291,17 +291,28 @@ class StoredJit:
             self._jitted = jax.jit(self._fun, compiler_options=options, **self._jit_args)
         return self._jitted
 
+    @property
+    def nested(self):
+        # under an outer trace: jax.jit takes compiler options at the top level only
+        if self._nested is None:
+            self._nested = jax.jit(self._fun, **self._jit_args) if self._one_shot else \
+                self.jitted
+        return self._nested
+
     def lower(self, *args, **kwargs):
         return self.jitted.lower(*args, **kwargs)
 
     def __call__(self, *args, **kwargs):
         if jax.config.jax_disable_jit or folder() is None:
+            leaves = jax.tree.leaves((args, kwargs))
+            if any(isinstance(x, jax.core.Tracer) for x in leaves):
+                return self.nested(*args, **kwargs)
             return self.jitted(*args, **kwargs)
         dyn_args = tuple(a for i, a in enumerate(args) if i not in self._static_pos)
         dyn_kw = {k: v for k, v in kwargs.items() if k not in self._static_names}
         leaves, treedef = jax.tree.flatten((dyn_args, dyn_kw))
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
-            return self.jitted(*args, **kwargs)
+            return self.nested(*args, **kwargs)
         statics = dict(self._defaults)
         statics.update({self._names[i] if i < len(self._names) else str(i): a
                         for i, a in enumerate(args) if i in self._static_pos})

@@ -30,8 +30,10 @@ import jax.numpy as jnp
 
 from . import _opacity, _over
 from ._camera import lead
-from ._falloff import target_of
+from ._falloff import falloff, target_of
 from ._oit_weight import depth_weight, particle_depth_weight  # noqa: F401 (this rung's API)
+from ._shadow import shadow_taps, soft_lit, splat_weight
+from ._splat import splat_sum
 from ._stored_jit import stored_jit
 
 #: The composite's floor on the weight sum A. It only keeps 0 / 0 finite (no fragment: accum
@@ -93,12 +95,46 @@ def sums(params, frame, cfg):
     if cfg.has_opacity:
         return _opacity.wboit_sums(params, frame, cfg)
     cache = frame.smoke.over
-    if cache is None:       # over the budget: built here, every call (same values)
-        cache = _over.build(*_over.build_args(frame, cfg), capacity=cfg.over_capacity,
-                            target=target_of(cfg), one_sided=cfg.soft_weight == "one_sided",
-                            blend="wboit", beta=cfg.shadow_blend)
-    out = _sums(params.density, params.softness, cache, cfg.width, cfg.height, cfg.layout)
+    if cache is None:       # no stored fragments (the frame loop; prepare over the budget)
+        out = _direct_sums(params, frame, cfg)
+    else:
+        out = _sums(params.density, params.softness, cache, cfg.width, cfg.height,
+                    cfg.layout)
     return out[..., 0], out[..., 1]
+
+
+def _direct_sums(params, frame, cfg):
+    """(A, L) [H, W, 2] splatted straight from the particles, for a frame whose fragments are
+    not stored. Both are sums, which need neither order nor grouping, so the fragments are
+    neither built nor sorted (at 512^2 and 65k particles the built fragments were 2.3e8
+    slots): per fragment the same factors as `_over.build` and `_sums` (a_f from its
+    coverage, the particle's depth weight, the soft weight at its shadow point, F), summed a
+    footprint class, or a chunk of one, at a time by `splat_sum`. Differentiated by
+    autodiff."""
+    sm = frame.smoke
+    light, target = frame.light_view, target_of(cfg)
+    one_sided = cfg.soft_weight == "one_sided"
+
+    def at_points(x):       # F lit at world points x [..., 3]
+        v = jnp.ones(x.shape[:-1], x.dtype)
+        if frame.shadow_map is not None:
+            v = soft_lit(shadow_taps(light, frame.shadow_map, x), cfg.bias, params.softness,
+                         one_sided)
+        if target is not None:
+            v = v * falloff(x, light.eye, target)
+        return v
+
+    lit = splat_weight(at_points, sm.pos, cfg.shadow_mode, cfg.shadow_blend)
+    g = particle_depth_weight(frame.view, sm.pos)
+
+    def values(cov, pt, sel):
+        a = -jnp.expm1(-params.density * cov)
+        w = a * a * g[sel][:, None, None]
+        return jnp.stack([w, w * lit(pt, sel)], -1)
+
+    return splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
+                     sm.fade, _over.build_args(frame, cfg)[11], cfg.soft_fade_distance,
+                     chunk_pixels=cfg.layout.splat_chunk_pixels, values=values)
 
 
 def accumulation(params, frame, cfg):

@@ -383,10 +383,12 @@ def test_the_solve_is_kept_by_the_persistent_cache(smoke_only_case, caplog, monk
     c = smoke_only_case
     run = lambda: fit(c.prepared, c.jax_targets, ("density",), dict(c.truth, density=0.05),
                       c.truth, max_steps=MAX_STEPS, progress=lambda *a: None)
+    drop = lambda: [_executables.COMPILED.pop(k) for k in list(_executables.COMPILED)
+                    if k[0] == "solve"]
+    drop()     # compiled by an earlier test with the stored level, which skips this cache
     with caplog.at_level(logging.DEBUG, logger="jax._src.compiler"):
         run()
-        for key in [k for k in _executables.COMPILED if k[0] == "solve"]:
-            del _executables.COMPILED[key]
+        drop()
         caplog.clear()
         res = run()
     assert res.seconds_compile > 0.0     # compiled again, not kept in memory

@@ -89,6 +89,19 @@ def test_unstable_statics_and_tracers_are_plain_jit(store):
     assert _stored_jit.stats["stored"] == 0
 
 
+@pytest.mark.parametrize("level", ["on", "off"])
+def test_a_one_shot_stage_inside_an_outer_jit(store, monkeypatch, level):
+    """A one-shot stage compiles with its own options at the top level; called inside an
+    outer trace (the frame loop's step) it is traced into that program, which takes no
+    options of its own (jax.jit refuses compiler options on a nested jit)."""
+    if level == "off":      # as JSMOKE_STORED_EXECUTABLES=off, or no compilation cache
+        monkeypatch.setattr(_stored_jit, "folder", lambda: None)
+    f = StoredJit(lambda x: x * 2.0, one_shot=True)
+    np.testing.assert_array_equal(np.asarray(f(jnp.arange(3.0))), [0.0, 2.0, 4.0])
+    out = jax.jit(lambda x: f(x) + 1.0)(jnp.arange(3.0))
+    np.testing.assert_array_equal(np.asarray(out), [1.0, 3.0, 5.0])
+
+
 def test_an_unreadable_file_is_compiled_again(store):
     x = np.arange(4, dtype=np.float32)
     want = np.asarray(_fresh()(x, 1.5, n=3)[0])

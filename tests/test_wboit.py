@@ -441,15 +441,19 @@ def test_wboit_gradient_with_opacity_maps_and_falloff(x64):
                          12)
 
 
-def test_uncached_wboit_is_the_same_function():
-    for mode in ("pixel", "center"):
-        scene, cached = grad_prepared(mode)
-        _, plain = grad_prepared(mode, cache=False)
-        assert plain.frames.smoke.over is None
-        p = Params.from_scene(scene)
-        a = np.asarray(render_jit(p, cached.frame(0), cached.cfg))
-        b = np.asarray(render_jit(p, plain.frame(0), plain.cfg))
-        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+@pytest.mark.parametrize("mode, extra", [
+    ("pixel", ()), ("center", ()),
+    ("blend", ('render.soft_weight="one_sided"', 'light.falloff="inverse_square"'))])
+def test_uncached_wboit_is_the_same_function(mode, extra):
+    """Without stored fragments (the frame loop; prepare over the budget) the two sums are
+    splatted straight from the particles, neither built nor sorted: the same image."""
+    scene, cached = grad_prepared(mode, extra=extra)
+    _, plain = grad_prepared(mode, cache=False, extra=extra)
+    assert plain.frames.smoke.over is None and cached.frames.smoke.over is not None
+    p = Params.from_scene(scene)
+    a = np.asarray(render_jit(p, cached.frame(0), cached.cfg))
+    b = np.asarray(render_jit(p, plain.frame(0), plain.cfg))
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
 
 
 def test_layouts_sum_the_same():
