@@ -3,7 +3,8 @@
 Most of a first `jsmoke render` is XLA compiling the stages of `prepare` and the frame; the
 same programs compile again on every run unless they are kept. `enable()` points JAX's
 persistent cache at a folder under the user's cache directory, once per process, when
-`prepare` or `fit` first runs (or the CLI starts). It is on by default:
+`prepare`, `fit` or a stored entry point (`_stored_jit`) first runs (or the CLI starts).
+It is on by default:
 
 - `JSMOKE_CACHE_DIR=/some/folder` moves it; `JSMOKE_CACHE_DIR=off` (or `0`, `none`, empty)
   turns it off; `jsmoke --cache-dir DIR|off ...` does the same for one command;

@@ -27,7 +27,7 @@ def _shape_key(tree):
 def compiled(kind: str, fun, args, static: dict):
     """A compiled executable for `fun(*args, **static)`, built once per shapes and statics.
     Returns (compiled, seconds spent compiling now: 0.0 when it came from the cache)."""
-    key = (kind, _shape_key(args), tuple(sorted(static.items())))
+    key = (kind, _shape_key(args), tuple(sorted(static.items())), _stored_jit._settings())
     hit = COMPILED.get(key)
     if hit is not None:
         return hit, 0.0
@@ -35,10 +35,15 @@ def compiled(kind: str, fun, args, static: dict):
     run = functools.partial(fun, **static)
     run.__name__ = kind   # the program's name in JAX's logs and cache: jit_solve, ...
     leaves, treedef = jax.tree.flatten(args)
-    # kept on disk too (`_stored_jit`): a second run loads it instead of tracing and lowering
-    exe, _ = _stored_jit.load_or_compile(
-        f"{fun.__module__}.{fun.__qualname__}", lambda: jax.jit(run).lower(*args),
-        repr(tuple(sorted(static.items()))), leaves, treedef)
+    code = _stored_jit.code_digest(fun)
+    if code is None:
+        exe = jax.jit(run).lower(*args).compile()
+    else:
+        # kept on disk too (`_stored_jit`): a second run reads it back instead of tracing
+        # and lowering it (a new jax.jit each time: nothing of JAX's caches is reused)
+        exe, _ = _stored_jit.load_or_compile(
+            f"{fun.__module__}.{fun.__qualname__}@{code}", lambda: jax.jit(run).lower(*args),
+            repr(tuple(sorted(static.items()))), leaves, treedef)
     while len(COMPILED) >= COMPILED_MAX:
         COMPILED.pop(next(iter(COMPILED)))
     COMPILED[key] = exe

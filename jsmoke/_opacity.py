@@ -119,7 +119,7 @@ def extents(light, size: int, buckets: tuple, pos, radius, fade):
     return flip(front), flip(back)
 
 
-extents_jit = stored_jit(extents, static_argnames=("size", "buckets"), one_shot=True)
+extents_jit = stored_jit(extents, static_argnames=("size", "buckets"))
 
 
 def depths_in_step(light, size: int, count: int, deep: bool, buckets: tuple, pos, radius,
@@ -208,7 +208,7 @@ def _mesh_opacity(frags, triangles, light, maps):
     return jnp.where(hit, opacity_at(light, maps, x), 0.0)
 
 
-_mesh_opacity_jit = stored_jit(_mesh_opacity, one_shot=True)
+_mesh_opacity_jit = stored_jit(_mesh_opacity)
 
 
 def mesh_opacity(layer, frags, triangles, light, maps):
@@ -369,7 +369,7 @@ def _live(view, width, height, buckets, pos, radius, fade, depth, fade_distance)
     return n
 
 
-_live_jit = stored_jit(_live, static_argnames=("width", "height", "buckets"), one_shot=True)
+_live_jit = stored_jit(_live, static_argnames=("width", "height", "buckets"))
 
 
 # --- what a solver step evaluates --------------------------------------------------------------

@@ -7,23 +7,32 @@ find the compiled code in that cache: two thirds of a warm `prepare` (about 2 s 
 input shapes and static values reads the serialized executable back from
 `<compilation cache>/jsmoke-executables/<environment>/`, or compiles as `jax.jit` would and
 writes it there; later calls in the process reuse it. It is on where the compilation cache
-is (`JSMOKE_CACHE_DIR`, `jsmoke --cache-dir`) and the backend is the CPU;
+is (`JSMOKE_CACHE_DIR`, `jsmoke --cache-dir`; a first stored call turns that cache on, as
+`prepare` does), the folder is writable and the backend is the CPU;
 `JSMOKE_STORED_EXECUTABLES=off` turns this level alone off. (On a GPU the Pallas kernel's
 custom call has not been tried read back, so there only the compilation cache serves.)
 
-What a stored program depends on is all in its folder's name and its file's (SHA-256):
+What a stored program depends on is in its folder's name, its file's (SHA-256) and the
+function's own name:
 - the folder: the source of every jsmoke module (any change to the code makes new keys;
   a function patched at run time is not seen, so a test that patches one turns this level
-  off), jax and jaxlib versions, the backend and its devices, `XLA_FLAGS`; the newest
-  KEEP_VERSIONS folders are kept, older ones deleted;
-- the file: the function (module and name), the static arguments' `repr` (a static whose
-  repr names an address, `<... at 0x...>`, is not stable across runs: such a call is
-  compiled as plain `jax.jit` would, not stored), the dynamic arguments' tree, shapes,
-  dtypes and weak types, and the JAX settings that change how a program traces (x64, rank
-  and dtype promotion, matmul precision, PRNG).
-Calls with tracers among their arguments (under an outer jit, grad or vmap) and arrays laid
-over several devices are `jax.jit`'s. A file that cannot be read back is deleted and the
-program compiled again.
+  off), the versions of jax and of the libraries the programs trace through (`_LIBRARIES`),
+  the backend and its devices, `XLA_FLAGS`; the newest KEEP_VERSIONS folders are kept,
+  older ones deleted (files inside the current one are not pruned);
+- the function: module, qualified name and a digest of its own code (lambdas of one scope
+  share a name); a closure is not stored (what it captured is in no key), nor is a
+  function whose callees outside jsmoke change: only jsmoke's source is in the folder;
+- the file: the static arguments' `repr` and the tree of the dynamic ones (either printing
+  an address, `<... at 0x...>`, is not stable across runs: such a call is compiled as
+  `jax.jit` would, not stored), their shapes, dtypes and weak types, and the JAX settings
+  that change how a program traces (`_settings`: x64, promotion, matmul precision, and
+  every entry of JAX's own trace context). The executables held in memory are keyed by the
+  same settings.
+Calls with tracers among their arguments (under an outer jit, grad or vmap) and calls with
+arrays on another device than the default one, or over several, are `jax.jit`'s. A file
+that cannot be read back is deleted and the program compiled again; so is one that reads
+back but fails at its first run (`FirstRunChecked`). A program that cannot be serialized
+leaves a marker, and later runs compile it through JAX's cache.
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ import functools
 import hashlib
 import inspect
 import io
+import marshal
 import os
 import pickle
 import shutil
@@ -54,7 +64,7 @@ KEEP_VERSIONS = 3  # environment folders kept (module docstring)
 MEMORY_MAX = 32   # executables a function keeps in the process (each may hold a scene)
 # one-shot stages on a CPU (stored_jit's one_shot)
 ONE_SHOT_OPTIONS = {"xla_backend_optimization_level": 0}
-stats = {"loaded": 0, "stored": 0, "compiled": 0}
+stats = {"loaded": 0, "stored": 0, "compiled": 0, "failed": 0}
 
 
 def folder() -> Path | None:
@@ -68,7 +78,7 @@ def folder() -> Path | None:
 
 
 @functools.lru_cache(maxsize=8)
-def _environment_folder(root: Path) -> Path:
+def _environment_folder(root: Path) -> Path | None:
     # one folder per environment (code, versions, flags): a new version of the code makes new
     # keys, and the executables of old ones are never read again; the newest KEEP_VERSIONS
     # folders are kept (two versions in use by turns still find theirs), older ones deleted
@@ -76,13 +86,15 @@ def _environment_folder(root: Path) -> Path:
     here = root / digest
     try:
         here.mkdir(parents=True, exist_ok=True)
+        if not os.access(here, os.W_OK):     # a cache read-only to us: this level is off
+            return None
         os.utime(here)
         others = sorted((p for p in root.iterdir() if p.is_dir() and p != here),
                         key=lambda p: p.stat().st_mtime, reverse=True)
         for old in others[KEEP_VERSIONS - 1:]:
             shutil.rmtree(old, ignore_errors=True)
     except OSError:
-        pass
+        return None
     return here
 
 
@@ -112,17 +124,50 @@ def _source_digest() -> str:
     return h.hexdigest()
 
 
+# libraries whose code the stored programs trace through (the fit's solver: optimistix,
+# lineax, equinox), besides jax and jsmoke
+_LIBRARIES = ("jaxlib", "equinox", "optimistix", "lineax", "numpy", "scipy", "ml_dtypes")
+
+
 def _environment() -> tuple:
     # what stays fixed in a process: the folder's name
-    import jaxlib
+    import importlib.metadata
+    versions = []
+    for name in _LIBRARIES:
+        try:
+            versions.append((name, importlib.metadata.version(name)))
+        except importlib.metadata.PackageNotFoundError:
+            versions.append((name, None))
     devices = tuple(d.device_kind for d in jax.devices())
-    return (jax.__version__, jaxlib.__version__, jax.default_backend(), devices,
+    return (jax.__version__, tuple(versions), jax.default_backend(), devices,
             os.environ.get("XLA_FLAGS", ""), _source_digest())
 
 
 def _settings() -> tuple:
-    # what a process may change between calls (the gradient tests turn x64 on and off)
-    return tuple(str(getattr(jax.config, k, None)) for k in _CONFIG)
+    # what a process may change between calls (the gradient tests turn x64 on and off):
+    # the settings named, and every setting JAX itself keys its traces by (an entry whose
+    # repr is an address, the axis environment, by its type)
+    named = tuple(str(getattr(jax.config, k, None)) for k in _CONFIG)
+    try:
+        from jax._src import config as _config
+        context = tuple(type(v).__name__ if " at 0x" in repr(v) else repr(v)
+                        for v in _config.trace_context())
+    except Exception:
+        context = ()
+    return named + context
+
+
+def code_digest(fun) -> str | None:
+    """A digest of a function's own code (its bytecode, constants, names, file and line), or
+    None for a function a stored program cannot be keyed by: one without code of its own,
+    or a closure (the values it captured are in no key)."""
+    code = getattr(fun, "__code__", None)
+    if code is None or getattr(fun, "__closure__", None):
+        return None
+    try:
+        return hashlib.sha256(marshal.dumps(code)).hexdigest()[:16]
+    except ValueError:
+        return None
 
 
 def _aval(x) -> tuple:
@@ -131,8 +176,9 @@ def _aval(x) -> tuple:
 
 
 def file_key(name: str, statics: str, treedef, avals: tuple) -> str | None:
-    """The file name of one program, or None when its statics are not stable across runs."""
-    if " at 0x" in statics:
+    """The file name of one program, or None when its statics or its tree are not stable
+    across runs (a repr that prints an address)."""
+    if " at 0x" in statics or " at 0x" in str(treedef):
         return None
     text = repr((_settings(), name, statics, str(treedef), avals))   # the folder: the rest
     return hashlib.sha256(text.encode()).hexdigest()
@@ -177,8 +223,9 @@ def load(path: Path):
     return exe
 
 
-def store(path: Path, compiled) -> None:
-    """Write one executable atomically; a program that cannot be serialized is not kept."""
+def store(path: Path, compiled) -> bool:
+    """Write one executable atomically; a program that cannot be serialized is not kept.
+    Returns whether it was written."""
     try:
         payload, in_tree, out_tree = serialize_executable.serialize(compiled)
         buf = io.BytesIO()
@@ -190,35 +237,73 @@ def store(path: Path, compiled) -> None:
             f.write(blob)
         os.replace(tmp, path)
     except Exception:
-        return
+        return False
     stats["stored"] += 1
+    return True
 
 
-def _spread(leaves) -> bool:
-    # arrays laid over several devices: their shardings are part of the program, and are
-    # not in the key, so such calls are not stored
-    return any(isinstance(x, jax.Array) and len(x.sharding.device_set) > 1 for x in leaves)
+def placed_elsewhere(leaves) -> bool:
+    """Whether some argument is an array on another device than the default one, or laid
+    over several: its placement is part of the program and in no key, so such a call is
+    `jax.jit`'s."""
+    home = {jax.devices()[0]}
+    return any(isinstance(x, jax.Array) and set(x.sharding.device_set) != home
+               for x in leaves)
 
 
-def load_or_compile(name: str, lower, statics: str, leaves, treedef):
-    """The executable of one call with these dynamic argument leaves: from disk if stored,
-    else `lower().compile()` and stored. Returns (executable, compiled now: bool)."""
+def load_or_compile(name: str, lower, statics: str, leaves, treedef, fresh=None):
+    """The executable of one call with these dynamic argument leaves: read back if stored
+    (checked at its first run: `FirstRunChecked`), else compiled and stored. lower() gives
+    the jit's Lowered; fresh() a Lowered of a new jax.jit of the function (no executable of
+    JAX's caches), which is what is compiled to be stored. Returns (executable, compiled
+    now: bool)."""
     base = folder()
     key = None
-    if base is not None and not _spread(leaves):
+    if base is not None and not placed_elsewhere(leaves):
         key = file_key(name, statics, treedef, tuple(_aval(x) for x in leaves))
     path = None if key is None else base / f"{key}.bin"
-    if path is not None:
+    marker = None if path is None else path.with_suffix(".unstorable")
+    if path is not None and not marker.exists():
         exe = load(path)
         if exe is not None:
-            return exe, False
-    if path is None:
-        exe = lower().compile()
-    else:
-        exe = _compile_fresh(lower)
-        store(path, exe)
+            return FirstRunChecked(exe, path, lambda: lower().compile()), False
     stats["compiled"] += 1
+    if path is None or marker.exists():
+        return lower().compile(), True
+    exe = _compile_fresh(fresh or lower)
+    if not store(path, exe):
+        # not serializable: the next runs compile through JAX's cache, not afresh
+        try:
+            marker.touch()
+        except OSError:
+            pass
     return exe, True
+
+
+class FirstRunChecked:
+    """A read-back executable whose first run is waited for: one that fails there (XLA:CPU
+    can write an executable that reads back but lacks a kernel, 'Function ... not found')
+    has its file deleted and is compiled again, and the call answered by that one."""
+
+    def __init__(self, exe, path: Path, recompile):
+        self.exe, self._path, self._recompile, self._checked = exe, path, recompile, False
+
+    def __call__(self, *args, **kwargs):
+        if self._checked:
+            return self.exe(*args, **kwargs)
+        try:
+            out = jax.block_until_ready(self.exe(*args, **kwargs))
+        except jax.errors.JaxRuntimeError:
+            self._path.unlink(missing_ok=True)
+            stats["failed"] += 1
+            stats["compiled"] += 1
+            self.exe = self._recompile()
+            out = self.exe(*args, **kwargs)
+        self._checked = True
+        return out
+
+    def __getattr__(self, name):        # input_shardings and the rest, as the executable's
+        return getattr(self.exe, name)
 
 
 def _compile_fresh(lower):
@@ -262,21 +347,26 @@ class StoredJit:
                               static_argnums=static_argnums or None)
         self._jitted = self._nested = None
         params = list(inspect.signature(fun).parameters.values())
-        # the parameters a call may pass by position (up to any *args), as jax.jit maps
-        # static names to positions and back
+        # the parameters a call may pass by position (up to any *args); as jax.jit, static
+        # names are mapped to positions and back only where one of the two is not given
         positional = []
         for p in params:
             if p.kind not in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD):
                 break
             positional.append(p.name)
-        self._static_pos = frozenset(static_argnums) | {
-            positional.index(n) for n in static_argnames if n in positional}
-        self._static_names = frozenset(static_argnames) | {
-            positional[i] for i in static_argnums if i < len(positional)}
+        both = bool(static_argnums) and bool(static_argnames)
+        self._static_pos = frozenset(static_argnums) | (frozenset() if both else {
+            positional.index(n) for n in static_argnames if n in positional})
+        self._static_names = frozenset(static_argnames) | (frozenset() if both else {
+            positional[i] for i in static_argnums if i < len(positional)})
         self._defaults = {p.name: p.default for p in params if p.name in self._static_names
                           and p.default is not inspect.Parameter.empty}
         self._names = positional
-        self._name = f"{fun.__module__}.{fun.__qualname__}"
+        code = code_digest(fun)
+        # the function's own code in its name (lambdas of one scope share a qualname);
+        # None: a closure, compiled as jax.jit would be, not stored
+        self._name = None if code is None else \
+            f"{fun.__module__}.{fun.__qualname__}@{code}" + ("/one_shot" if one_shot else "")
         self._mem: dict = {}
         functools.update_wrapper(self, fun)
         _INSTANCES.add(self)
@@ -291,6 +381,13 @@ class StoredJit:
             self._jitted = jax.jit(self._fun, compiler_options=options, **self._jit_args)
         return self._jitted
 
+    def _fresh_jit(self):
+        # a new jax.jit of the function: its lowering and compile share no cached executable
+        # (one JAX read from its compilation cache would serialize without some kernels)
+        options = ONE_SHOT_OPTIONS if self._one_shot and jax.default_backend() == "cpu" \
+            else None
+        return jax.jit(self._fun, compiler_options=options, **self._jit_args)
+
     @property
     def nested(self):
         # under an outer trace: jax.jit takes compiler options at the top level only
@@ -303,7 +400,7 @@ class StoredJit:
         return self.jitted.lower(*args, **kwargs)
 
     def __call__(self, *args, **kwargs):
-        if jax.config.jax_disable_jit or folder() is None:
+        if jax.config.jax_disable_jit or self._name is None or folder() is None:
             leaves = jax.tree.leaves((args, kwargs))
             if any(isinstance(x, jax.core.Tracer) for x in leaves):
                 return self.nested(*args, **kwargs)
@@ -313,18 +410,20 @@ class StoredJit:
         leaves, treedef = jax.tree.flatten((dyn_args, dyn_kw))
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
             return self.nested(*args, **kwargs)
+        if placed_elsewhere(leaves):
+            return self.jitted(*args, **kwargs)
         statics = dict(self._defaults)
         statics.update({self._names[i] if i < len(self._names) else str(i): a
                         for i, a in enumerate(args) if i in self._static_pos})
         statics.update({k: v for k, v in kwargs.items() if k in self._static_names})
         statics = tuple(sorted(statics.items()))
         avals = tuple(_aval(x) for x in leaves)
-        mem_key = (treedef, avals, statics)
+        mem_key = (treedef, avals, statics, _settings())
         exe = self._mem.get(mem_key)
         if exe is None:
-            exe, _ = load_or_compile(self._name + ("/one_shot" if self._one_shot else ""),
-                                     lambda: self.jitted.lower(*args, **kwargs),
-                                     repr(statics), leaves, treedef)
+            exe, _ = load_or_compile(self._name, lambda: self.jitted.lower(*args, **kwargs),
+                                     repr(statics), leaves, treedef,
+                                     fresh=lambda: self._fresh_jit().lower(*args, **kwargs))
             while len(self._mem) >= MEMORY_MAX:
                 self._mem.pop(next(iter(self._mem)))
             self._mem[mem_key] = exe

@@ -72,6 +72,15 @@ def test_chunked_splat_equals_the_whole_class(prepared, chunk):
     # the coverage alone too (no weight)
     np.testing.assert_allclose(np.asarray(splat_sum(*args, chunk_pixels=chunk)),
                                np.asarray(sm.coverage_sum), rtol=2e-6, atol=1e-6)
+    # values of two channels, a function of the coverage, the fragment and the particle
+    # (as wboit's direct sums: a padding slot would count its particle twice in each)
+    values = lambda cov, pt, sel: jnp.stack([cov * cov, cov * weight(pt, sel)], -1)
+    whole = splat_sum(*args, values=values)
+    got = jax.jit(lambda: splat_sum(*args, chunk_pixels=chunk, values=values))()
+    assert whole.shape == (cfg.height, cfg.width, 2)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(whole), rtol=2e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(whole[..., 1]), np.asarray(
+        splat_sum(*args, weight=weight)), rtol=2e-6, atol=1e-6)
 
 
 def test_chunked_splat_takes_the_weights_dtype(prepared, x64):

@@ -21,7 +21,8 @@ def store(tmp_path, monkeypatch):
     """The stored level pointed at a folder of the test's own, its counts from zero."""
     monkeypatch.delenv(_stored_jit.ENV, raising=False)
     monkeypatch.setattr(_stored_jit, "folder", lambda: tmp_path)
-    monkeypatch.setattr(_stored_jit, "stats", {"loaded": 0, "stored": 0, "compiled": 0})
+    monkeypatch.setattr(_stored_jit, "stats", {"loaded": 0, "stored": 0, "compiled": 0,
+                                               "failed": 0})
     return tmp_path
 
 
@@ -37,7 +38,7 @@ def _fresh():
 def test_a_second_process_reads_back_what_the_first_compiled(store):
     x = np.arange(4, dtype=np.float32)
     first = _fresh()(x, 1.5, n=3)
-    assert _stored_jit.stats == {"loaded": 0, "stored": 1, "compiled": 1}
+    assert _stored_jit.stats == {"loaded": 0, "stored": 1, "compiled": 1, "failed": 0}
     assert len(list(store.glob("*.bin"))) == 1
     again = _fresh()(x, 1.5, n=3)
     assert _stored_jit.stats["loaded"] == 1 and _stored_jit.stats["compiled"] == 1
@@ -63,6 +64,13 @@ def test_each_change_of_the_program_is_a_new_file(store, call):
     assert np.all(np.isfinite(np.asarray(jax.tree.leaves(out)[0])))
 
 
+def test_a_default_static_given_or_left_out_is_one_program(store):
+    x = np.arange(4, dtype=np.float32)
+    _fresh()(x, 1.5, n=3)
+    _fresh()(x, 1.5, n=3, k=2)       # k's default, given
+    assert _stored_jit.stats["compiled"] == 1 and _stored_jit.stats["loaded"] == 1
+
+
 def test_x64_is_in_the_key(store, x64):
     # the same int32 input traces to another program with x64 on: the half is float64
     half = lambda: StoredJit(lambda x: x * 0.5)
@@ -72,6 +80,67 @@ def test_x64_is_in_the_key(store, x64):
     narrow = half()(x)
     assert wide.dtype == jnp.float64 and narrow.dtype == jnp.float32
     assert _stored_jit.stats["compiled"] == 2 and _stored_jit.stats["loaded"] == 0
+
+
+def test_x64_is_in_the_key_of_the_executables_in_memory(store, x64):
+    # one function in one process, x64 turned off between two calls
+    half = StoredJit(lambda x: x * 0.5)
+    x = np.arange(4, dtype=np.int32)
+    assert half(x).dtype == jnp.float64
+    jax.config.update("jax_enable_x64", False)
+    assert half(x).dtype == jnp.float32
+
+
+def test_two_lambdas_of_one_scope_are_two_programs(store):
+    make = [lambda: StoredJit(lambda x: x + 1.0), lambda: StoredJit(lambda x: x * 10.0)]
+    x = jnp.arange(3.0)
+    outs = [np.asarray(m()(x)) for m in make] + [np.asarray(m()(x)) for m in make]
+    np.testing.assert_array_equal(outs[0], [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(outs[1], [0.0, 10.0, 20.0])
+    np.testing.assert_array_equal(outs[2], outs[0])
+    np.testing.assert_array_equal(outs[3], outs[1])
+    assert _stored_jit.stats["stored"] == 2 and _stored_jit.stats["loaded"] == 2
+
+
+def test_closures_and_other_devices_are_plain_jit(store):
+    scale = 3.0
+    f = StoredJit(lambda x: x * scale)        # captures scale: in no key
+    np.testing.assert_array_equal(np.asarray(f(jnp.ones(2))), 3.0)
+    assert _stored_jit.stats["stored"] == 0 and _stored_jit.stats["compiled"] == 0
+    g = _fresh()
+    assert not _stored_jit.placed_elsewhere([jnp.ones(2), np.ones(2), 1.0])
+    if len(jax.devices()) > 1:
+        y = jax.device_put(jnp.ones(4), jax.devices()[1])
+        assert _stored_jit.placed_elsewhere([y])
+        np.testing.assert_array_equal(np.asarray(g(y, 1.0, n=2)[0]), 4.0)
+        assert _stored_jit.stats["stored"] == 0
+
+
+def test_a_program_that_fails_at_its_first_run_is_compiled_again(store, monkeypatch):
+    """XLA:CPU can write an executable that reads back but lacks a kernel: its first run
+    fails ('Function ... not found'); the file goes and the call is answered all the same."""
+    x = np.arange(4, dtype=np.float32)
+    want = np.asarray(_fresh()(x, 1.5, n=3)[0])
+    (path,) = store.glob("*.bin")
+
+    def broken(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function broadcast_fusion not found")
+    monkeypatch.setattr(_stored_jit, "load", lambda p: broken)
+    got = np.asarray(_fresh()(x, 1.5, n=3)[0])
+    np.testing.assert_array_equal(got, want)
+    assert _stored_jit.stats["failed"] == 1 and not path.exists()
+
+
+def test_a_program_that_cannot_be_serialized_is_marked(store, monkeypatch):
+    monkeypatch.setattr(_stored_jit.serialize_executable, "serialize",
+                        lambda c: (_ for _ in ()).throw(ValueError("not serializable")))
+    x = np.arange(4, dtype=np.float32)
+    np.testing.assert_array_equal(np.asarray(_fresh()(x, 1.5, n=3)[0]), x * 3 + 3.0)
+    assert _stored_jit.stats["stored"] == 0 and len(list(store.glob("*.unstorable"))) == 1
+    calls = []
+    monkeypatch.setattr(_stored_jit, "_compile_fresh", lambda lower: calls.append(1))
+    np.testing.assert_array_equal(np.asarray(_fresh()(x, 1.5, n=3)[0]), x * 3 + 3.0)
+    assert not calls      # through JAX's compilation cache, not compiled afresh again
 
 
 def test_unstable_statics_and_tracers_are_plain_jit(store):
@@ -152,7 +221,7 @@ def test_varargs_with_positional_and_named_statics(store):
     np.testing.assert_array_equal(np.asarray(a), (np.arange(3.0) * 4 + 2.0) * 0.5 + 1.0)
     np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
     np.testing.assert_array_equal(np.asarray(c), (np.arange(3.0) * 5 + 2.0) * 0.5 + 1.0)
-    assert _stored_jit.stats == {"loaded": 1, "stored": 2, "compiled": 2}
+    assert _stored_jit.stats == {"loaded": 1, "stored": 2, "compiled": 2, "failed": 0}
 
 
 def test_old_environments_are_pruned(tmp_path, monkeypatch):
@@ -191,7 +260,8 @@ def test_render_and_fit_read_back_in_a_new_process(tmp_path):
     cache = tmp_path / "cache"
     small = ["--set", "render.width=48", "--set", "render.height=48",
              "--set", "smoke.per_slot=32"]
-    _run("render", *small, "-o", str(tmp_path / "plain.png"), cache=cache, stored=False)
+    _run("render", *small, "-o", str(tmp_path / "plain.png"), "--raw",
+         str(tmp_path / "plain.npy"), cache=cache, stored=False)
     outs = []
     for i in range(2):
         out = _run("render", *small, "-v", "-o", str(tmp_path / f"r{i}.png"),
@@ -199,6 +269,8 @@ def test_render_and_fit_read_back_in_a_new_process(tmp_path):
         outs.append(out)
     assert "0 read back" in outs[0] and ", 0 compiled" in outs[1], outs
     np.testing.assert_array_equal(np.load(tmp_path / "r0.npy"), np.load(tmp_path / "r1.npy"))
+    # and what jax.jit alone renders
+    np.testing.assert_array_equal(np.load(tmp_path / "r0.npy"), np.load(tmp_path / "plain.npy"))
     import json
     reports = []
     for i in range(2):

@@ -456,6 +456,23 @@ def test_uncached_wboit_is_the_same_function(mode, extra):
     np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
 
 
+def test_uncached_wboit_in_chunks_is_the_same_function():
+    """The direct sums with every footprint class summed a few particles at a time (its
+    padding slots masked in both channels): the frame of the stored fragments."""
+    scene, cached = grad_prepared("pixel")
+    plain = jsmoke.prepare(jsmoke.load_scene(GRAD_SCENE, GRAD_SMALL + [
+        "render.shadow_mode=pixel", "render.fragment_cache_mb=0"]),
+        layout=replace(resolve_layout(), splat_chunk_pixels=720))
+    assert plain.frames.smoke.over is None
+    # chunks that do not divide a class: padding slots in the last chunk
+    assert any(b * b * cap > 720 and cap % max(1, 720 // (b * b)) for b, cap in
+               plain.cfg.buckets)
+    p = Params.from_scene(scene)
+    a = np.asarray(render_jit(p, cached.frame(0), cached.cfg))
+    b = np.asarray(render_jit(p, plain.frame(0), plain.cfg))
+    np.testing.assert_allclose(a, b, rtol=2e-6, atol=2e-6)
+
+
 def test_layouts_sum_the_same():
     """The cached sums in slabs, as a plain sorted scatter, and with run sums before the
     scatter: the same frame and the same Jacobian through the custom JVP."""
