@@ -293,7 +293,9 @@ class FirstRunChecked:
             return self.exe(*args, **kwargs)
         try:
             out = jax.block_until_ready(self.exe(*args, **kwargs))
-        except jax.errors.JaxRuntimeError:
+        except jax.errors.JaxRuntimeError as e:
+            if "not found" not in str(e):     # the run's own failure (memory, ...): as is
+                raise
             self._path.unlink(missing_ok=True)
             stats["failed"] += 1
             stats["compiled"] += 1
