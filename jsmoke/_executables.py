@@ -35,15 +35,15 @@ def compiled(kind: str, fun, args, static: dict):
     run = functools.partial(fun, **static)
     run.__name__ = kind   # the program's name in JAX's logs and cache: jit_solve, ...
     leaves, treedef = jax.tree.flatten(args)
-    code = _stored_jit.code_digest(fun)
-    if code is None:
+    name = _stored_jit.program_name(fun)
+    if name is None:
         exe = jax.jit(run).lower(*args).compile()
     else:
         # kept on disk too (`_stored_jit`): a second run reads it back instead of tracing
         # and lowering it (a new jax.jit each time: nothing of JAX's caches is reused)
         exe, _ = _stored_jit.load_or_compile(
-            f"{fun.__module__}.{fun.__qualname__}@{code}", lambda: jax.jit(run).lower(*args),
-            repr(tuple(sorted(static.items()))), leaves, treedef)
+            name, lambda: jax.jit(run).lower(*args), repr(tuple(sorted(static.items()))),
+            leaves, treedef)
     while len(COMPILED) >= COMPILED_MAX:
         COMPILED.pop(next(iter(COMPILED)))
     COMPILED[key] = exe

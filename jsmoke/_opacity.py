@@ -36,14 +36,13 @@ import numpy as np
 from . import _fragcache, _oit_weight, _over
 from ._buckets import assign_buckets, bucketed
 from ._camera import lead
-from ._falloff import falloff, target_of
+from ._falloff import falloff, lit_and_falloff, target_of
 from ._setup import deep_opacity_depths, opacity_depths
 from ._shadow import (
     one_sided_margin,
     per_fragment,
     shadow_point,
     shadow_taps,
-    soft_lit,
     soft_step_and_slope,
     splat_weight,
     texel_coords,
@@ -474,17 +473,12 @@ def _direct_lit_sum(params, frame, cfg):
     nor sorted: per fragment the same factors as `build` and `_shadowed` (S at the shadow
     point, the taps' soft weight, F), summed by `splat_sum`. Differentiated by autodiff."""
     sm = frame.smoke
-    light, target = frame.light_view, target_of(cfg)
-    one_sided = cfg.soft_weight == "one_sided"
+    light = frame.light_view
+    lit_f = lit_and_falloff(light, frame.shadow_map, cfg.bias, params.softness,
+                            cfg.soft_weight == "one_sided", target_of(cfg))
 
     def at_points(x):       # F lit S at world points x [..., 3]
-        v = jnp.exp(-params.density * opacity_at(light, frame.opacity, x))
-        if frame.shadow_map is not None:
-            v = v * soft_lit(shadow_taps(light, frame.shadow_map, x), cfg.bias,
-                             params.softness, one_sided)
-        if target is not None:
-            v = v * falloff(x, light.eye, target)
-        return v
+        return jnp.exp(-params.density * opacity_at(light, frame.opacity, x)) * lit_f(x)
 
     weight = splat_weight(at_points, sm.pos, cfg.shadow_mode, cfg.shadow_blend)
     return splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,

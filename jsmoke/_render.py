@@ -12,11 +12,11 @@ import numpy as np
 
 from . import _fragcache, _opacity, _over, _wboit
 from ._camera import lead
-from ._falloff import falloff, target_of
+from ._falloff import lit_and_falloff, target_of
 from ._frame import FrameData, Prepared, RenderConfig
 from ._params import Params, check_params
 from ._shading import mesh_color
-from ._shadow import shadow_taps, soft_lit, splat_weight
+from ._shadow import splat_weight
 from ._splat import splat_sum
 from ._stored_jit import stored_jit
 from ._types import Image
@@ -40,14 +40,8 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
         lit_sum = _fragcache.lit_sum(sm.cache, sm.lit_outside, params.softness, cfg.width,
                                      cfg.height, cfg.layout)
     elif cfg.has_shadow:
-        taps = lambda x: shadow_taps(frame.light_view, frame.shadow_map, x)
-        target, eye = target_of(cfg), frame.light_view.eye
-        one_sided = cfg.soft_weight == "one_sided"
-
-        def lit_at(x):      # lit [x F] at world points x [..., 3]
-            lit = soft_lit(taps(x), cfg.bias, params.softness, one_sided)
-            return lit if target is None else lit * falloff(x, eye, target)
-
+        lit_at = lit_and_falloff(frame.light_view, frame.shadow_map, cfg.bias, params.softness,
+                                 cfg.soft_weight == "one_sided", target_of(cfg))
         # at w (pixel), w_beta (blend) or once per particle at its centre
         weight = splat_weight(lit_at, sm.pos, cfg.shadow_mode, cfg.shadow_blend)
         lit_sum = splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,

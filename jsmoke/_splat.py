@@ -177,14 +177,13 @@ def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Position
             cov = jnp.where(keep.reshape(keep.shape + (1,) * (cov.ndim - 1)), cov, 0.0)
         return accumulate(cov, pt.index, width, height)
 
-    tail = () if values is None else jax.eval_shape(
-        lambda: class_sum(buckets[0][0], slice(0, 1))).shape[2:] if buckets else ()
-    total = jnp.zeros((height, width) + tail, pos.dtype)
+    total = None     # the first class's sum gives the image's shape and dtype
     start = 0
     for bound, cap in buckets:
         per = max(1, int(chunk_pixels) // (bound * bound))
         if cap <= per:
-            total = total + class_sum(bound, slice(start, start + cap))
+            part = class_sum(bound, slice(start, start + cap))
+            total = part if total is None else total + part
         else:
             chunks = -(-cap // per)
             idx = start + jnp.arange(chunks * per, dtype=jnp.int32).reshape(chunks, per)
@@ -195,14 +194,15 @@ def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Position
             # does); each chunk rematerialised under reverse mode, so that a gradient
             # does not keep every chunk's intermediates either
             part = jax.eval_shape(lambda: class_sum(bound, idx[0], keep[0]))
-            total = total.astype(jnp.promote_types(total.dtype, part.dtype))
+            total = jnp.zeros(part.shape, part.dtype) if total is None else \
+                total.astype(jnp.promote_types(total.dtype, part.dtype))
 
             @jax.checkpoint
             def body(acc, xs, bound=bound):
                 return acc + class_sum(bound, *xs), None
             total, _ = jax.lax.scan(body, total, (idx, keep))
         start += cap
-    return total
+    return jnp.zeros((height, width), pos.dtype) if total is None else total
 
 
 splat_sum_jit = stored_jit(splat_sum, static_argnames=("width", "height", "buckets",

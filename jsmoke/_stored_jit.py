@@ -175,6 +175,14 @@ def _aval(x) -> tuple:
     return (tuple(a.shape), str(a.dtype), bool(getattr(a, "weak_type", False)))
 
 
+def program_name(fun, suffix: str = "") -> str | None:
+    """The name a stored program of `fun` is keyed by: module, qualified name and its code's
+    digest (lambdas of one scope share a qualname), or None for a function not to be stored
+    (`code_digest`)."""
+    code = code_digest(fun)
+    return None if code is None else f"{fun.__module__}.{fun.__qualname__}@{code}{suffix}"
+
+
 def file_key(name: str, statics: str, treedef, avals: tuple) -> str | None:
     """The file name of one program, or None when its statics or its tree are not stable
     across runs (a repr that prints an address)."""
@@ -364,11 +372,8 @@ class StoredJit:
         self._defaults = {p.name: p.default for p in params if p.name in self._static_names
                           and p.default is not inspect.Parameter.empty}
         self._names = positional
-        code = code_digest(fun)
-        # the function's own code in its name (lambdas of one scope share a qualname);
         # None: a closure, compiled as jax.jit would be, not stored
-        self._name = None if code is None else \
-            f"{fun.__module__}.{fun.__qualname__}@{code}" + ("/one_shot" if one_shot else "")
+        self._name = program_name(fun, "/one_shot" if one_shot else "")
         self._mem: dict = {}
         functools.update_wrapper(self, fun)
         _INSTANCES.add(self)
@@ -378,9 +383,7 @@ class StoredJit:
         # made at the first call, when the backend is known (not at import, which would
         # start it): a one-shot stage compiles at XLA:CPU's optimisation level 0
         if self._jitted is None:
-            options = ONE_SHOT_OPTIONS if self._one_shot and jax.default_backend() == "cpu" \
-                else None
-            self._jitted = jax.jit(self._fun, compiler_options=options, **self._jit_args)
+            self._jitted = self._fresh_jit()
         return self._jitted
 
     def _fresh_jit(self):

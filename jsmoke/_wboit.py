@@ -30,9 +30,9 @@ import jax.numpy as jnp
 
 from . import _opacity, _over
 from ._camera import lead
-from ._falloff import falloff, target_of
+from ._falloff import lit_and_falloff, target_of
 from ._oit_weight import depth_weight, particle_depth_weight  # noqa: F401 (this rung's API)
-from ._shadow import shadow_taps, soft_lit, splat_weight
+from ._shadow import splat_weight
 from ._splat import splat_sum
 from ._stored_jit import stored_jit
 
@@ -112,18 +112,8 @@ def _direct_sums(params, frame, cfg):
     footprint class, or a chunk of one, at a time by `splat_sum`. Differentiated by
     autodiff."""
     sm = frame.smoke
-    light, target = frame.light_view, target_of(cfg)
-    one_sided = cfg.soft_weight == "one_sided"
-
-    def at_points(x):       # F lit at world points x [..., 3]
-        v = jnp.ones(x.shape[:-1], x.dtype)
-        if frame.shadow_map is not None:
-            v = soft_lit(shadow_taps(light, frame.shadow_map, x), cfg.bias, params.softness,
-                         one_sided)
-        if target is not None:
-            v = v * falloff(x, light.eye, target)
-        return v
-
+    at_points = lit_and_falloff(frame.light_view, frame.shadow_map, cfg.bias, params.softness,
+                                cfg.soft_weight == "one_sided", target_of(cfg))
     lit = splat_weight(at_points, sm.pos, cfg.shadow_mode, cfg.shadow_blend)
     g = particle_depth_weight(frame.view, sm.pos)
 
