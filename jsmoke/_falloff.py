@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._camera import lead
-from ._shadow import shadow_taps, soft_lit, splat_weight
+from ._shadow import soft_lit_at, splat_weight
 from ._splat import SPLAT_CHUNK_PIXELS, splat_sum
 from ._stored_jit import stored_jit
 
@@ -125,14 +125,14 @@ def factor_on(cfg) -> bool:
 
 def lit_and_falloff(light_view, shadow_map, bias, softness, one_sided: bool, target):
     """The lit side of a smoke fragment as a function of world points x [..., 3] -> [...]:
-    the soft weight of the shadow map (`_shadow.soft_lit`; 1 where shadow_map is None)
+    the soft weight of the shadow map (`_shadow.soft_lit_at`; 1 where shadow_map is None)
     times F (1 where target is None). The uncached sums evaluate it where the shadow mode
     looks up (`_shadow.splat_weight`)."""
     def at(x):
         if shadow_map is None:
             v = jnp.ones(x.shape[:-1], x.dtype)
         else:
-            v = soft_lit(shadow_taps(light_view, shadow_map, x), bias, softness, one_sided)
+            v = soft_lit_at(light_view, shadow_map, x, bias, softness, one_sided)
         return v if target is None else v * falloff(x, light_view.eye, target)
     return at
 

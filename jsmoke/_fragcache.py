@@ -36,6 +36,7 @@ from ._shadow import (
     shadow_point,
     shadow_taps,
     soft_step_and_slope,
+    tap_sum,
 )
 from ._splat import coverage, patches
 from ._stored_jit import stored_jit
@@ -220,8 +221,8 @@ def _fragment_values(cache: FragmentCache, softness):
     if cache.taps is None:          # pixel mode: [C], or [S] summed over each slab
         axes = tuple(range(1, cache.weight.ndim))
         return jnp.sum(cache.weight * sig, axes), jnp.sum(cache.weight * dsig, axes)
-    lit = jnp.where(cache.inside, jnp.sum(cache.taps * sig, -1), 1.0)
-    dlit = jnp.where(cache.inside, jnp.sum(cache.taps * dsig, -1), 0.0)
+    lit = jnp.where(cache.inside, tap_sum(cache.taps * sig), 1.0)
+    dlit = jnp.where(cache.inside, tap_sum(cache.taps * dsig), 0.0)
     return cache.weight * lit[cache.particle], cache.weight * dlit[cache.particle]
 
 

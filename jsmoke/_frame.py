@@ -176,7 +176,10 @@ class SmokeFrame(NamedTuple):
     falloff_sum [H, W]: with falloff on, additive blending and no shadow caster, the sum
     over fragments of kappa f phi F (the lit sum, lit being 1), else None. opacity: the
     smoke's fragments with their opacity (`_opacity.OpacityFragments`), when
-    `RenderConfig.has_opacity` (None over the budget)."""
+    `RenderConfig.has_opacity` (None over the budget). lit_sum [H, W]: the lit sum (sum of
+    kappa f phi F lit) at the parameters of the frame it is rendered with, formed beside
+    the coverage in one pass over the patches by the frame loop (`_loop`, additive
+    blending, uncached), else None."""
     pos: jax.Array
     radius: jax.Array
     fade: jax.Array
@@ -187,6 +190,7 @@ class SmokeFrame(NamedTuple):
     over: tuple | None = None
     falloff_sum: jax.Array | None = None
     opacity: tuple | None = None
+    lit_sum: jax.Array | None = None
 
 
 class FrameData(NamedTuple):

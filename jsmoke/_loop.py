@@ -22,7 +22,7 @@ import numpy as np
 
 from . import _opacity
 from . import _particles as particles
-from ._falloff import falloff_sum, target_of
+from ._falloff import lit_and_falloff, target_of
 from ._frame import FrameData, RenderConfig, SmokeFrame, render_config, resolve_layout
 from ._mesh import load_meshes
 from ._over import needs_fragments
@@ -33,6 +33,7 @@ from ._render import render
 from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
 from ._shading import mesh_layer
+from ._shadow import splat_weight
 from ._splat import footprint_px, splat_sum
 
 
@@ -204,15 +205,21 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
                 layer = _opacity.mesh_opacity(layer, gbuf, marr["triangles"], lview, maps)
         depth = layer.depth if layer is not None else \
             jnp.full((r.height, r.width), cam.far, jnp.float32)
-        cov = splat_sum(cam, r.width, r.height, buckets, pos, rr, ff, depth,
-                        cfg.soft_fade_distance, chunk_pixels=lay.splat_chunk_pixels)
+        args = (cam, r.width, r.height, buckets, pos, rr, ff, depth, cfg.soft_fade_distance)
         lit = None
-        if target is not None and cfg.blend == "additive" and not cfg.has_shadow:
-            lit = falloff_sum(cam, lview, target, r.width, r.height, buckets, pos, rr, ff,
-                              depth, cfg.soft_fade_distance, cfg.shadow_mode, cfg.shadow_blend,
-                              chunk_pixels=lay.splat_chunk_pixels)
+        if cfg.blend == "additive" and not cfg.has_opacity and (cfg.has_shadow
+                                                                  or target is not None):
+            # the lit sum at these parameters beside the coverage, in one pass over the
+            # patches (two passes cost 1.45x as much on a CPU, `_splat.splat_sum`)
+            lit_at = lit_and_falloff(lview, smap, cfg.bias, params.softness,
+                                     cfg.soft_weight == "one_sided", target)
+            weight = splat_weight(lit_at, pos, cfg.shadow_mode, cfg.shadow_blend)
+            cov, lit = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels,
+                                 values=lambda c, pt, sel: (c, c * weight(pt, sel)))
+        else:
+            cov = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels)
         frame = FrameData(cam, lview, intensity, layer, smap,
-                          SmokeFrame(pos, rr, ff, order, cov, falloff_sum=lit), maps)
+                          SmokeFrame(pos, rr, ff, order, cov, lit_sum=lit), maps)
         img = render(params, frame, cfg)
         return LoopState(ps, f + 1), img
 

@@ -45,6 +45,7 @@ from ._shadow import (
     shadow_taps,
     soft_step_and_slope,
     splat_weight,
+    tap_sum,
     texel_coords,
 )
 from ._splat import accumulate, auto_bound, coverage, footprint_px_jit, patches, splat_sum
@@ -387,8 +388,8 @@ def _shadowed(frags, density, softness):
     val, dval_s = s, jnp.zeros_like(s)
     if frags.taps is not None:
         sig, dsig = soft_step_and_slope(frags.margin, softness)
-        val = val * jnp.where(frags.inside, jnp.sum(frags.taps * sig, -1), 1.0)
-        dval_s = s * jnp.where(frags.inside, jnp.sum(frags.taps * dsig, -1), 0.0)
+        val = val * jnp.where(frags.inside, tap_sum(frags.taps * sig), 1.0)
+        dval_s = s * jnp.where(frags.inside, tap_sum(frags.taps * dsig), 0.0)
     if frags.falloff is not None:
         val, dval_s = val * frags.falloff, dval_s * frags.falloff
     return val, -frags.opacity * val, dval_s

@@ -43,6 +43,7 @@ from ._shadow import (
     shadow_point,
     shadow_taps,
     soft_step_and_slope,
+    tap_sum,
 )
 from ._splat import coverage, patches
 from ._stored_jit import stored_jit
@@ -308,8 +309,8 @@ def with_over_fragments(items: list, cfg, budget_mb):
 def _lit(cache: OverCache, softness):
     """Per fragment lit_f (times F with falloff on) and its derivative in softness, [C]."""
     sig, dsig = soft_step_and_slope(cache.margin, softness)
-    lit = jnp.where(cache.inside, jnp.sum(cache.taps * sig, -1), 1.0)
-    dlit = jnp.where(cache.inside, jnp.sum(cache.taps * dsig, -1), 0.0)
+    lit = jnp.where(cache.inside, tap_sum(cache.taps * sig), 1.0)
+    dlit = jnp.where(cache.inside, tap_sum(cache.taps * dsig), 0.0)
     if cache.particle is not None:
         lit, dlit = lit[cache.particle], dlit[cache.particle]
     if cache.falloff is not None:     # I_L F: the lit term's irradiance at the fragment

@@ -36,7 +36,9 @@ def smoke_layer(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
         return _over.smoke_layer(params, frame, cfg)
     sm = frame.smoke
     cov_sum = sm.coverage_sum
-    if cfg.cached:
+    if sm.lit_sum is not None:
+        lit_sum = sm.lit_sum  # formed with the coverage, at these parameters (`_loop`)
+    elif cfg.cached:
         lit_sum = _fragcache.lit_sum(sm.cache, sm.lit_outside, params.softness, cfg.width,
                                      cfg.height, cfg.layout)
     elif cfg.has_shadow:

@@ -1,7 +1,8 @@
 """Shadow-map lookups: the 4-tap bilinear footprint, and the two tests built on it.
 
-- `soft_lit`: the external shadow on smoke (thesis 5.2-5.3), a smooth weight between the
-  fragment's linear light depth and the map's; sigma((z_i + bias - z) / softness).
+- `soft_lit` (of taps), `soft_lit_at` (of points): the external shadow on smoke (thesis
+  5.2-5.3), a smooth weight between the fragment's linear light depth and the map's;
+  sigma((z_i + bias - z) / softness).
 - `pcf`: the mesh's own shadow, 2x2 bilinear percentage-closer filtering of the hard test.
 
 Both are computed by hand from a linear-depth map (what a `sampler2DShadow` returns is
@@ -58,17 +59,32 @@ def texel_coords(light: View, size: int, points) -> TexelCoords:
     return TexelCoords(i0.astype(jnp.int32), j0.astype(jnp.int32), u - i0, v - j0, z, inside)
 
 
-def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
-    """Look up the 4 texels around each world point (..., 3) (see `texel_coords`), lookups
-    clamped to the edge."""
+def _tap_list(light: View, shadow_map: ShadowMap, points):
+    """The 4 taps around each world point (..., 3) as lists, in the order of `Taps`: weights
+    [b_00, b_10, b_01, b_11] and stored depths, each [...], with z [...] and inside [...]
+    (see `texel_coords`), lookups clamped to the edge."""
     size = shadow_map.shape[0]
     i0, j0, fu, fv, z, inside = texel_coords(light, size, points)
     ci = lambda i: jnp.clip(i, 0, size - 1)
     ia, ib, ja, jb = ci(i0), ci(i0 + 1), ci(j0), ci(j0 + 1)
-    depths = jnp.stack([shadow_map[ja, ia], shadow_map[ja, ib],
-                        shadow_map[jb, ia], shadow_map[jb, ib]], -1)
-    weights = jnp.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv], -1)
-    return Taps(weights, depths, z, inside)
+    depths = [shadow_map[ja, ia], shadow_map[ja, ib], shadow_map[jb, ia], shadow_map[jb, ib]]
+    weights = [(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv]
+    return weights, depths, z, inside
+
+
+def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
+    """Look up the 4 texels around each world point (..., 3) (see `texel_coords`), lookups
+    clamped to the edge."""
+    weights, depths, z, inside = _tap_list(light, shadow_map, points)
+    return Taps(jnp.stack(weights, -1), jnp.stack(depths, -1), z, inside)
+
+
+def tap_sum(x):
+    """The sum over the 4 taps (the last axis) of x [..., 4], written as adds, left to
+    right. XLA:CPU does not vectorise a reduction over a minor axis of 4 with elementwise
+    work fused into it: the soft weight of 22 M stored taps took 148 ms as
+    `jnp.sum(..., -1)` and 16 ms as adds (2-core CPU)."""
+    return ((x[..., 0] + x[..., 1]) + x[..., 2]) + x[..., 3]
 
 
 #: `[render] shadow_mode`: where a fragment's external shadow is looked up (MODEL.md 4).
@@ -157,12 +173,24 @@ def soft_lit(taps: Taps, bias, softness, one_sided: bool = False):
 
     0.5 exactly where z = z_i + bias on every tap (centred); the hard test as softness ->
     0."""
-    lit = jnp.sum(taps.weights * soft_step(taps.depths + bias - taps.z[..., None], softness,
-                                           one_sided), -1)
+    lit = tap_sum(taps.weights * soft_step(taps.depths + bias - taps.z[..., None], softness,
+                                           one_sided))
     return jnp.where(taps.inside, lit, 1.0)
+
+
+def soft_lit_at(light: View, shadow_map: ShadowMap, points, bias, softness,
+                one_sided: bool = False):
+    """`soft_lit(shadow_taps(light, shadow_map, points), ...)` at world points (..., 3),
+    the same arithmetic tap by tap: the taps are never stacked on a last axis of 4, whose
+    concatenation XLA:CPU emits element by element and whose sum it does not vectorise (the
+    uncached lit sum of a 15k-particle frame at 256^2: 1.12 s stacked, 0.58 s tap by tap,
+    2-core CPU)."""
+    weights, depths, z, inside = _tap_list(light, shadow_map, points)
+    lit = [w * soft_step(d + bias - z, softness, one_sided) for w, d in zip(weights, depths)]
+    return jnp.where(inside, ((lit[0] + lit[1]) + lit[2]) + lit[3], 1.0)
 
 
 def hard_lit(taps: Taps, bias):
     """The hard test z <= z_i + bias, bilinearly filtered (2x2 PCF); 1 outside."""
     hit = (taps.z[..., None] <= taps.depths + bias).astype(taps.weights.dtype)
-    return jnp.where(taps.inside, jnp.sum(taps.weights * hit, -1), 1.0)
+    return jnp.where(taps.inside, tap_sum(taps.weights * hit), 1.0)
