@@ -207,12 +207,15 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
             jnp.full((r.height, r.width), cam.far, jnp.float32)
         args = (cam, r.width, r.height, buckets, pos, rr, ff, depth, cfg.soft_fade_distance)
         lit = None
-        if cfg.blend == "additive" and not cfg.has_opacity and (cfg.has_shadow
-                                                                  or target is not None):
+        if cfg.blend == "additive" and (cfg.has_shadow or target is not None
+                                        or cfg.has_opacity):
             # the lit sum at these parameters beside the coverage, in one pass over the
             # patches (two passes cost 1.45x as much on a CPU, `_splat.splat_sum`)
-            lit_at = lit_and_falloff(lview, smap, cfg.bias, params.softness,
-                                     cfg.soft_weight == "one_sided", target)
+            if cfg.has_opacity:
+                lit_at = _opacity.direct_lit_at(params, lview, smap, maps, cfg)
+            else:
+                lit_at = lit_and_falloff(lview, smap, cfg.bias, params.softness,
+                                         cfg.soft_weight == "one_sided", target)
             weight = splat_weight(lit_at, pos, cfg.shadow_mode, cfg.shadow_blend)
             cov, lit = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels,
                                  values=lambda c, pt, sel: (c, c * weight(pt, sel)))

@@ -467,20 +467,25 @@ def wboit_sums(params, frame, cfg):
     return out[..., 0], out[..., 1]
 
 
+def direct_lit_at(params, light, shadow_map, maps, cfg):
+    """F lit S at world points x [..., 3] -> [...], S = exp(-density O) from the frame's
+    opacity maps (`OpacityMaps`), lit the external shadow's soft weight (1 without a
+    shadow map) and F the light's factor: what the additive rung's lit sum weighs each
+    fragment's coverage with, at its shadow point."""
+    lit_f = lit_and_falloff(light, shadow_map, cfg.bias, params.softness,
+                            cfg.soft_weight == "one_sided", target_of(cfg))
+    return lambda x: jnp.exp(-params.density * opacity_at(light, maps, x)) * lit_f(x)
+
+
 def _direct_lit_sum(params, frame, cfg):
     """The additive lit sum sum kappa f phi F lit S [H, W] splatted straight from the
-    particles, for a frame whose fragments are not stored (the frame loop; prepare over the
-    fragment budget). The additive sum needs no order, so the fragments are neither built
-    nor sorted: per fragment the same factors as `build` and `_shadowed` (S at the shadow
-    point, the taps' soft weight, F), summed by `splat_sum`. Differentiated by autodiff."""
+    particles, for a frame whose fragments are not stored (prepare over the fragment
+    budget; the frame loop forms it beside the coverage, `SmokeFrame.lit_sum`). The additive
+    sum needs no order, so the fragments are neither built nor sorted: per fragment the same
+    factors as `build` and `_shadowed` (S at the shadow point, the taps' soft weight, F),
+    summed by `splat_sum`. Differentiated by autodiff."""
     sm = frame.smoke
-    light = frame.light_view
-    lit_f = lit_and_falloff(light, frame.shadow_map, cfg.bias, params.softness,
-                            cfg.soft_weight == "one_sided", target_of(cfg))
-
-    def at_points(x):       # F lit S at world points x [..., 3]
-        return jnp.exp(-params.density * opacity_at(light, frame.opacity, x)) * lit_f(x)
-
+    at_points = direct_lit_at(params, frame.light_view, frame.shadow_map, frame.opacity, cfg)
     weight = splat_weight(at_points, sm.pos, cfg.shadow_mode, cfg.shadow_blend)
     return splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
                      sm.fade, build_args(frame, cfg)[12], cfg.soft_fade_distance, weight,
@@ -496,7 +501,9 @@ def smoke_layer(params, frame, cfg):
     if cfg.blend == "wboit":
         raise ValueError("blend = wboit: the smoke layer is _wboit.smoke_layer")
     sm = frame.smoke
-    if cfg.blend == "additive" and sm.opacity is None:
+    if cfg.blend == "additive" and sm.lit_sum is not None:
+        lit_sum = sm.lit_sum    # formed with the coverage, at these parameters (`_loop`)
+    elif cfg.blend == "additive" and sm.opacity is None:
         lit_sum = _direct_lit_sum(params, frame, cfg)
     else:
         lit_sum = _lit_sum(params.density, params.softness, _fragments_of(frame, cfg),

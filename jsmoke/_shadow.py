@@ -80,11 +80,12 @@ def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
 
 
 def tap_sum(x):
-    """The sum over the 4 taps (the last axis) of x [..., 4], written as adds, left to
-    right. XLA:CPU does not vectorise a reduction over a minor axis of 4 with elementwise
+    """The sum over the 4 taps (the last axis) of x [..., 4], written as adds in the order
+    XLA's reduction adds them, (x0 + x1) + (x2 + x3), so the sum is the same to the bit.
+    XLA:CPU does not vectorise a reduction over a minor axis of 4 with elementwise
     work fused into it: the soft weight of 22 M stored taps took 148 ms as
     `jnp.sum(..., -1)` and 16 ms as adds (2-core CPU)."""
-    return ((x[..., 0] + x[..., 1]) + x[..., 2]) + x[..., 3]
+    return (x[..., 0] + x[..., 1]) + (x[..., 2] + x[..., 3])
 
 
 #: `[render] shadow_mode`: where a fragment's external shadow is looked up (MODEL.md 4).
@@ -181,13 +182,13 @@ def soft_lit(taps: Taps, bias, softness, one_sided: bool = False):
 def soft_lit_at(light: View, shadow_map: ShadowMap, points, bias, softness,
                 one_sided: bool = False):
     """`soft_lit(shadow_taps(light, shadow_map, points), ...)` at world points (..., 3),
-    the same arithmetic tap by tap: the taps are never stacked on a last axis of 4, whose
-    concatenation XLA:CPU emits element by element and whose sum it does not vectorise (the
-    uncached lit sum of a 15k-particle frame at 256^2: 1.12 s stacked, 0.58 s tap by tap,
-    2-core CPU)."""
+    the same arithmetic tap by tap (summed as `tap_sum` sums): the taps are never stacked
+    on a last axis of 4, whose concatenation XLA:CPU emits element by element and whose
+    sum it does not vectorise (the uncached lit sum of a 15k-particle frame at 256^2:
+    1.12 s stacked, 0.58 s tap by tap, 2-core CPU)."""
     weights, depths, z, inside = _tap_list(light, shadow_map, points)
     lit = [w * soft_step(d + bias - z, softness, one_sided) for w, d in zip(weights, depths)]
-    return jnp.where(inside, ((lit[0] + lit[1]) + lit[2]) + lit[3], 1.0)
+    return jnp.where(inside, (lit[0] + lit[1]) + (lit[2] + lit[3]), 1.0)
 
 
 def hard_lit(taps: Taps, bias):

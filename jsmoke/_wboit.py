@@ -96,21 +96,20 @@ def sums(params, frame, cfg):
         return _opacity.wboit_sums(params, frame, cfg)
     cache = frame.smoke.over
     if cache is None:       # no stored fragments (the frame loop; prepare over the budget)
-        out = _direct_sums(params, frame, cfg)
-    else:
-        out = _sums(params.density, params.softness, cache, cfg.width, cfg.height,
-                    cfg.layout)
+        return _direct_sums(params, frame, cfg)
+    out = _sums(params.density, params.softness, cache, cfg.width, cfg.height, cfg.layout)
     return out[..., 0], out[..., 1]
 
 
 def _direct_sums(params, frame, cfg):
-    """(A, L) [H, W, 2] splatted straight from the particles, for a frame whose fragments are
-    not stored. Both are sums, which need neither order nor grouping, so the fragments are
-    neither built nor sorted (at 512^2 and 65k particles the built fragments were 2.3e8
-    slots): per fragment the same factors as `_over.build` and `_sums` (a_f from its
-    coverage, the particle's depth weight, the soft weight at its shadow point, F), summed a
-    footprint class, or a chunk of one, at a time by `splat_sum`. Differentiated by
-    autodiff."""
+    """(A, L), [H, W] each, splatted straight from the particles, for a frame whose
+    fragments are not stored. Both are sums, which need neither order nor grouping, so the
+    fragments are neither built nor sorted (at 512^2 and 65k particles the built fragments
+    were 2.3e8 slots): per fragment the same factors as `_over.build` and `_sums` (a_f from
+    its coverage, the particle's depth weight, the soft weight at its shadow point, F),
+    summed a footprint class, or a chunk of one, at a time by `splat_sum`, each by its own
+    scatter (a tuple of values: a stack of the two on a last axis is slower on a CPU).
+    Differentiated by autodiff."""
     sm = frame.smoke
     at_points = lit_and_falloff(frame.light_view, frame.shadow_map, cfg.bias, params.softness,
                                 cfg.soft_weight == "one_sided", target_of(cfg))
@@ -120,7 +119,7 @@ def _direct_sums(params, frame, cfg):
     def values(cov, pt, sel):
         a = -jnp.expm1(-params.density * cov)
         w = a * a * g[sel][:, None, None]
-        return jnp.stack([w, w * lit(pt, sel)], -1)
+        return w, w * lit(pt, sel)
 
     return splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
                      sm.fade, _over.build_args(frame, cfg)[11], cfg.soft_fade_distance,

@@ -445,6 +445,28 @@ def test_soft_lit_unequal_weights_and_margins(x64):
             ref.soft_lit(_taps_map()[rows, cols], w, 4.2, 0.02, 0.07))
 
 
+def test_soft_lit_at_is_soft_lit_of_the_taps(x64):
+    """The uncached sums' tap-by-tap soft weight (`_shadow.soft_lit_at`) is `soft_lit` of
+    the stacked taps: at the hand-computed point above (centred and one-sided), at points
+    whose taps clamp at each border, and outside the frustum (lit 1)."""
+    light, smap = _light_view(), jnp.asarray(_taps_map())
+    p = jnp.asarray(_at(0.3, 0.62, 4.2))
+    sig = [1 / (1 + math.exp(-d / 0.07)) for d in (0.05, -0.03, 0.11, -0.08)]
+    b = (0.054, 0.486, 0.046, 0.414)
+    close64(_shadow.soft_lit_at(light, smap, p, 0.02, 0.07), sum(w * s for w, s in zip(b, sig)))
+    # one-sided: 2 sigma(min(margin, 0) / softness), 1 on the taps in front
+    one = [1.0 if d >= 0 else 2 / (1 + math.exp(-d / 0.07)) for d in (0.05, -0.03, 0.11, -0.08)]
+    close64(_shadow.soft_lit_at(light, smap, p, 0.02, 0.07, True),
+            sum(w * s for w, s in zip(b, one)))
+    pts = jnp.stack([jnp.asarray(_at(s, t, z)) for s, t, z in
+                     [(0.01, 0.5, 3.9), (0.99, 0.3, 4.4), (0.4, 0.01, 4.1), (0.67, 0.99, 4.3),
+                      (0.3, 0.62, 4.2), (0.5, 0.5, 60.0)]])
+    for one_sided in (False, True):
+        got = _shadow.soft_lit_at(light, smap, pts, 0.02, 0.07, one_sided)
+        close64(got, _shadow.soft_lit(shadow_taps(light, smap, pts), 0.02, 0.07, one_sided))
+    assert float(got[-1]) == 1.0     # beyond the far plane
+
+
 def test_hard_lit_pcf_unequal_weights(x64):
     """MODEL.md §3 mesh shadow factor s: 2x2 PCF of the hard test z <= z_i + bias. Margins
     z_i + bias - z = (+0.01, -0.03, +0.11, -0.08) pass, fail, pass, fail: s = 0.054 + 0.046

@@ -28,7 +28,7 @@ from jsmoke._params import PARAM_NAMES, Params
 from jsmoke._render import render, smoke_layer
 from jsmoke._scao import ambient_occlusion
 from jsmoke._shading import mesh_color
-from jsmoke._shadow import Taps, shadow_taps, soft_lit
+from jsmoke._shadow import Taps, shadow_taps, soft_lit, soft_lit_at
 from jsmoke._splat import kernel, patches, soft_particle
 
 SCENE = "tests/scenes/fit_softness.toml"   # softness reaches the image here (sigma unsaturated)
@@ -298,6 +298,20 @@ def test_soft_lit_gradient_through_the_light_projection(x64):
         return jnp.sum(w * soft_lit(shadow_taps(light, smap, p), BIAS, x[0]))
 
     check_gradient(f, [0.05, 0.01], ["softness", "ray scale"])
+
+
+def test_soft_lit_at_gradient_through_the_light_projection(x64):
+    # the uncached sums' tap-by-tap weight, the same points and moves, both soft weights
+    light, smap = light_and_map()
+    pts = edge_points(light, [-0.4, -0.2, 0.3])
+    w = weights((3,), 5)
+    for one_sided in (False, True):
+
+        def f(x, one_sided=one_sided):
+            p = light.eye[None, :] + (1.0 + x[1]) * (pts - light.eye[None, :])
+            return jnp.sum(w * soft_lit_at(light, smap, p, BIAS, x[0], one_sided))
+
+        check_gradient(f, [0.05, 0.01], ["softness", "ray scale"])
 
 
 def test_soft_lit_lateral_kink_at_texel_centres(x64):

@@ -24,8 +24,8 @@ SMALL = ["render.width=40", "render.height=40", "smoke.per_slot=24"]
 
 CASES = {
     "still light, additive": (ROOT / "data/scenes/default.toml", []),
-    "orbit, additive, centre mode": (ROOT / "data/scenes/orbit.toml",
-                                     ['render.shadow_mode="center"']),
+    "orbit, additive, centre mode, one-sided": (ROOT / "data/scenes/orbit.toml", [
+        'render.shadow_mode="center"', 'render.soft_weight="one_sided"']),
     "orbit, over, falloff": (ROOT / "data/scenes/orbit.toml",
                              ['smoke.blend="over"', 'light.falloff="inverse_square"']),
     "smoke only, falloff": (ROOT / "tests/scenes/gl_smoke_only.toml",

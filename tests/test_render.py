@@ -81,6 +81,19 @@ def test_chunked_splat_equals_the_whole_class(prepared, chunk):
     np.testing.assert_allclose(np.asarray(got), np.asarray(whole), rtol=2e-6, atol=1e-6)
     np.testing.assert_allclose(np.asarray(whole[..., 1]), np.asarray(
         splat_sum(*args, weight=weight)), rtol=2e-6, atol=1e-6)
+    # a tuple of values: each summed by its own scatter (the frame loop's coverage and lit
+    # sum in one pass), the stacked channels' sums, whole and chunked
+    pair = lambda cov, pt, sel: (cov * cov, cov * weight(pt, sel))
+    for got in (splat_sum(*args, values=pair),
+                jax.jit(lambda: splat_sum(*args, chunk_pixels=chunk, values=pair))()):
+        assert isinstance(got, tuple) and len(got) == 2
+        for k in range(2):
+            np.testing.assert_allclose(np.asarray(got[k]), np.asarray(whole[..., k]),
+                                       rtol=2e-6, atol=1e-6)
+    # no classes: the sums of no particles, zero images of the sums' shapes
+    none = splat_sum(*args[:3], (), *args[4:], values=pair)
+    assert [a.shape for a in none] == [(cfg.height, cfg.width)] * 2
+    assert not any(np.any(np.asarray(a)) for a in none)
 
 
 def test_chunked_splat_takes_the_weights_dtype(prepared, x64):
