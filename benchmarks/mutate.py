@@ -461,7 +461,7 @@ MUTANTS = (
     M("soft_lit_at_always_centred", "8.5", "jax", "jsmoke/_shadow.py",
       "lit = [w * soft_step(d + bias - z, softness, one_sided)",
       "lit = [w * soft_step(d + bias - z, softness)",
-      k("tests/test_loop.py", "one_sided")),
+      k([F, "tests/test_loop.py"], "soft_lit_at or sided")),
     M("tap_sum_drops_a_tap", "4", "jax", "jsmoke/_shadow.py",
       "return (x[..., 0] + x[..., 1]) + (x[..., 2] + x[..., 3])",
       "return (x[..., 0] + x[..., 1]) + x[..., 2]",
