@@ -80,11 +80,13 @@ def shadow_taps(light: View, shadow_map: ShadowMap, points) -> Taps:
 
 
 def tap_sum(x):
-    """The sum over the 4 taps (the last axis) of x [..., 4], written as adds in the order
-    XLA's reduction adds them, (x0 + x1) + (x2 + x3), so the sum is the same to the bit.
-    XLA:CPU does not vectorise a reduction over a minor axis of 4 with elementwise
-    work fused into it: the soft weight of 22 M stored taps took 148 ms as
-    `jnp.sum(..., -1)` and 16 ms as adds (2-core CPU)."""
+    """The sum over the 4 taps (the last axis) of x [..., 4], written as adds, (x0 + x1) +
+    (x2 + x3): the order XLA:CPU's reduction of a plain array uses (so the mesh's PCF where
+    all four taps pass is 1 exactly, as it was); where work is fused into a reduction XLA
+    may add in another order, and sums can differ from `jnp.sum`'s in the last bit.
+    XLA:CPU does not vectorise a reduction over a minor axis of 4 with elementwise work
+    fused into it: the soft weight of 22 M stored taps took 148 ms as `jnp.sum(..., -1)`
+    and 16 ms as adds (2-core CPU)."""
     return (x[..., 0] + x[..., 1]) + (x[..., 2] + x[..., 3])
 
 
