@@ -137,6 +137,17 @@ def test_bench_unknown_knob_is_one_line_before_any_work(capsys, tmp_path):
     assert not (tmp_path / "b").exists()
 
 
+@pytest.mark.parametrize("argv, needle", [
+    (["--loop", "32x1"], "--loop: a loop size is WIDTH:K"),
+    (["--loop", "4:1"], "WIDTH >= 8 and K >= 1"),
+    (["--loop", "32:1", "--frames", "1"], "--frames must be >= 2"),
+])
+def test_bench_loop_bad_sizes_are_one_line_before_any_work(capsys, tmp_path, argv, needle):
+    _, line = run(capsys, ["bench", "--out", str(tmp_path / "b")] + argv, tmp_path)
+    assert needle in line, line
+    assert not (tmp_path / "b").exists()
+
+
 def test_unknown_command_is_one_line(capsys, tmp_path):
     _, line = run(capsys, ["draw"], tmp_path)
     assert "invalid choice: 'draw'" in line

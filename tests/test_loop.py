@@ -91,6 +91,34 @@ def test_render_loop_cli_matches_the_prepared_render(tmp_path):
     np.testing.assert_array_equal(streamed, kept)
 
 
+def test_bench_loop_writes_its_row(tmp_path):
+    """`jsmoke bench --loop`: one row of the frame loop against the prepared path and GL,
+    printed and in loop.json, for the size asked (32^2, 1 K particles: the orbit scene's
+    grid of 8 slots of 128)."""
+    p = subprocess.run([sys.executable, "-m", "jsmoke", "bench", "--loop", "32:1", "--frames",
+                        "2", "--out", str(tmp_path)], capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    import json
+    rows = json.loads((tmp_path / "loop.json").read_text())["rows"]
+    assert [(r["size"], r["particles"], r["frames"]) for r in rows] == [(32, 1024, 2)]
+    r = rows[0]
+    assert all(r[k] > 0 for k in ("loop_setup_s", "loop_first_frame_s", "loop_frame_ms",
+                                  "prepare_s", "prepared_render_ms"))
+    from jsmoke.gl import gl_available
+    assert ("gl_frame_ms" in r) == gl_available()[0]
+    assert "| 32² | 1,024 |" in p.stdout
+
+
+def test_startup_rows_time_every_run_and_keep_a_failure_line():
+    from jsmoke._bench_frames import startup_rows
+    rows = startup_rows({"help": ["--help"], "missing": ["render", "nowhere.toml"]}, runs=2)
+    ok, bad = rows
+    assert ok["argv"] == ["jsmoke", "--help"] and len(ok["wall_s"]) == 2
+    assert ok["exit_codes"] == [0, 0] and ok["error"] == "" and min(ok["wall_s"]) > 0
+    assert bad["exit_codes"] == [2, 2] and "nowhere.toml" in bad["error"]
+
+
 def test_render_loop_refuses_the_gl_backend():
     p = subprocess.run([sys.executable, "-m", "jsmoke", "render", "--loop", "--backend", "gl"],
                        capture_output=True, text=True, timeout=120)

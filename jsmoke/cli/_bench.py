@@ -21,12 +21,64 @@ def add_parser(sub):
                    help="sweep only these knobs, in this order (particles, size, shadow_map, "
                         "bound_scale, shadow_mode, scao_mode, rung; base: none); the base "
                         "row always")
+    b.add_argument("--loop", nargs="+", default=None, metavar="WIDTH:K",
+                   help="time the frame loop end to end instead of the sweep: the orbit "
+                        "scene at WIDTH^2 with K thousand particles, against the prepared "
+                        "path and the GL frame (e.g. --loop 256:16 512:64); writes loop.json")
+    b.add_argument("--frames", type=int, default=24, help="frames a --loop row draws")
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a scene override for every --loop row, e.g. smoke.shadows=opacity")
+    b.add_argument("--startup", action="store_true",
+                   help="time start-up instead of the sweep: `jsmoke render` and the "
+                        "README's main command, each run twice with an empty compile cache "
+                        "of their own (first run, second run); writes startup.json")
     b.set_defaults(func=cmd_bench)
     return b
 
 
+def cmd_frames(args) -> int:
+    """--loop and --startup: the end-to-end rows (`_bench_frames`)."""
+    from .. import _bench_frames as BF
+
+    sizes = []
+    if args.loop:
+        if args.frames < 2:
+            raise UserError("--frames must be >= 2 (the first frame compiles)")
+        try:
+            sizes = [BF.parse_size(s) for s in args.loop]
+        except ValueError as e:
+            raise UserError(f"--loop: {e}") from None
+    import jax
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    device = f"{jax.devices()[0].device_kind} ({jax.default_backend()})"
+    print(f"bench on {device}, jax {jax.__version__}; writing {out}/")
+    if args.startup:
+        rows = BF.startup_rows()
+        print("| command | first run | second run |\n|---|---|---|")
+        for r in rows:
+            print(BF.startup_line(r))
+        (out / "startup.json").write_text(json.dumps({"device": device, "rows": rows},
+                                                     indent=2))
+        print(f"wrote {out}/startup.json")
+    if sizes:
+        rows = []
+        print(BF.LOOP_HEADER)
+        for w, k in sizes:
+            rows.append(BF.loop_row(w, k, args.frames, args.set, with_gl=not args.no_gl))
+            print(BF.loop_line(rows[-1]), flush=True)
+        (out / "loop.json").write_text(json.dumps(
+            {"device": device, "sets": args.set, "rows": rows}, indent=2))
+        print(f"wrote {out}/loop.json")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from dataclasses import asdict
+
+    if args.loop or args.startup:
+        return cmd_frames(args)
 
     import jax
 
