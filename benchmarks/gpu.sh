@@ -4,7 +4,8 @@
 # It prints the device, checks the rasteriser's GL rules there (JAX against hand-computed
 # coverage, and against the GPU's own OpenGL driver, which may round or break ties its own
 # way), then runs the frame-loop benchmark (benchmarks/loop.py; loop.json), with RUNGS=1 the rung
-# sweep of `jsmoke bench` (rungs/), and last the loop again with opacity shadow maps.
+# sweep of `jsmoke bench` (rungs/), start-up (`jsmoke bench --startup`; startup/), and last
+# the loop again with opacity shadow maps.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-gpu-out}
@@ -21,6 +22,9 @@ if [ "${RUNGS:-0}" = 1 ]; then
     python3 -m jsmoke bench --knobs rung --no-solvers --repeats 5 --out "$OUT/rungs" 2>&1 \
         | tee "$OUT/rungs.log"
 fi
+# start-up as a user meets it: jsmoke render and the README's main command, first and second
+# run, each with an empty compile cache of its own
+python3 -m jsmoke bench --startup --out "$OUT/startup" 2>&1 | tee "$OUT/startup.log"
 # the loop with the smoke's own shadow (opacity maps, drawn every frame) at the middle size
 python3 benchmarks/loop.py --sizes 512:64 --frames 24 --set smoke.shadows=opacity \
     --out "$OUT/opacity" 2>&1 | tee "$OUT/loop_opacity.log"
