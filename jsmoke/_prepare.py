@@ -218,13 +218,19 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
 # --- the entry point ---------------------------------------------------------------------------
 
 def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
-            mesh: SceneMesh | None = None, layout: Layout | None = None) -> Prepared:
+            mesh: SceneMesh | None = None, layout: Layout | None = None,
+            once: bool = False) -> Prepared:
     """Compute, once, everything that the fitted parameters do not change.
 
     frames: number of frames (default scene.render.frames); views: camera indices (default
     all cameras of the scene); mesh: the scene's meshes if already loaded; layout: the
-    execution layout (default `resolve_layout()` for JAX's default backend). Raises
-    SceneError / FootprintError on unusable input."""
+    execution layout (default `resolve_layout()` for JAX's default backend). once: each
+    frame will be rendered at one set of parameters (`jsmoke render`), not at many (a
+    fit): with `render.fragment_cache_mb = "auto"` no fragments are cached then, since a
+    cache is a pass over every fragment (and a sort) made to spare the passes of later
+    renders (the default scene's first `jsmoke render`: 13.0-13.3 s against 15.0-16.2 s,
+    its compiles fewer; a number set there is kept). Raises SceneError / FootprintError on
+    unusable input."""
     _cache.enable()
     r = scene.render
     nframes = r.frames if frames is None else int(frames)
@@ -254,7 +260,8 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
                         maps, pairs, opacity)
     stage = _opacity.with_opacity_fragments if cfg.has_opacity else \
         _over.with_over_fragments if cfg.blend in ("over", "wboit") else with_fragment_cache
-    items, cfg = stage(items, cfg, r.fragment_cache_mb)
+    budget = 0 if once and r.fragment_cache_mb == "auto" else r.fragment_cache_mb
+    items, cfg = stage(items, cfg, budget)
 
     stacked = _stack(items)
     return Prepared(scene, cfg, stacked, tuple(f for f, _ in pairs), tuple(v for _, v in pairs),

@@ -116,6 +116,25 @@ def test_cli_render_png_and_raw(tmp_path):
     np.testing.assert_array_equal(img, to_8bit(arr, load_scene(None).color()))
 
 
+def test_cli_render_caches_no_fragments_unless_asked(tmp_path, capsys):
+    """`jsmoke render` draws each frame once: with fragment_cache_mb "auto" it builds no
+    fragment cache (prepare(once=True)); a number set in the scene is kept. Both draw the
+    same frame."""
+    frames = {}
+    for name, extra in (("auto", []), ("64", ["--set", "render.fragment_cache_mb=64"])):
+        raw = tmp_path / f"{name}.npy"
+        args = ["render", "-v", "-o", str(tmp_path / f"{name}.png"), "--raw", str(raw)] + extra
+        for s in SMALL:
+            args += ["--set", s]
+        assert main(args) == 0
+        out = capsys.readouterr()
+        text = out.out + out.err
+        assert ("fragments not cached" if name == "auto" else "fragments cached") in text, text
+        frames[name] = np.load(raw)
+    np.testing.assert_allclose(frames["auto"], frames["64"], rtol=1e-5, atol=2e-6)
+    assert np.abs(frames["auto"]).max() > 0.05
+
+
 def test_cli_render_animation_with_orbit(tmp_path):
     out, raw = tmp_path / "a.gif", tmp_path / "a.npy"
     args = ["render", "-o", str(out), "--raw", str(raw), "--frames", "3",

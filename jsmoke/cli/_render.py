@@ -111,10 +111,14 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
     from .._sharding import frame_devices, render_batched
 
     t0 = time.perf_counter()
-    prep = prepare(scene, frames=frames, views=(0,))
+    # each frame is drawn once, at these parameters: no fragment cache unless one is asked for
+    prep = prepare(scene, frames=frames, views=(0,), once=True)
     jax.block_until_ready(prep.frames)
     t1 = time.perf_counter()
-    layout = f"{prep.cfg.layout.describe()}; splat bound {prep.cfg.splat_bound}"
+    sm = prep.frames.smoke
+    cached = prep.cfg.cached or (sm is not None and sm.opacity is not None)
+    layout = (f"{prep.cfg.layout.describe()}; splat bound {prep.cfg.splat_bound}; fragments "
+              + ("cached" if cached else "not cached"))
     devices = frame_devices(None, frames)
     if len(devices) > 1:
         imgs, t_compile, times = render_batched(params, prep.frames, prep.cfg, devices, progress)
