@@ -195,6 +195,8 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     "auto"); returns (items, cfg) with cfg.cached telling which happened."""
     if not (cfg.has_shadow and cfg.has_smoke):
         return items, cfg
+    if budget_mb != "auto" and float(budget_mb) <= 0:
+        return items, cfg     # no cache: its fragments need not be counted (nor compiled)
     args = lambda fr: fragment_args(fr, cfg)
     per_pixel = [np.asarray(_fragcache.count_jit(*args(fr))) for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
