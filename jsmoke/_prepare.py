@@ -195,7 +195,7 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     "auto"); returns (items, cfg) with cfg.cached telling which happened."""
     if not (cfg.has_shadow and cfg.has_smoke):
         return items, cfg
-    if budget_mb != "auto" and float(budget_mb) <= 0:
+    if _fragcache.budget_mb(budget_mb) <= 0:
         return items, cfg     # no cache: its fragments need not be counted (nor compiled)
     args = lambda fr: fragment_args(fr, cfg)
     per_pixel = [np.asarray(_fragcache.count_jit(*args(fr))) for fr in items]

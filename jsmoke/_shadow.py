@@ -87,7 +87,12 @@ def tap_sum(x):
     XLA:CPU does not vectorise a reduction over a minor axis of 4 with elementwise work
     fused into it: the soft weight of 22 M stored taps took 148 ms as `jnp.sum(..., -1)`
     and 16 ms as adds (2-core CPU)."""
-    return (x[..., 0] + x[..., 1]) + (x[..., 2] + x[..., 3])
+    return _add_taps(x[..., 0], x[..., 1], x[..., 2], x[..., 3])
+
+
+def _add_taps(t0, t1, t2, t3):
+    """The 4 taps' terms added in the one order both `tap_sum` and `soft_lit_at` use."""
+    return (t0 + t1) + (t2 + t3)
 
 
 #: `[render] shadow_mode`: where a fragment's external shadow is looked up (MODEL.md 4).
@@ -190,7 +195,7 @@ def soft_lit_at(light: View, shadow_map: ShadowMap, points, bias, softness,
     1.12 s stacked, 0.58 s tap by tap, 2-core CPU)."""
     weights, depths, z, inside = _tap_list(light, shadow_map, points)
     lit = [w * soft_step(d + bias - z, softness, one_sided) for w, d in zip(weights, depths)]
-    return jnp.where(inside, (lit[0] + lit[1]) + (lit[2] + lit[3]), 1.0)
+    return jnp.where(inside, _add_taps(*lit), 1.0)
 
 
 def hard_lit(taps: Taps, bias):
