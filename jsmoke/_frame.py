@@ -26,6 +26,7 @@ if TYPE_CHECKING:
     from ._scene import Scene
 
 LIT_SUMS = ("scatter", "slabs", "kernel")
+OVER_ORDERS = ("sort", "scan")
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,11 @@ class Layout:
       that runs would only add work to).
     splat_chunk_pixels: a footprint class of more patch pixels than this is splatted a chunk
       of particles at a time (`_splat.splat_sum`), bounding a frame's memory (~50 bytes a
-      patch pixel while its class is summed)."""
+      patch pixel while its class is summed).
+    over_order: how the over rung orders a pixel's fragments where nothing is cached (the
+      frame loop, a render over the cache budget): "sort" (`_over.build`: every fragment
+      sorted by pixel and depth) or "scan" (`_over.scan_lit_sum`: the particles sorted, the
+      fragments drawn in that order by a scan)."""
     platform: str
     raster_tile: int
     raster_chunk: int
@@ -59,10 +64,14 @@ class Layout:
     lit_sum: str
     scatter_runs: bool
     splat_chunk_pixels: int = SPLAT_CHUNK_PIXELS
+    over_order: str = "sort"
 
     def __post_init__(self):
         if self.lit_sum not in LIT_SUMS:
             raise ValueError(f"lit_sum must be one of {', '.join(LIT_SUMS)}, got {self.lit_sum!r}")
+        if self.over_order not in OVER_ORDERS:
+            raise ValueError(f"over_order must be one of {', '.join(OVER_ORDERS)}, got "
+                             f"{self.over_order!r}")
 
     def tile_budget(self, *counts):
         """The rasteriser's `TileBudget` for these `_raster.tile_counts` in this layout: its
@@ -78,7 +87,8 @@ class Layout:
                    if self.raster_group else "")
                 + f"; lit sum by {self.lit_sum}"
                 + (" (run sums before scatters)" if self.scatter_runs else "")
-                + f"; splat chunks of {self.splat_chunk_pixels:,} patch pixels")
+                + f"; splat chunks of {self.splat_chunk_pixels:,} patch pixels"
+                + f"; uncached over by {self.over_order}")
 
 
 def resolve_layout(platform: str | None = None) -> Layout:
@@ -99,7 +109,8 @@ def resolve_layout(platform: str | None = None) -> Layout:
                       splat_chunk_pixels=1 << 26)
     return Layout(platform, raster_tile=16, raster_chunk=4, raster_pair_slots=True,
                   raster_group=16,
-                  lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False)
+                  lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False,
+                  over_order="scan" if platform == "cpu" else "sort")
 
 
 @dataclass(frozen=True)
@@ -177,9 +188,10 @@ class SmokeFrame(NamedTuple):
     over fragments of kappa f phi F (the lit sum, lit being 1), else None. opacity: the
     smoke's fragments with their opacity (`_opacity.OpacityFragments`), when
     `RenderConfig.has_opacity` (None over the budget). lit_sum [H, W]: the lit sum (sum of
-    kappa f phi F lit) at the parameters of the frame it is rendered with, formed beside
-    the coverage in one pass over the patches by the frame loop (`_loop`, additive
-    blending, uncached), else None."""
+    kappa f phi F lit; for blend = over, of T_f alpha_f F lit) at the parameters of the
+    frame it is rendered with, formed beside the coverage in one pass over the patches by
+    the frame loop (`_loop`: additive blending, and over with the "scan" order), else
+    None."""
     pos: jax.Array
     radius: jax.Array
     fade: jax.Array

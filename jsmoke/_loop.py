@@ -25,7 +25,7 @@ from . import _particles as particles
 from ._falloff import lit_and_falloff, target_of
 from ._frame import FrameData, RenderConfig, SmokeFrame, render_config, resolve_layout
 from ._mesh import load_meshes
-from ._over import needs_fragments
+from ._over import needs_fragments, scan_lit_sum
 from ._params import Params
 from ._prepare import footprint_classes, gbuffers, mesh_arrays
 from ._raster import shadow_map, tile_counts
@@ -219,6 +219,14 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
             weight = splat_weight(lit_at, pos, cfg.shadow_mode, cfg.shadow_blend)
             cov, lit = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels,
                                  values=lambda c, pt, sel: (c, c * weight(pt, sel)))
+        elif cfg.blend == "over" and needs_fragments(cfg) and not cfg.has_opacity \
+                and lay.over_order == "scan":
+            # the coverage and over's lit sum from one depth-ordered scan (`_over`)
+            cov, lit = scan_lit_sum(cam, lview, smap, cfg.bias, r.width, r.height, buckets,
+                                    pos, rr, ff, order, depth, cfg.soft_fade_distance,
+                                    cfg.shadow_mode, params.density, params.softness,
+                                    target=target, one_sided=cfg.soft_weight == "one_sided",
+                                    beta=cfg.shadow_blend, with_coverage=True)
         else:
             cov = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels)
         frame = FrameData(cam, lview, intensity, layer, smap,

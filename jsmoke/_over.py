@@ -36,16 +36,17 @@ import numpy as np
 
 from . import _fragcache, _oit_weight
 from ._camera import lead, to_view_space
-from ._falloff import factor_on, falloff, target_of
+from ._falloff import factor_on, falloff, lit_and_falloff, target_of
 from ._shadow import (
     one_sided_margin,
     per_fragment,
     shadow_point,
     shadow_taps,
     soft_step_and_slope,
+    splat_weight,
     tap_sum,
 )
-from ._splat import coverage, patches
+from ._splat import coverage, patches, window_patches
 from ._stored_jit import stored_jit
 
 
@@ -196,6 +197,109 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
             margin, gain = one_sided_margin(margin)
             taps = gain * taps
     return OverCache(index, c, front, taps, margin, inside, part[perm], f, dw)
+
+
+#: Groups of the depth-ordered scan (`scan_lit_sum`): G groups make a scan of T / G steps
+#: (T tiles) over two [G, H*W + 1] images. For 15,552 particles at 256^2 (T = 113k) on a
+#: 2-core CPU, G = 64 took 1.24 s, 128 1.66 s and 255 1.93 s: more groups mean fewer
+#: steps but images that leave the caches (255 groups: 67 MB each), and more to add up.
+SCAN_GROUPS = 64
+
+
+def scan_groups(count: int) -> int:
+    """G, the groups `scan_lit_sum` splits `count` tiles into (SCAN_GROUPS, never more
+    than there are tiles)."""
+    return max(1, min(count, SCAN_GROUPS))
+
+
+def scan_items(buckets: tuple):
+    """The tiles the scan draws (`scan_lit_sum`), from the footprint classes ((B, capacity),
+    ...): t, the smallest class's B, is the tile size; a particle of class B is drawn as
+    ceil(B / t)^2 tiles of t x t covering its B x B patch. Returns (t, slot [T], bound [T],
+    du [T], dv [T]) as numpy int32: each tile's particle slot, its class's B, and its offset
+    in the patch (pixels)."""
+    t = min(b for b, _ in buckets)
+    slot, bound, du, dv = [], [], [], []
+    start = 0
+    for b, cap in buckets:
+        s = -(-b // t)
+        u, v = np.meshgrid(np.arange(s) * t, np.arange(s) * t, indexing="xy")
+        slot.append(np.repeat(np.arange(start, start + cap), s * s))
+        bound.append(np.full(cap * s * s, b))
+        du.append(np.tile(u.reshape(-1), cap))
+        dv.append(np.tile(v.reshape(-1), cap))
+        start += cap
+    cat = lambda xs: np.concatenate(xs).astype(np.int32)
+    return t, cat(slot), cat(bound), cat(du), cat(dv)
+
+
+def scan_lit_sum(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
+                 order, depth, fade_distance, mode, density, softness, target=None,
+                 one_sided=False, beta=None, groups=None, with_coverage=False):
+    """sum over fragments of T_f alpha_f lit_f (times F with a `target`), [H, W]: what
+    `lit_sum(build(...), density, softness, ...)` gives, without sorting the fragments.
+
+    A frame drawn once (the frame loop, a render over the cache budget) paid for `build`'s
+    sort of every patch pixel by (pixel, depth), each frame: 9.6 s of an 11 s loop frame of
+    15,488 particles at 256^2 on a 2-core CPU. Here only the particles are sorted, front
+    to back (ties by index, as `depth_rank`), each cut into t x t tiles of its patch
+    (`scan_items`), and the tiles, in that order, split into G consecutive groups of n. A
+    scan of n steps draws the j-th tile of every group at once into per-group images: R_g,
+    the sum of kappa f phi drawn so far (P_f within the group is R_g at the fragment's
+    pixel before its own is added: a particle's tiles are disjoint), and L_g, the sum of
+    exp(-density P_f) alpha_f lit_f. The groups in front of g add E_g = sum_{h<g} R_h to
+    P_f, a factor exp(-density E_g) common to the pixel's fragments of group g:
+
+        lit = sum_g exp(-density E_g) L_g.
+
+    The same sums as the sorted cache's, added in another order (float rounding apart).
+    groups: G (default `scan_groups`). pos [M, 3], radius, fade, order [M] as prepared
+    (in the classes' slots; padding slots: order -1, fade 0); density, softness: scalars
+    (traced). with_coverage: return (sum of kappa f phi [H, W], lit), the coverage being
+    sum_g R_g (the frame loop then splats nothing else)."""
+    hw = width * height
+    m = pos.shape[0]
+    tile, slot, bound, du, dv = scan_items(buckets)
+    items = slot.shape[0]
+    g = scan_groups(items) if groups is None else int(groups)
+    n = -(-items // g)
+    # the tiles front to back: particles by depth rank, a particle's tiles together
+    rank = depth_rank(view, pos, order)
+    by_rank = jnp.argsort(rank[slot], stable=True)
+    pad = g * n - items        # padding tiles: one invisible slot (at the eye, fade 0)
+    take = lambda a, fill: jnp.concatenate([jnp.asarray(a)[by_rank],
+                                            jnp.full(pad, fill, jnp.int32)]).reshape(g, n).T
+    steps = (take(slot, m), take(bound, tile), take(du, 0), take(dv, 0))
+    pos = jnp.concatenate([pos, view.eye[None].astype(pos.dtype)])
+    radius = jnp.concatenate([radius, jnp.ones(1, radius.dtype)])
+    fade = jnp.concatenate([fade, jnp.zeros(1, fade.dtype)])
+    weight = splat_weight(lit_and_falloff(light_view, shadow_map, bias, softness, one_sided,
+                                          target), pos, mode, beta)
+    base = (jnp.arange(g, dtype=jnp.int32) * (hw + 1))[:, None, None]
+    dtype = jnp.result_type(pos.dtype, density, softness)
+    size = g * (hw + 1)
+
+    def step(acc, xs):
+        sel, b, u, v = xs
+        pt = window_patches(view, width, height, b, pos[sel], radius[sel], u, v, tile)
+        c = coverage(pt, fade[sel], depth, fade_distance).astype(dtype)
+        lit = jnp.broadcast_to(weight(pt, sel), c.shape).reshape(-1)   # center mode: [G, 1, 1]
+        c = c.reshape(-1)
+        at = (base + pt.index).reshape(-1)        # index H*W: each group's spare slot
+        front = acc[at]
+        w = jnp.exp(-density * front) * -jnp.expm1(-density * c) * lit.astype(dtype)
+        # R (first half) and L (second) in one array, updated by one scatter that needs the
+        # gather's result: as two arrays, XLA copied both every step (1.5 ms each at 256^2)
+        # to keep the gather's operand; joined on a last axis of 2, the join cost more
+        # (a patch's off-screen pixels share the spare slot: not unique indices)
+        return acc.at[jnp.concatenate([at, at + size])].add(jnp.concatenate([c, w])), None
+
+    acc, _ = jax.lax.scan(step, jnp.zeros(2 * size, dtype), steps)
+    run = acc[:size].reshape(g, hw + 1)[:, :hw]
+    lsum = acc[size:].reshape(g, hw + 1)[:, :hw]
+    ahead = jnp.concatenate([jnp.zeros((1, hw), dtype), jnp.cumsum(run, 0)[:-1]])
+    lit = jnp.sum(jnp.exp(-density * ahead) * lsum, 0).reshape(height, width)
+    return (jnp.sum(run, 0).reshape(height, width), lit) if with_coverage else lit
 
 
 def to_slabs(cache: OverCache, hw: int, size: int, slabs: int) -> OverCache:
@@ -377,7 +481,14 @@ def smoke_layer(params, frame, cfg):
     rho_s (A_s (1 - T) + g I_L sum_f T_f alpha_f F_f lit_f) (F = 1 without falloff)."""
     sm = frame.smoke
     opacity = -jnp.expm1(-params.density * sm.coverage_sum)        # 1 - T
-    if needs_fragments(cfg):
+    if needs_fragments(cfg) and sm.lit_sum is not None:
+        lit = sm.lit_sum        # drawn with the coverage, at these parameters (`_loop`)
+    elif needs_fragments(cfg) and sm.over is None and cfg.layout.over_order == "scan":
+        # nothing cached (the frame loop, a render over the budget): drawn in depth order
+        lit = scan_lit_sum(*build_args(frame, cfg), params.density, params.softness,
+                           target=target_of(cfg),
+                           one_sided=cfg.soft_weight == "one_sided", beta=cfg.shadow_blend)
+    elif needs_fragments(cfg):
         cache = sm.over
         if cache is None:       # over the budget: sorted here, every call (same values)
             cache = build(*build_args(frame, cfg), capacity=cfg.over_capacity,

@@ -88,6 +88,15 @@ def check_footprint(view: View, height: int, bound: int, pos, radius, where: str
 def patches(view: View, width: int, height: int, bound: int, pos: Positions,
             radius: PerParticle) -> Patches:
     """The B x B pixel patch of every billboard. Assumes `check_footprint` passed."""
+    return window_patches(view, width, height, bound, pos, radius, 0, 0, bound)
+
+
+def window_patches(view: View, width: int, height: int, bound, pos: Positions,
+                   radius: PerParticle, du, dv, size: int) -> Patches:
+    """The size x size window at offset (du, dv) (columns, rows; ints or int32 [N]) of each
+    billboard's bound x bound patch (bound: an int or int32 [N]), as `Patches` [N, size,
+    size]: the same values as those pixels of `patches`; a window pixel outside the patch
+    is dropped (index H*W, kernel 0), as are the patch's pixels off screen."""
     dtype = pos.dtype
     xv, yv, z = to_view_space(view, pos)
     visible = (z > view.near) & (z < view.far)
@@ -98,11 +107,16 @@ def patches(view: View, width: int, height: int, bound: int, pos: Positions,
     # centred at (i + 0.5, j + 0.5)
     cx = (xv / (zs * tx) + 1.0) * 0.5 * width
     cy = (1.0 - yv / (zs * ty)) * 0.5 * height
-    col0 = jnp.floor(cx - bound / 2.0 + 0.5).astype(jnp.int32)
-    row0 = jnp.floor(cy - bound / 2.0 + 0.5).astype(jnp.int32)
-    k = jnp.arange(bound, dtype=jnp.int32)
-    cols = col0[:, None, None] + k[None, None, :]                     # [N, 1, B]
-    rows = row0[:, None, None] + k[None, :, None]                     # [N, B, 1]
+    whole = isinstance(bound, int) and isinstance(du, int) and isinstance(dv, int) and \
+        du == dv == 0 and size == bound
+    b = bound if isinstance(bound, int) else jnp.asarray(bound)[:, None, None]
+    half = bound / 2.0 if isinstance(bound, int) else jnp.asarray(bound).astype(dtype) / 2.0
+    col0 = jnp.floor(cx - half + 0.5).astype(jnp.int32)
+    row0 = jnp.floor(cy - half + 0.5).astype(jnp.int32)
+    k = jnp.arange(size, dtype=jnp.int32)
+    offset = lambda d: d if isinstance(d, int) else jnp.asarray(d)[:, None, None]
+    cols = col0[:, None, None] + offset(du) + k[None, None, :]         # [N, 1, size]
+    rows = row0[:, None, None] + offset(dv) + k[None, :, None]         # [N, size, 1]
     # the pixel-centre ray eye + z d (dot(d, forward) = 1) meets the billboard's plane,
     # which faces the camera, at view depth z: lateral offsets scale linearly with z
     sx = ((cols.astype(dtype) + 0.5) / width * 2.0 - 1.0) * tx
@@ -112,6 +126,8 @@ def patches(view: View, width: int, height: int, bound: int, pos: Positions,
     qy = (zz * sy - yv[:, None, None]) / radius[:, None, None]
     kap = kernel(qx * qx + qy * qy)
     on = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height) & visible[:, None, None]
+    if not whole:
+        on = on & (cols - col0[:, None, None] < b) & (rows - row0[:, None, None] < b)
     kap = jnp.where(on, kap, 0.0)
     index = jnp.where(on, rows * width + cols, height * width)
     world = (lead(view.eye, 4) + zz[..., None] * (lead(view.forward, 4)

@@ -497,3 +497,107 @@ def test_layouts_sum_the_same():
         np.testing.assert_allclose(out[name][0], out["slabs"][0], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(out[name][1], out["slabs"][1], rtol=1e-4,
                                    atol=1e-5 * np.abs(out["slabs"][1]).max())
+
+
+# --- the depth-ordered scan (a frame drawn once) ----------------------------------------------
+
+SCAN_CASES = {
+    # exact ties in view depth (the lower index in front), mesh behind, centre-mode shadow
+    "ties": (SCENES / "over_ties.toml", []),
+    "pixel": (GRAD_SCENE, GRAD_SMALL),
+    "center": (GRAD_SCENE, GRAD_SMALL + ["render.shadow_mode=center"]),
+    "blend, one-sided, falloff": (GRAD_SCENE, GRAD_SMALL + [
+        "render.shadow_mode=blend", "render.shadow_blend=0.5", 'render.soft_weight="one_sided"',
+        'light.falloff="inverse_square"']),
+    # no shadow caster: the lit side is F alone
+    "falloff alone": (SCENES / "over_box_sphere.toml", [
+        'light.falloff="inverse_square"', "light.shadow_map_size=32"]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(SCAN_CASES))
+def test_scan_is_the_sorted_sum(name):
+    """`_over.scan_lit_sum` (the particles sorted, their tiles drawn in that order by a
+    scan over G groups) against the sorted fragments' `lit_sum(build(...))`, the order the
+    reference frames check: the same image for 1, 2, 3 groups and the default, which split
+    the depth order in different places (a tie across a group boundary included), and the
+    coverage it forms beside it is the splat's."""
+    path, sets = SCAN_CASES[name]
+    scene = jsmoke.load_scene(path, sets)
+    if name == "falloff alone":
+        scene = jsmoke.load_scene(path, sets + ["smoke.blend=over"])
+    prep = jsmoke.prepare(scene)
+    fr, cfg = prep.frame(0), prep.cfg
+    assert _over.needs_fragments(cfg)
+    p = Params.from_scene(scene)
+    args = _over.build_args(fr, cfg)
+    kw = dict(target=_over.target_of(cfg), one_sided=cfg.soft_weight == "one_sided",
+              beta=cfg.shadow_blend)
+    want = _over.lit_sum(_over.build(*args, capacity=cfg.over_capacity, **kw), p.density,
+                         p.softness, cfg.width, cfg.height, cfg.layout)
+    assert float(jnp.max(want)) > 0.05
+    items = _over.scan_items(cfg.buckets)[1].shape[0]
+    for groups in (1, 2, 3, None):
+        cov, lit = _over.scan_lit_sum(*args, p.density, p.softness, groups=groups,
+                                      with_coverage=True, **kw)
+        np.testing.assert_allclose(lit, want, rtol=1e-5, atol=1e-6 * float(jnp.max(want)),
+                                   err_msg=f"groups {groups} of {items} tiles")
+        np.testing.assert_allclose(cov, fr.smoke.coverage_sum, rtol=1e-5, atol=1e-6)
+
+
+def test_scan_gradient_is_the_sorted_sums(x64):
+    """d/d density and d/d softness of the scan's sum (plain forward-mode autodiff through
+    the scan) against the sorted cache's custom JVP, in float64."""
+    scene, prep = grad_prepared("pixel")
+    fr, cfg = as_float64(prep.frame(0)), prep.cfg
+    args = _over.build_args(fr, cfg)
+    cache = _over.build(*args, capacity=cfg.over_capacity)
+    th = jnp.asarray([scene.params.density, scene.params.softness], jnp.float64)
+    sorted_ = lambda t: _over.lit_sum(cache, t[0], t[1], cfg.width, cfg.height, cfg.layout)
+    scanned = lambda t: _over.scan_lit_sum(*args, t[0], t[1], groups=3)
+    a, b = jax.jacfwd(sorted_)(th), jax.jacfwd(scanned)(th)
+    assert float(jnp.min(jnp.max(jnp.abs(a), (0, 1)))) > 1e-3       # both columns live
+    np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
+
+
+def test_scan_tiles_cover_each_patch_once():
+    """`scan_items`: a class of bound B is ceil(B / t)^2 tiles of t x t (t the smallest
+    class's B); `_splat.window_patches` over a particle's tiles gives each pixel of its
+    B x B patch once, with `patches`' values, and nothing outside it."""
+    from jsmoke._camera import make_view
+    from jsmoke._splat import patches, window_patches
+
+    buckets = ((20, 3), (12, 2), (8, 1))
+    t, slot, bound, du, dv = _over.scan_items(buckets)
+    assert t == 8 and slot.shape[0] == 3 * 9 + 2 * 4 + 1
+    np.testing.assert_array_equal(np.bincount(slot), [9, 9, 9, 4, 4, 1])
+    view = make_view(eye=(0.0, 0.0, 4.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0),
+                     fov_deg=50.0, aspect=1.0, near=0.1, far=20.0)
+    rng = np.random.default_rng(3)
+    pos = jnp.asarray(rng.uniform(-1.2, 1.2, (6, 3)), jnp.float32)
+    # footprints up to 15, 7.7 and 4.6 px: each inside its class's patch less 2 px
+    radius = jnp.asarray([0.5, 0.5, 0.5, 0.25, 0.25, 0.15], jnp.float32)
+    w = h = 40
+    for s in range(6):
+        b = int(bound[slot == s][0])
+        whole = patches(view, w, h, b, pos[s:s + 1], radius[s:s + 1])
+        got = np.zeros(w * h + 1)
+        for k in np.flatnonzero(slot == s):
+            win = window_patches(view, w, h, jnp.asarray([b]), pos[s:s + 1], radius[s:s + 1],
+                                 jnp.asarray([du[k]]), jnp.asarray([dv[k]]), t)
+            np.add.at(got, np.asarray(win.index).ravel(), np.asarray(win.kernel).ravel())
+        want = np.zeros(w * h + 1)
+        np.add.at(want, np.asarray(whole.index).ravel(), np.asarray(whole.kernel).ravel())
+        assert (want[:-1] > 0).sum() >= 9
+        np.testing.assert_array_equal(got[:-1], want[:-1])
+
+
+def test_loop_over_draws_by_scan_on_a_cpu():
+    """The CPU layout draws an uncached over frame by the scan (the GPU's sorts), and a
+    layout with another order is refused."""
+    from jsmoke._frame import Layout, resolve_layout
+
+    assert resolve_layout("cpu").over_order == "scan"
+    assert resolve_layout("gpu").over_order == "sort"
+    with pytest.raises(ValueError, match="over_order must be one of sort, scan"):
+        Layout("cpu", 16, 4, True, 16, "slabs", False, over_order="bubble")
