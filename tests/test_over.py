@@ -575,8 +575,10 @@ def test_scan_tiles_cover_each_patch_once():
                      fov_deg=50.0, aspect=1.0, near=0.1, far=20.0)
     rng = np.random.default_rng(3)
     pos = jnp.asarray(rng.uniform(-1.2, 1.2, (6, 3)), jnp.float32)
-    # footprints up to 15, 7.7 and 4.6 px: each inside its class's patch less 2 px
-    radius = jnp.asarray([0.5, 0.5, 0.5, 0.25, 0.25, 0.15], jnp.float32)
+    # footprints up to 15, 7.7 and 4.6 px, inside their classes' patches; slot 0's (0.8,
+    # up to 25 px) overflows its 20 px patch, whose tiles reach 24 px: the windows must
+    # drop what lies outside the patch, as the patch does
+    radius = jnp.asarray([0.8, 0.5, 0.5, 0.25, 0.25, 0.15], jnp.float32)
     w = h = 40
     for s in range(6):
         b = int(bound[slot == s][0])
