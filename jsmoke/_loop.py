@@ -219,14 +219,17 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
             weight = splat_weight(lit_at, pos, cfg.shadow_mode, cfg.shadow_blend)
             cov, lit = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels,
                                  values=lambda c, pt, sel: (c, c * weight(pt, sel)))
-        elif cfg.blend == "over" and needs_fragments(cfg) and not cfg.has_opacity \
+        elif cfg.blend == "over" and (needs_fragments(cfg) or cfg.has_opacity) \
                 and lay.over_order == "scan":
-            # the coverage and over's lit sum from one depth-ordered scan (`_over`)
+            # the coverage and over's lit sum from one depth-ordered scan (`_over`); with
+            # opacity maps each fragment's lit side is F lit S
+            lit_at = _opacity.direct_lit_at(params, lview, smap, maps, cfg) \
+                if cfg.has_opacity else None
             cov, lit = scan_lit_sum(cam, lview, smap, cfg.bias, r.width, r.height, buckets,
                                     pos, rr, ff, order, depth, cfg.soft_fade_distance,
                                     cfg.shadow_mode, params.density, params.softness,
                                     target=target, one_sided=cfg.soft_weight == "one_sided",
-                                    beta=cfg.shadow_blend, with_coverage=True)
+                                    beta=cfg.shadow_blend, with_coverage=True, lit_at=lit_at)
         else:
             cov = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels)
         frame = FrameData(cam, lview, intensity, layer, smap,

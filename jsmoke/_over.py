@@ -235,7 +235,7 @@ def scan_items(buckets: tuple):
 
 def scan_lit_sum(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade,
                  order, depth, fade_distance, mode, density, softness, target=None,
-                 one_sided=False, beta=None, groups=None, with_coverage=False):
+                 one_sided=False, beta=None, groups=None, with_coverage=False, lit_at=None):
     """sum over fragments of T_f alpha_f lit_f (times F with a `target`), [H, W]: what
     `lit_sum(build(...), density, softness, ...)` gives, without sorting the fragments.
 
@@ -256,7 +256,9 @@ def scan_lit_sum(view, light_view, shadow_map, bias, width, height, buckets, pos
     groups: G (default `scan_groups`). pos [M, 3], radius, fade, order [M] as prepared
     (in the classes' slots; padding slots: order -1, fade 0); density, softness: scalars
     (traced). with_coverage: return (sum of kappa f phi [H, W], lit), the coverage being
-    sum_g R_g (the frame loop then splats nothing else)."""
+    sum_g R_g (the frame loop then splats nothing else). lit_at: the lit side as a function
+    of world points [..., 3] -> [...] (the opacity rung's F lit S, `_opacity.direct_lit_at`),
+    in place of the shadow map's soft weight times F."""
     hw = width * height
     m = pos.shape[0]
     tile, slot, bound, du, dv = scan_items(buckets)
@@ -273,8 +275,9 @@ def scan_lit_sum(view, light_view, shadow_map, bias, width, height, buckets, pos
     pos = jnp.concatenate([pos, view.eye[None].astype(pos.dtype)])
     radius = jnp.concatenate([radius, jnp.ones(1, radius.dtype)])
     fade = jnp.concatenate([fade, jnp.zeros(1, fade.dtype)])
-    weight = splat_weight(lit_and_falloff(light_view, shadow_map, bias, softness, one_sided,
-                                          target), pos, mode, beta)
+    if lit_at is None:
+        lit_at = lit_and_falloff(light_view, shadow_map, bias, softness, one_sided, target)
+    weight = splat_weight(lit_at, pos, mode, beta)
     base = (jnp.arange(g, dtype=jnp.int32) * (hw + 1))[:, None, None]
     dtype = jnp.result_type(pos.dtype, density, softness)
     size = g * (hw + 1)

@@ -352,8 +352,9 @@ GRAD_SMALL = ["render.width=32", "render.height=32", "smoke.per_slot=12",
 
 @pytest.mark.parametrize("blend, shadow_mode, cached", [
     ("additive", "pixel", True), ("over", "center", True),
-    # without stored fragments the additive sum is splatted from the particles (autodiff)
-    ("additive", "center", False)])
+    # without stored fragments the additive sum is splatted from the particles, and over's
+    # drawn by the depth-ordered scan on a CPU (`_over.scan_lit_sum`; both by autodiff)
+    ("additive", "center", False), ("over", "pixel", False)])
 def test_gradient_with_opacity_shadows(x64, blend, shadow_mode, cached):
 
     ov = GRAD_SMALL + [f"smoke.blend={blend}", f"render.shadow_mode={shadow_mode}"]
@@ -372,10 +373,15 @@ def test_gradient_with_opacity_shadows(x64, blend, shadow_mode, cached):
 @pytest.mark.parametrize("sets", [
     [], ['render.shadow_mode="center"', 'light.falloff="inverse_square"'],
     ['render.shadow_mode="blend"', 'render.soft_weight="one_sided"'],
-    ['smoke.blend="over"']], ids=["pixel", "center_falloff", "blend_one_sided", "over"])
+    ['smoke.blend="over"'],
+    ['smoke.blend="over"', 'render.shadow_mode="center"', 'light.falloff="inverse_square"'],
+    ['smoke.blend="over"', 'render.shadow_mode="blend"', 'render.soft_weight="one_sided"']],
+    ids=["pixel", "center_falloff", "blend_one_sided", "over", "over_center_falloff",
+         "over_blend_one_sided"])
 def test_uncached_is_the_same_function(sets):
-    """Over the fragment budget the fragments are built inside render (over) or the lit sum
-    is splatted from the particles (additive): the same image."""
+    """Over the fragment budget the lit sum is splatted from the particles (additive) or,
+    for over, drawn in depth order by the scan on a CPU (a GPU's layout builds and sorts
+    the fragments inside render): the same image as the stored fragments'."""
     scene = jsmoke.load_scene(SCENES / "fit_softness.toml", GRAD_SMALL + sets)
     cached = jsmoke.prepare(scene)
     plain = jsmoke.prepare(jsmoke.load_scene(
