@@ -52,10 +52,11 @@ class Layout:
     splat_chunk_pixels: a footprint class of more patch pixels than this is splatted a chunk
       of particles at a time (`_splat.splat_sum`), bounding a frame's memory (~50 bytes a
       patch pixel while its class is summed).
-    over_order: how the over rung orders a pixel's fragments where nothing is cached (the
-      frame loop, a render over the cache budget): "sort" (`_over.build`: every fragment
-      sorted by pixel and depth) or "scan" (`_over.scan_lit_sum`: the particles sorted, the
-      fragments drawn in that order by a scan)."""
+    over_order: how the over rung orders a pixel's fragments where nothing is stored (the
+      frame loop, a render over the cache budget; with opacity maps too): "sort"
+      (`_over.build`, `_opacity.build`: every fragment sorted by pixel and depth) or "scan"
+      (`_over.scan_lit_sum`: the particles sorted, their fragments drawn in that order by
+      a scan)."""
     platform: str
     raster_tile: int
     raster_chunk: int
