@@ -88,7 +88,8 @@ def check_footprint(view: View, height: int, bound: int, pos, radius, where: str
 def patches(view: View, width: int, height: int, bound: int, pos: Positions,
             radius: PerParticle) -> Patches:
     """The B x B pixel patch of every billboard. Assumes `check_footprint` passed."""
-    return window_patches(view, width, height, bound, pos, radius, 0, 0, bound)
+    # (a static int, whatever integer type the classes carry: the whole patch, unclipped)
+    return window_patches(view, width, height, int(bound), pos, radius, 0, 0, int(bound))
 
 
 def window_patches(view: View, width: int, height: int, bound, pos: Positions,
