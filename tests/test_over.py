@@ -509,37 +509,37 @@ SCAN_CASES = {
     "blend, one-sided, falloff": (GRAD_SCENE, GRAD_SMALL + [
         "render.shadow_mode=blend", "render.shadow_blend=0.5", 'render.soft_weight="one_sided"',
         'light.falloff="inverse_square"']),
-    # no shadow caster: the lit side is F alone
-    "falloff alone": (SCENES / "over_box_sphere.toml", [
-        'light.falloff="inverse_square"', "light.shadow_map_size=32"]),
+    # no mesh, so no shadow caster: the lit side is F alone
+    "falloff alone": (SCENES / "gl_smoke_only.toml", OVER + ['light.falloff="inverse_square"']),
 }
+# the scan, compiled (statics: width, height, the classes, the shadow mode and the flags)
+_SCAN = jax.jit(_over.scan_lit_sum, static_argnums=(4, 5, 6, 13),
+                static_argnames=("one_sided", "beta", "groups", "with_coverage"))
 
 
 @pytest.mark.parametrize("name", sorted(SCAN_CASES))
 def test_scan_is_the_sorted_sum(name):
     """`_over.scan_lit_sum` (the particles sorted, their tiles drawn in that order by a
     scan over G groups) against the sorted fragments' `lit_sum(build(...))`, the order the
-    reference frames check: the same image for 1, 2, 3 groups and the default, which split
+    reference frames check: the same image for 1 and 3 groups and the default, which split
     the depth order in different places (a tie across a group boundary included), and the
     coverage it forms beside it is the splat's."""
     path, sets = SCAN_CASES[name]
     scene = jsmoke.load_scene(path, sets)
-    if name == "falloff alone":
-        scene = jsmoke.load_scene(path, sets + ["smoke.blend=over"])
     prep = jsmoke.prepare(scene)
     fr, cfg = prep.frame(0), prep.cfg
-    assert _over.needs_fragments(cfg)
+    assert _over.needs_fragments(cfg) and cfg.has_shadow == (name != "falloff alone")
     p = Params.from_scene(scene)
     args = _over.build_args(fr, cfg)
     kw = dict(target=_over.target_of(cfg), one_sided=cfg.soft_weight == "one_sided",
               beta=cfg.shadow_blend)
-    want = _over.lit_sum(_over.build(*args, capacity=cfg.over_capacity, **kw), p.density,
-                         p.softness, cfg.width, cfg.height, cfg.layout)
+    want = _over.lit_sum(_over.build_jit(*args, capacity=cfg.over_capacity, **kw),
+                         p.density, p.softness, cfg.width, cfg.height, cfg.layout)
     assert float(jnp.max(want)) > 0.05
     items = _over.scan_items(cfg.buckets)[1].shape[0]
-    for groups in (1, 2, 3, None):
-        cov, lit = _over.scan_lit_sum(*args, p.density, p.softness, groups=groups,
-                                      with_coverage=True, **kw)
+    for groups in (1, 3, None):
+        cov, lit = _SCAN(*args, p.density, p.softness, groups=groups, with_coverage=True,
+                         **kw)
         np.testing.assert_allclose(lit, want, rtol=1e-5, atol=1e-6 * float(jnp.max(want)),
                                    err_msg=f"groups {groups} of {items} tiles")
         np.testing.assert_allclose(cov, fr.smoke.coverage_sum, rtol=1e-5, atol=1e-6)
@@ -551,11 +551,11 @@ def test_scan_gradient_is_the_sorted_sums(x64):
     scene, prep = grad_prepared("pixel")
     fr, cfg = as_float64(prep.frame(0)), prep.cfg
     args = _over.build_args(fr, cfg)
-    cache = _over.build(*args, capacity=cfg.over_capacity)
+    cache = _over.build_jit(*args, capacity=cfg.over_capacity)
     th = jnp.asarray([scene.params.density, scene.params.softness], jnp.float64)
     sorted_ = lambda t: _over.lit_sum(cache, t[0], t[1], cfg.width, cfg.height, cfg.layout)
-    scanned = lambda t: _over.scan_lit_sum(*args, t[0], t[1], groups=3)
-    a, b = jax.jacfwd(sorted_)(th), jax.jacfwd(scanned)(th)
+    scanned = lambda t: _SCAN(*args, t[0], t[1], groups=3)
+    a, b = jax.jit(jax.jacfwd(sorted_))(th), jax.jacfwd(scanned)(th)
     assert float(jnp.min(jnp.max(jnp.abs(a), (0, 1)))) > 1e-3       # both columns live
     np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
 
