@@ -509,10 +509,8 @@ def smoke_layer(params, frame, cfg):
         lit_sum = sm.lit_sum    # drawn with the coverage, at these parameters (`_loop`)
     elif cfg.blend == "over" and sm.opacity is None and cfg.layout.over_order == "scan":
         # nothing stored: drawn in depth order, F lit S at each fragment (`_over`)
-        lit_sum = _over.scan_lit_sum(
-            *_over.build_args(frame, cfg), params.density, params.softness,
-            beta=cfg.shadow_blend, lit_at=direct_lit_at(params, frame.light_view,
-                                                        frame.shadow_map, frame.opacity, cfg))
+        lit_sum = _over.frame_scan_lit_sum(params, frame, cfg, lit_at=direct_lit_at(
+            params, frame.light_view, frame.shadow_map, frame.opacity, cfg))
     else:
         lit_sum = _lit_sum(params.density, params.softness, _fragments_of(frame, cfg),
                            cfg.width, cfg.height, cfg.blend)

@@ -200,9 +200,10 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
 
 
 #: Groups of the depth-ordered scan (`scan_lit_sum`): G groups make a scan of T / G steps
-#: (T tiles) over two [G, H*W + 1] images. For 15,552 particles at 256^2 (T = 113k) on a
-#: 2-core CPU, G = 64 took 1.24 s, 128 1.66 s and 255 1.93 s: more groups mean fewer
-#: steps but images that leave the caches (255 groups: 67 MB each), and more to add up.
+#: (T tiles) over two [G, H*W + 1] images (held as the two halves of one array). For
+#: 15,552 particles at 256^2 (T = 113k) on a 2-core CPU, G = 64 took 1.24 s, 128 1.66 s
+#: and 255 1.93 s: more groups mean fewer steps but images that leave the caches (255
+#: groups: 67 MB each), and more to add up.
 SCAN_GROUPS = 64
 
 
@@ -303,6 +304,15 @@ def scan_lit_sum(view, light_view, shadow_map, bias, width, height, buckets, pos
     ahead = jnp.concatenate([jnp.zeros((1, hw), dtype), jnp.cumsum(run, 0)[:-1]])
     lit = jnp.sum(jnp.exp(-density * ahead) * lsum, 0).reshape(height, width)
     return (jnp.sum(run, 0).reshape(height, width), lit) if with_coverage else lit
+
+
+def frame_scan_lit_sum(params, frame, cfg, lit_at=None):
+    """`scan_lit_sum` of a prepared item (a FrameData) at these parameters: the lit sum of
+    a frame whose fragments are not stored. lit_at: as `scan_lit_sum`'s (the opacity
+    rung's F lit S); else the frame's soft weight times F."""
+    return scan_lit_sum(*build_args(frame, cfg), params.density, params.softness,
+                        target=target_of(cfg), one_sided=cfg.soft_weight == "one_sided",
+                        beta=cfg.shadow_blend, lit_at=lit_at)
 
 
 def to_slabs(cache: OverCache, hw: int, size: int, slabs: int) -> OverCache:
@@ -488,9 +498,7 @@ def smoke_layer(params, frame, cfg):
         lit = sm.lit_sum        # drawn with the coverage, at these parameters (`_loop`)
     elif needs_fragments(cfg) and sm.over is None and cfg.layout.over_order == "scan":
         # nothing cached (the frame loop, a render over the budget): drawn in depth order
-        lit = scan_lit_sum(*build_args(frame, cfg), params.density, params.softness,
-                           target=target_of(cfg),
-                           one_sided=cfg.soft_weight == "one_sided", beta=cfg.shadow_blend)
+        lit = frame_scan_lit_sum(params, frame, cfg)
     elif needs_fragments(cfg):
         cache = sm.over
         if cache is None:       # over the budget: sorted here, every call (same values)
