@@ -38,7 +38,7 @@ from ._shadow import (
     soft_step_and_slope,
     tap_sum,
 )
-from ._splat import coverage, patches
+from ._splat import SPLAT_CHUNK_PIXELS, coverage, patches, splat_sum
 from ._stored_jit import stored_jit
 
 
@@ -140,13 +140,15 @@ def _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos, 
 
 
 def count(view, light_view, shadow_map, bias, width, height, buckets, pos, radius, fade, depth,
-          fade_distance, mode):
+          fade_distance, mode, chunk_pixels=SPLAT_CHUNK_PIXELS):
     """Live fragments (coverage > 0) of one frame per pixel, [H*W] int32 (the coverage
-    alone: the same in every shadow mode, so the taps are skipped as in "center")."""
-    idx, cov, *_ = _fragments(view, light_view, shadow_map, bias, width, height, buckets, pos,
-                              radius, fade, depth, fade_distance, "center")
-    hw = width * height
-    return jnp.zeros(hw, jnp.int32).at[jnp.where(cov > 0, idx, hw)].add(1, mode="drop")
+    alone: the same in every shadow mode). Counted as `_splat.splat_sum` sums, a class of
+    more than chunk_pixels patch pixels a chunk of particles at a time: the count decides
+    whether a cache fits, so it must fit where the cache does not (counted whole, 1024^2
+    with 262k particles asked for 28 GB)."""
+    one = lambda c, pt, sel: (c > 0).astype(jnp.int32)
+    return splat_sum(view, width, height, buckets, pos, radius, fade, depth, fade_distance,
+                     values=one, chunk_pixels=chunk_pixels).reshape(-1)
 
 
 def _to_slabs(index, weight, margin, hw: int, size: int, slabs: int) -> FragmentCache:
@@ -210,7 +212,7 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
 
 
 _STATIC = ("width", "height", "buckets", "mode")
-count_jit = stored_jit(count, static_argnames=_STATIC)
+count_jit = stored_jit(count, static_argnames=_STATIC + ("chunk_pixels",))
 build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"))
 
 

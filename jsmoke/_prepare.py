@@ -198,7 +198,8 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     if _fragcache.budget_mb(budget_mb) <= 0:
         return items, cfg     # no cache: its fragments need not be counted (nor compiled)
     args = lambda fr: fragment_args(fr, cfg)
-    per_pixel = [np.asarray(_fragcache.count_jit(*args(fr))) for fr in items]
+    per_pixel = [np.asarray(_fragcache.count_jit(
+        *args(fr), chunk_pixels=cfg.layout.splat_chunk_pixels)) for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
     slab = None
     nbytes = capacity * _fragcache.bytes_per_fragment(cfg.shadow_mode)

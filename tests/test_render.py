@@ -286,6 +286,25 @@ def test_gpu_lit_sum_kernel_matches_the_scatter(prepared):
                                        atol=2e-6 * float(jnp.max(jnp.abs(dwant))))
 
 
+def test_fragment_count_in_chunks_is_the_whole_count(prepared):
+    """The live-fragment count (what decides whether a cache fits) taken a chunk of
+    particles at a time, as a large frame is, equals the count of every fragment, which
+    equals the live fragments a built cache holds."""
+    from jsmoke import _fragcache as FC
+    from jsmoke._prepare import fragment_args
+    scene, prep = prepared
+    fr, cfg = prep.frame(0), prep.cfg
+    args = fragment_args(fr, cfg)
+    whole = np.asarray(FC.count_jit(*args))
+    # chunks of 3 particles of the largest class (and a few of every other)
+    small = 3 * max(b for b, _ in cfg.buckets) ** 2
+    chunked = np.asarray(FC.count_jit(*args, chunk_pixels=small))
+    assert whole.dtype == chunked.dtype == np.int32
+    np.testing.assert_array_equal(chunked, whole)
+    idx, cov, *_ = FC._fragments(*args[:12], "center")
+    assert int(whole.sum()) == int(jnp.sum(cov > 0)) > 1000
+
+
 def test_slab_layout_equals_the_flat_cache(prepared):
     # the CPU's slab layout (jsmoke._fragcache._to_slabs) against the flat sorted cache:
     # the same lit sum and d/d softness, every live fragment kept
