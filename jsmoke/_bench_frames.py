@@ -49,10 +49,12 @@ def loop_settings(width: int, kparticles: int) -> list[str]:
             f"smoke.per_slot={per}", "smoke.spacing=0.05"]
 
 
-def loop_row(width: int, kparticles: int, frames: int, sets=(), with_gl: bool = True) -> dict:
-    """One row: the loop's setup, first frame and median frame; prepare's time for all the
-    frames and the prepared render's first and median frame; the GL frame (when with_gl and
-    GL starts)."""
+def loop_row(width: int, kparticles: int, frames: int, sets=(), with_gl: bool = True,
+             layout=None, with_prepared: bool = True) -> dict:
+    """One row: the loop's setup, first frame and median frame (in `layout`, a
+    `_frame.Layout`, default this device's); prepare's time for all the frames and the
+    prepared render's first and median frame (when with_prepared); the GL frame (when
+    with_gl and GL starts)."""
     import jax
     import numpy as np
 
@@ -64,7 +66,7 @@ def loop_row(width: int, kparticles: int, frames: int, sets=(), with_gl: bool = 
     scene = load_scene(ORBIT, loop_settings(width, kparticles) + list(sets))
     params = Params.from_scene(scene)
     t0 = time.perf_counter()
-    loop = make_loop(scene, frames)
+    loop = make_loop(scene, frames, layout=layout)
     jax.block_until_ready(loop.initial)
     t1 = time.perf_counter()
     st, img = loop.step(params, loop.initial)
@@ -78,7 +80,10 @@ def loop_row(width: int, kparticles: int, frames: int, sets=(), with_gl: bool = 
         times.append(time.perf_counter() - ta)
     out = {"size": width, "particles": scene.smoke.count, "frames": frames,
            "loop_setup_s": t1 - t0, "loop_first_frame_s": t2 - t1,
-           "loop_frame_ms": 1e3 * float(np.median(times)) if times else float("nan")}
+           "loop_frame_ms": 1e3 * float(np.median(times)) if times else float("nan"),
+           "layout": loop.cfg.layout.describe()}
+    if not with_prepared:
+        return out | (gl_frames(scene, frames) if with_gl else {})
     t3 = time.perf_counter()
     prep = prepare(scene, frames=frames, views=(0,))
     jax.block_until_ready(prep.frames)
@@ -124,10 +129,11 @@ LOOP_HEADER = ("| size | particles | loop setup | loop first frame | loop frame 
 def loop_line(r: dict) -> str:
     gl = (f"{r['gl_frame_ms']:.2f} ms (+ {r['gl_readback_ms']:.2f} ms)"
           if "gl_frame_ms" in r else "-")
+    prep = (f"{r['prepare_s']:.2f} s | {r['prepared_first_frame_s']:.2f} s | "
+            f"{r['prepared_render_ms']:.2f} ms" if "prepare_s" in r else "- | - | -")
     return (f"| {r['size']}² | {r['particles']:,} | {r['loop_setup_s']:.2f} s | "
             f"{r['loop_first_frame_s']:.2f} s | {r['loop_frame_ms']:.2f} ms | "
-            f"{r['prepare_s']:.2f} s | {r['prepared_first_frame_s']:.2f} s | "
-            f"{r['prepared_render_ms']:.2f} ms | {gl} |")
+            f"{prep} | {gl} |")
 
 
 #: The commands `--startup` times, as a user types them (after `jsmoke`): a frame of the

@@ -27,6 +27,7 @@ if TYPE_CHECKING:
 
 LIT_SUMS = ("scatter", "slabs", "kernel")
 OVER_ORDERS = ("sort", "scan")
+UNCACHED_SPLATS = ("patches", "tiles")
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,12 @@ class Layout:
       frame loop, a render over the cache budget; with opacity maps too): "sort"
       (`_over.build`, `_opacity.build`: every fragment sorted by pixel and depth) or "scan"
       (`_over.scan_lit_sum`: the particles sorted, their fragments drawn in that order by
-      a scan)."""
+      a scan).
+    uncached_splat: how the frame loop sums the additive rung's coverage and lit sum:
+      "patches" (`_splat.splat_sum`: every patch pixel scatter-added into the image) or
+      "tiles" (`_tile_splat.tile_sums`: the particles binned to 8 x 8 screen tiles, each
+      tile's pixels summed over its particles, one add per pixel per 32 particles).
+    tile_batch: work items of 32 particles x 64 pixels per step of the tile splat's scan."""
     platform: str
     raster_tile: int
     raster_chunk: int
@@ -66,6 +72,8 @@ class Layout:
     scatter_runs: bool
     splat_chunk_pixels: int = SPLAT_CHUNK_PIXELS
     over_order: str = "sort"
+    uncached_splat: str = "patches"
+    tile_batch: int = 2048
 
     def __post_init__(self):
         if self.lit_sum not in LIT_SUMS:
@@ -73,6 +81,11 @@ class Layout:
         if self.over_order not in OVER_ORDERS:
             raise ValueError(f"over_order must be one of {', '.join(OVER_ORDERS)}, got "
                              f"{self.over_order!r}")
+        if self.uncached_splat not in UNCACHED_SPLATS:
+            raise ValueError(f"uncached_splat must be one of {', '.join(UNCACHED_SPLATS)}, "
+                             f"got {self.uncached_splat!r}")
+        if int(self.tile_batch) < 1:
+            raise ValueError(f"tile_batch must be >= 1, got {self.tile_batch}")
 
     def tile_budget(self, *counts):
         """The rasteriser's `TileBudget` for these `_raster.tile_counts` in this layout: its
@@ -89,7 +102,10 @@ class Layout:
                 + f"; lit sum by {self.lit_sum}"
                 + (" (run sums before scatters)" if self.scatter_runs else "")
                 + f"; splat chunks of {self.splat_chunk_pixels:,} patch pixels"
-                + f"; uncached over by {self.over_order}")
+                + f"; uncached over by {self.over_order}"
+                + f"; loop splat by {self.uncached_splat}"
+                + (f" ({self.tile_batch} items a step)" if self.uncached_splat == "tiles"
+                   else ""))
 
 
 def resolve_layout(platform: str | None = None) -> Layout:
@@ -107,11 +123,12 @@ def resolve_layout(platform: str | None = None) -> Layout:
     if platform == "gpu":
         return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,
                       raster_group=None, lit_sum="kernel", scatter_runs=True,
-                      splat_chunk_pixels=1 << 26)
+                      splat_chunk_pixels=1 << 26, uncached_splat="tiles", tile_batch=8192)
     return Layout(platform, raster_tile=16, raster_chunk=4, raster_pair_slots=True,
                   raster_group=16,
                   lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False,
-                  over_order="scan" if platform == "cpu" else "sort")
+                  over_order="scan" if platform == "cpu" else "sort",
+                  uncached_splat="tiles")
 
 
 @dataclass(frozen=True)

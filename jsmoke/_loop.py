@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _opacity
+from . import _opacity, _tile_splat
 from . import _particles as particles
 from ._falloff import lit_and_falloff, target_of
 from ._frame import FrameData, RenderConfig, SmokeFrame, render_config, resolve_layout
@@ -92,14 +92,16 @@ def _into_classes(view, height: int, buckets: tuple, pos, radius, fade):
             jnp.where(pad, 0.0, fade[take]), order)
 
 
-def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLoop:
-    """Everything the frames share, computed once, and the compiled step."""
+def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
+              layout=None) -> FrameLoop:
+    """Everything the frames share, computed once, and the compiled step. layout: a
+    `_frame.Layout` (default: `resolve_layout()`, this device's)."""
     r = scene.render
     nframes = r.frames if frames is None else int(frames)
     if nframes < 1:
         raise SceneError(f"{scene.path}: frames must be >= 1")
     mesh = load_meshes(scene.meshes, r.scao_mode, scene.path)
-    cfg = render_config(scene, mesh, resolve_layout())
+    cfg = render_config(scene, mesh, resolve_layout() if layout is None else layout)
     steps = frame_steps(r, nframes)
     cam = camera_view(scene, view)
     still = scene.light.orbit is None
@@ -152,6 +154,13 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
         obuckets, _ = _opacity.light_buckets(scene, (sim.pos, radius), lviews)
         cfg = replace(cfg, opacity_buckets=obuckets, opacity_capacity=capacity)
     target = target_of(cfg)
+    # the additive rung's sums by screen tiles (`Layout.uncached_splat`): the binning's
+    # slots measured over the frames' particles, as the classes' sizes are
+    tiles = None
+    if cfg.blend == "additive" and lay.uncached_splat == "tiles":
+        tiles = _tile_splat.measure(
+            [(cam, sim.pos[f], radius[f], fade[f]) for f in range(nframes)],
+            r.width, r.height, batch=lay.tile_batch)
 
     warm = r.warmup_steps
     spf = r.steps_per_frame
@@ -216,9 +225,15 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
             else:
                 lit_at = lit_and_falloff(lview, smap, cfg.bias, params.softness,
                                          cfg.soft_weight == "one_sided", target)
-            weight = splat_weight(lit_at, pos, cfg.shadow_mode, cfg.shadow_blend)
-            cov, lit = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels,
-                                 values=lambda c, pt, sel: (c, c * weight(pt, sel)))
+            if tiles is not None:     # the particles as the system holds them: sums need no class
+                cov, lit = _tile_splat.tile_sums(cam, r.width, r.height, tiles, ps.pos, rad,
+                                                 fad, depth, cfg.soft_fade_distance,
+                                                 at_points=lit_at, mode=cfg.shadow_mode,
+                                                 beta=cfg.shadow_blend)
+            else:
+                weight = splat_weight(lit_at, pos, cfg.shadow_mode, cfg.shadow_blend)
+                cov, lit = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels,
+                                     values=lambda c, pt, sel: (c, c * weight(pt, sel)))
         elif cfg.blend == "over" and (needs_fragments(cfg) or cfg.has_opacity) \
                 and lay.over_order == "scan":
             # the coverage and over's lit sum from one depth-ordered scan (`_over`); with
@@ -230,6 +245,9 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0) -> FrameLo
                                     cfg.shadow_mode, params.density, params.softness,
                                     target=target, one_sided=cfg.soft_weight == "one_sided",
                                     beta=cfg.shadow_blend, with_coverage=True, lit_at=lit_at)
+        elif tiles is not None:
+            cov = _tile_splat.tile_sums(cam, r.width, r.height, tiles, ps.pos, rad, fad, depth,
+                                        cfg.soft_fade_distance)
         else:
             cov = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels)
         frame = FrameData(cam, lview, intensity, layer, smap,

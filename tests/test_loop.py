@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from jsmoke._frame import resolve_layout
 from jsmoke._loop import make_loop
 from jsmoke._params import Params
 from jsmoke._prepare import prepare
@@ -43,13 +45,21 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
+# the additive cases again with the smoke's sums splatted patch by patch (the layouts'
+# default, on a CPU and a GPU alike, sums them by screen tiles: `_tile_splat`)
+PATCHED = ("still light, additive", "orbit, additive, centre mode, one-sided",
+           "smoke only, falloff", "still light, additive, deep opacity maps")
+
+
+@pytest.mark.parametrize("case", sorted(CASES) + [c + ", patches" for c in PATCHED])
 def test_loop_frames_are_the_prepared_frames(case):
-    path, sets = CASES[case]
+    path, sets = CASES[case.removesuffix(", patches")]
     scene = load_scene(path, SMALL + sets)
     frames = 3
     params = Params.from_scene(scene)
-    loop = make_loop(scene, frames)
+    splat = "patches" if case.endswith("patches") else "tiles"
+    loop = make_loop(scene, frames, layout=replace(resolve_layout(), uncached_splat=splat))
+    assert loop.cfg.layout.uncached_splat == splat
     got = np.stack([np.asarray(im) for im in loop.run(params)])
     want = render_params(prepare(scene, frames=frames, views=(0,)), params.as_dict())
     assert got.shape == want.shape == (frames, 40, 40, 3)

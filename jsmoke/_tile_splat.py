@@ -1,0 +1,241 @@
+"""The smoke's uncached sums by screen tiles: the particles binned to t x t tiles of the
+screen and each tile's pixels summed over its particles, with no scatter per fragment.
+
+`_splat.splat_sum` scatter-adds every patch pixel of every particle into the image. On a
+GPU each of those adds is an atomic on the pixel, and under the smoke's core a pixel takes
+thousands of them (at 512^2 with 65k particles, 2.3e8 patch pixels a frame, up to ~14,000
+particles over one 8 x 8 tile). Here, as tile rasterisers of splats do:
+
+1. every live particle's pixel box (the pixel centres its disc can reach) is cut into the
+   tiles it meets: (tile, particle) pairs, sorted by tile and, within a tile, by particle;
+2. each tile's list is cut into work items of `chunk` particles (the last one padded);
+3. a `lax.scan` over batches of items forms, for each item, the chunk x t^2 fragments'
+   values, sums them over the chunk in registers (one fused loop), and adds the item's
+   t^2 partial sums into its tile: one add per pixel per `chunk` particles.
+
+A fragment's value is the patch path's, formula for formula (`_splat.window_patches`,
+`coverage`, `_shadow.splat_weight`): the same image up to the order of the float additions.
+A pixel outside a particle's disc has kernel 0 and adds nothing, so the tile's other pixels
+cost time but not accuracy. The budget (`TileSplatBudget`: pair and item slots) is static;
+it is measured over the frames to be drawn (`measure`), as the rasteriser's tile budget is.
+A budget too small for a frame drops that frame's last pairs: measure with the frames drawn.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from ._camera import View, focal_px, lead, to_view_space
+from ._shadow import per_fragment, shadow_point
+from ._splat import kernel, soft_particle
+from ._stored_jit import stored_jit
+
+#: tile side (pixels), candidates per work item, work items per scan step
+TILE = 8
+CHUNK = 32
+BATCH = 2048
+
+
+class TileSplatBudget(NamedTuple):
+    """Static sizes of one compiled tile splat: pairs, slots for the (tile, particle) pairs
+    of a frame; items, slots for its work items; tile, chunk, batch as above."""
+    pairs: int
+    items: int
+    tile: int = TILE
+    chunk: int = CHUNK
+    batch: int = BATCH
+
+
+def _boxes(view: View, width: int, height: int, pos, radius, fade, tile: int):
+    """Per particle [M]: view-space x, y and depth z (1 where not visible), visibility, and
+    the inclusive tile range (tx0, tx1, ty0, ty1) of the pixel centres within its disc
+    (one pixel of margin), with `live` (visible, fade > 0, on screen)."""
+    xv, yv, z = to_view_space(view, pos)
+    visible = (z > view.near) & (z < view.far)
+    zs = jnp.where(visible, z, 1.0)
+    tx = view.tan_half_fov * view.aspect
+    ty = view.tan_half_fov
+    cx = (xv / (zs * tx) + 1.0) * 0.5 * width
+    cy = (1.0 - yv / (zs * ty)) * 0.5 * height
+    rho = radius * focal_px(view, height) / zs          # the disc's radius in pixels
+    lo_c = jnp.clip(jnp.ceil(cx - rho - 1.5), -1.0, width + 1.0).astype(jnp.int32)
+    hi_c = jnp.clip(jnp.floor(cx + rho + 0.5), -1.0, width + 1.0).astype(jnp.int32)
+    lo_r = jnp.clip(jnp.ceil(cy - rho - 1.5), -1.0, height + 1.0).astype(jnp.int32)
+    hi_r = jnp.clip(jnp.floor(cy + rho + 0.5), -1.0, height + 1.0).astype(jnp.int32)
+    c0, c1 = jnp.maximum(lo_c, 0), jnp.minimum(hi_c, width - 1)
+    r0, r1 = jnp.maximum(lo_r, 0), jnp.minimum(hi_r, height - 1)
+    live = visible & (fade > 0) & (c0 <= c1) & (r0 <= r1)
+    return (xv, yv, zs, visible), (c0 // tile, c1 // tile, r0 // tile, r1 // tile, live)
+
+
+def _grid(width: int, height: int, tile: int):
+    return -(-width // tile), -(-height // tile)
+
+
+def _pair_counts(view, pos, radius, fade, width, height, tile):
+    """(pairs, per-tile counts [NT]) of one frame."""
+    ntx, nty = _grid(width, height, tile)
+    _, (tx0, tx1, ty0, ty1, live) = _boxes(view, width, height, pos, radius, fade, tile)
+    one = live.astype(jnp.int32)
+    diff = jnp.zeros((nty + 1, ntx + 1), jnp.int32)
+    diff = diff.at[ty0, tx0].add(one).at[ty0, tx1 + 1].add(-one)
+    diff = diff.at[ty1 + 1, tx0].add(-one).at[ty1 + 1, tx1 + 1].add(one)
+    counts = jnp.cumsum(jnp.cumsum(diff, axis=0), axis=1)[:nty, :ntx].reshape(-1)
+    return jnp.sum(counts), counts
+
+
+_pair_counts_jit = stored_jit(_pair_counts, static_argnames=("width", "height", "tile"),
+                              one_shot=True)
+
+
+def measure(frames, width: int, height: int, *, tile: int = TILE, chunk: int = CHUNK,
+            batch: int = BATCH) -> TileSplatBudget:
+    """The budget that holds every frame of `frames`, an iterable of (view, pos [M, 3],
+    radius [M], fade [M]): the most pairs and work items of any one frame, with 1/64 more
+    (the frame loop's particles are these to float rounding, which can move a box's edge
+    across a tile's), rounded up (pairs to 1024, items to a whole batch). Host side."""
+    most_pairs, most_items = 1, 1
+    for view, pos, radius, fade in frames:
+        n, counts = jax.device_get(_pair_counts_jit(view, pos, radius, fade, width=width,
+                                                    height=height, tile=tile))
+        most_pairs = max(most_pairs, int(n))
+        most_items = max(most_items, int(np.sum(-(-np.asarray(counts) // chunk))))
+    most_pairs += most_pairs // 64 + 1
+    most_items += most_items // 64 + 1
+    batch = min(int(batch), -(-most_items // 64) * 64)
+    return TileSplatBudget(-(-most_pairs // 1024) * 1024, -(-most_items // batch) * batch,
+                           tile, chunk, batch)
+
+
+def _sorted_pairs(boxes, ntx: int, nty: int, slots: int):
+    """(tile [slots], particle [slots]) of every (tile, particle) pair, sorted by tile and
+    then particle; unused slots (tile NT, particle M) at the end."""
+    tx0, tx1, ty0, ty1, live = boxes
+    m = tx0.shape[0]
+    nt = ntx * nty
+    wx = tx1 - tx0 + 1
+    n_pairs = jnp.where(live, wx * (ty1 - ty0 + 1), 0)
+    ends = jnp.cumsum(n_pairs)
+    starts = ends - n_pairs
+    # the particle owning each slot: the last one whose run starts at or before it (a
+    # scatter of run starts, then a running max), as the rasteriser bins its triangles
+    idx = jnp.arange(m, dtype=jnp.int32)
+    owner = jnp.full((slots,), -1, jnp.int32).at[starts].max(
+        jnp.where(n_pairs > 0, idx, -1), mode="drop")
+    owner = jnp.clip(lax.cummax(owner), 0, max(m - 1, 0))
+    slot = jnp.arange(slots, dtype=jnp.int32)
+    used = slot < ends[-1]
+    local = slot - starts[owner]
+    w = jnp.maximum(wx[owner], 1)
+    key = jnp.where(used, (ty0[owner] + local // w) * ntx + tx0[owner] + local % w, nt)
+    part = jnp.where(used, owner, m)
+    # slots are in particle order already, so a stable sort by tile keeps it
+    return lax.sort((key, part), num_keys=1, is_stable=True)
+
+
+def _work_items(key, part, nt: int, m: int, chunk: int, items: int):
+    """Work items [items]: the tile of each (NT for unused slots) and its chunk of
+    candidates [items, chunk] (M for an empty candidate)."""
+    first = jnp.searchsorted(key, jnp.arange(nt + 1, dtype=key.dtype), side="left")
+    first = first.astype(jnp.int32)
+    count = first[1:] - first[:-1]
+    per = (count + chunk - 1) // chunk
+    ends = jnp.cumsum(per)
+    starts = ends - per
+    t = jnp.arange(nt, dtype=jnp.int32)
+    owner = jnp.full((items,), -1, jnp.int32).at[starts].max(jnp.where(per > 0, t, -1),
+                                                            mode="drop")
+    owner = jnp.clip(lax.cummax(owner), 0, nt - 1)
+    slot = jnp.arange(items, dtype=jnp.int32)
+    used = slot < ends[-1]
+    at = first[owner][:, None] + (slot - starts[owner])[:, None] * chunk + \
+        jnp.arange(chunk, dtype=jnp.int32)[None, :]
+    ok = used[:, None] & (at < first[owner + 1][:, None])
+    cand = jnp.where(ok, part[jnp.minimum(at, part.shape[0] - 1)], m)
+    return jnp.where(used, owner, nt), cand
+
+
+def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos, radius,
+              fade, depth, fade_distance, at_points=None, mode: str = "pixel", beta=None):
+    """The smoke's coverage sum [H, W], Sum kappa f phi over particles and fragments, and
+    with at_points (world points [..., 3] -> the lit side [...], `_falloff.lit_and_falloff`)
+    also the lit sum [H, W], Sum kappa f phi w, with w looked up where `mode` says
+    (`_shadow.splat_weight`): `(cov, lit)`. pos [M, 3], radius [M], fade [M] (padding
+    particles with fade 0 are never binned), depth [H, W] the opaque scene's view depth."""
+    dtype = pos.dtype
+    tile, chunk, batch = budget.tile, budget.chunk, budget.batch
+    ntx, nty = _grid(width, height, tile)
+    nt, npx = ntx * nty, tile * tile
+    m = pos.shape[0]
+    (xv, yv, zs, visible), boxes = _boxes(view, width, height, pos, radius, fade, tile)
+    key, part = _sorted_pairs(boxes, ntx, nty, budget.pairs)
+    item_tile, cand = _work_items(key, part, nt, m, chunk, budget.items)
+
+    # per particle, with one more row (index M) that adds nothing: kernel 0 (q far out)
+    pad = lambda a, v: jnp.concatenate([a, jnp.full((1,) + a.shape[1:], v, a.dtype)])
+    p_x, p_y, p_z = pad(xv, 0.0), pad(yv, 0.0), pad(zs, 1.0)
+    p_r = pad(jnp.where(visible, radius, 1.0), 1.0)
+    p_f = pad(jnp.where(visible, fade, 0.0), 0.0)
+    p_c = pad(pos, 0.0)
+    if at_points is not None and not per_fragment(mode):
+        p_w = pad(at_points(pos), 0.0)       # "center": once per particle
+
+    # per tile pixel [NT + 1, P]: the ray's lateral slopes, the scene's depth, on screen
+    cols = (jnp.arange(ntx, dtype=jnp.int32) * tile)[None, :, None, None] + \
+        jnp.arange(tile, dtype=jnp.int32)[None, None, None, :]
+    rows = (jnp.arange(nty, dtype=jnp.int32) * tile)[:, None, None, None] + \
+        jnp.arange(tile, dtype=jnp.int32)[None, None, :, None]
+    cols = jnp.broadcast_to(cols, (nty, ntx, tile, tile)).reshape(nt, npx)
+    rows = jnp.broadcast_to(rows, (nty, ntx, tile, tile)).reshape(nt, npx)
+    on = (cols < width) & (rows < height)
+    tx = view.tan_half_fov * view.aspect
+    ty = view.tan_half_fov
+    sx = ((cols.astype(dtype) + 0.5) / width * 2.0 - 1.0) * tx
+    sy = (1.0 - (rows.astype(dtype) + 0.5) / height * 2.0) * ty
+    flat = depth.reshape(-1)
+    zscene = flat[jnp.minimum(rows * width + cols, flat.shape[0] - 1)]
+    t_sx, t_sy = pad(sx, 0.0), pad(sy, 0.0)
+    t_z, t_on = pad(zscene, 0.0), pad(on, False)
+
+    with_lit = at_points is not None
+    steps = budget.items // batch
+
+    def body(acc, xs):
+        it, cd = xs                                           # [b], [b, C]
+        zz = p_z[cd][..., None]                               # [b, C, 1]
+        ssx, ssy = t_sx[it][:, None, :], t_sy[it][:, None, :]  # [b, 1, P]
+        qx = (zz * ssx - p_x[cd][..., None]) / p_r[cd][..., None]
+        qy = (zz * ssy - p_y[cd][..., None]) / p_r[cd][..., None]
+        kap = jnp.where(t_on[it][:, None, :], kernel(qx * qx + qy * qy), 0.0)
+        phi = soft_particle(t_z[it][:, None, :], zz, fade_distance)
+        cov = kap * p_f[cd][..., None] * phi                  # [b, C, P]
+        out = [jnp.sum(cov, axis=1)]
+        if with_lit:
+            if per_fragment(mode):
+                world = (lead(view.eye, 4) + zz[..., None] * (
+                    lead(view.forward, 4) + ssx[..., None] * lead(view.right, 4)
+                    + ssy[..., None] * lead(view.up, 4)))      # [b, C, P, 3]
+                b_, c_ = cd.shape
+                pt = shadow_point(world.reshape(b_ * c_, npx, 1, 3),
+                                  p_c[cd].reshape(b_ * c_, 3), mode, beta)
+                w = at_points(pt).reshape(b_, c_, npx)
+            else:
+                w = p_w[cd][..., None]
+            out.append(jnp.sum(cov * w, axis=1))
+        return tuple(a.at[it].add(o, mode="drop") for a, o in zip(acc, out)), None
+
+    init = tuple(jnp.zeros((nt, npx), dtype) for _ in range(2 if with_lit else 1))
+    acc, _ = lax.scan(body, init, (item_tile.reshape(steps, batch),
+                                   cand.reshape(steps, batch, chunk)))
+
+    def untile(v):
+        v = v.reshape(nty, ntx, tile, tile).transpose(0, 2, 1, 3).reshape(nty * tile,
+                                                                          ntx * tile)
+        return v[:height, :width]
+    out = tuple(untile(a) for a in acc)
+    return out if with_lit else out[0]

@@ -1,0 +1,149 @@
+"""The smoke's sums by screen tiles (`_tile_splat`) against the patch splat (`_splat.splat_sum`)
+they replace on a GPU: the same coverage and lit sums in every shadow mode, with falloff, on
+a frame whose sides are not whole tiles, with particles over its edges; the same gradient;
+and a budget measured from the frame holds all of its pairs."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jsmoke import _tile_splat as TS
+from jsmoke._falloff import lit_and_falloff, target_of
+from jsmoke._params import Params
+from jsmoke._prepare import prepare
+from jsmoke._scene import load_scene
+from jsmoke._shadow import splat_weight
+from jsmoke._splat import splat_sum
+
+ROOT = Path(__file__).resolve().parent.parent
+# 60 x 44: neither side a whole number of 8-pixel tiles; the camera moved into the smoke,
+# so that it runs over the frame's top, bottom and right edges
+BASE = ["render.width=60", "render.height=44", "smoke.per_slot=24",
+        "render.fragment_cache_mb=0", "camera.eye=[-0.2, 1.0, 1.2]"]
+
+CASES = {
+    "pixel": [],
+    "center": ['render.shadow_mode="center"'],
+    "blend, one-sided": ['render.shadow_mode="blend"', "render.shadow_blend=0.4",
+                         'render.soft_weight="one_sided"'],
+    "pixel, falloff": ['light.falloff="inverse_square"'],
+}
+
+
+@functools.cache
+def _frame(sets: tuple):
+    scene = load_scene(ROOT / "data/scenes/default.toml", BASE + list(sets))
+    prep = prepare(scene, frames=1)
+    return prep.frame(0), prep.cfg, Params.from_scene(scene)
+
+
+def _sums(fr, cfg, softness, budget=None):
+    """(cov, lit) by patches, or by tiles with `budget`."""
+    lit_at = lit_and_falloff(fr.light_view, fr.shadow_map, cfg.bias, softness,
+                             cfg.soft_weight == "one_sided", target_of(cfg))
+    sm = fr.smoke
+    if budget is None:
+        weight = splat_weight(lit_at, sm.pos, cfg.shadow_mode, cfg.shadow_blend)
+        return splat_sum(fr.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
+                         sm.fade, fr.mesh.depth, cfg.soft_fade_distance,
+                         values=lambda c, pt, sel: (c, c * weight(pt, sel)))
+    return TS.tile_sums(fr.view, cfg.width, cfg.height, budget, sm.pos, sm.radius, sm.fade,
+                        fr.mesh.depth, cfg.soft_fade_distance, at_points=lit_at,
+                        mode=cfg.shadow_mode, beta=cfg.shadow_blend)
+
+
+def _budget(fr, cfg, **kw):
+    sm = fr.smoke
+    return TS.measure([(fr.view, sm.pos, sm.radius, sm.fade)], cfg.width, cfg.height, **kw)
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_tile_sums_are_the_patch_sums(case):
+    fr, cfg, params = _frame(tuple(CASES[case]))
+    # a small batch, so that the scan takes several steps
+    budget = _budget(fr, cfg, batch=8)
+    assert budget.items // budget.batch > 1
+    run = jax.jit(lambda f, s, b=None: _sums(f, cfg, s, b), static_argnums=2)
+    want = [np.asarray(a) for a in run(fr, params.softness)]
+    got = [np.asarray(a) for a in run(fr, params.softness, budget)]
+    for w, g in zip(want, got):
+        assert w.shape == g.shape == (44, 60)
+        assert w.max() > 1.0                     # smoke in the frame
+        # and on the frame's edges: the last column and row (partial tiles), the first row
+        assert w[:, -1].max() > 0 and w[-1, :].max() > 0 and w[0, :].max() > 0
+        # the same fragments' values, added in another order
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5 * w.max())
+    # the lit sum is not the coverage (the shadow and the light's factor are in it)
+    assert np.abs(want[1] - want[0]).max() > 1e-2 * want[0].max()
+
+
+def test_tile_coverage_alone_is_the_patch_coverage():
+    fr, cfg, _ = _frame(())
+    budget = _budget(fr, cfg)
+
+    @jax.jit
+    def both(fr):
+        sm = fr.smoke
+        return (splat_sum(fr.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
+                          sm.fade, fr.mesh.depth, cfg.soft_fade_distance),
+                TS.tile_sums(fr.view, cfg.width, cfg.height, budget, sm.pos, sm.radius,
+                             sm.fade, fr.mesh.depth, cfg.soft_fade_distance))
+    want, got = both(fr)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5,
+                               atol=1e-5 * float(want.max()))
+
+
+def test_a_measured_budget_holds_every_pair():
+    """Slots beyond the measured ones change nothing, bit for bit (they are padding at the
+    end of the sorted pairs and of the work items): the measured budget dropped no pair."""
+    fr, cfg, params = _frame(())
+    b = _budget(fr, cfg, batch=16)
+    roomy = b._replace(pairs=2 * b.pairs, items=2 * b.items)
+    run = jax.jit(lambda f, s, b: _sums(f, cfg, s, b), static_argnums=2)
+    small = [np.asarray(a) for a in run(fr, params.softness, b)]
+    big = [np.asarray(a) for a in run(fr, params.softness, roomy)]
+    for s, g in zip(small, big):
+        np.testing.assert_array_equal(s, g)
+    # and a budget of half the pairs loses smoke (what a too small budget does)
+    short = b._replace(pairs=b.pairs // 2)
+    lost = np.asarray(run(fr, params.softness, short)[0])
+    assert lost.sum() < 0.9 * small[0].sum()
+
+
+def test_tile_gradient_is_the_patch_gradient(x64):
+    """d/d softness of a weighted lit sum, tiles against patches (float64), and against
+    central differences."""
+    fr, cfg, params = _frame(('render.shadow_mode="blend"', "render.shadow_blend=0.5"))
+    fr = jax.tree.map(lambda a: a.astype(jnp.float64)
+                      if jnp.issubdtype(a.dtype, jnp.floating) else a, fr)
+    budget = _budget(fr, cfg, batch=16)
+    w = jnp.asarray(np.random.default_rng(0).uniform(size=(44, 60)))
+    loss = lambda s, b=None: jnp.sum(w * _sums(fr, cfg, s, b)[1])
+    s0 = jnp.asarray(float(params.softness), jnp.float64)
+    g_patch = jax.jit(jax.grad(loss))(s0)
+    tiled = jax.jit(lambda s: loss(s, budget))
+    g_tile = jax.jit(jax.grad(lambda s: loss(s, budget)))(s0)
+    h = 1e-5 * float(s0)
+    fd = (tiled(s0 + h) - tiled(s0 - h)) / (2 * h)
+    assert abs(float(g_patch)) > 1e-3
+    np.testing.assert_allclose(float(g_tile), float(g_patch), rtol=1e-9)
+    np.testing.assert_allclose(float(g_tile), float(fd), rtol=1e-6)
+
+
+def test_layout_names_the_loop_splat():
+    from jsmoke._frame import Layout, resolve_layout
+
+    # measured faster on a CPU too (HISTORY.md); a GPU's atomics are what it avoids
+    assert resolve_layout("cpu").uncached_splat == resolve_layout("gpu").uncached_splat \
+        == "tiles"
+    assert resolve_layout("gpu").tile_batch > resolve_layout("cpu").tile_batch
+    with pytest.raises(ValueError, match="uncached_splat must be one of patches, tiles"):
+        Layout("cpu", 16, 4, True, 16, "slabs", False, uncached_splat="dots")
+    with pytest.raises(ValueError, match="tile_batch must be >= 1"):
+        Layout("cpu", 16, 4, True, 16, "slabs", False, tile_batch=0)
