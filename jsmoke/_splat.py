@@ -196,8 +196,8 @@ def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Position
 
         def one(v):
             if keep is not None:     # a chunk's padding slots (repeats of a real particle)
-                v = jnp.where(keep.reshape(keep.shape + (1,) * (v.ndim - 1)), v,
-                              jnp.zeros((), v.dtype))
+                zero = jnp.zeros((), v.dtype)       # (an int count stays int)
+                v = jnp.where(keep.reshape(keep.shape + (1,) * (v.ndim - 1)), v, zero)
             return accumulate(v, pt.index, width, height)
         return jax.tree.map(one, cov)
 
