@@ -147,3 +147,24 @@ def test_layout_names_the_loop_splat():
         Layout("cpu", 16, 4, True, 16, "slabs", False, uncached_splat="dots")
     with pytest.raises(ValueError, match="tile_batch must be >= 1"):
         Layout("cpu", 16, 4, True, 16, "slabs", False, tile_batch=0)
+
+
+def test_pairs_sorted_by_one_key_or_by_tile_alike():
+    """The binning's two sorts (one int32 key where tile x particle fits it, a stable sort
+    by tile carrying the particle where it does not, 1024^2 with 262k particles) give the
+    same pairs, every particle's tiles in particle order within a tile."""
+    fr, cfg, _ = _frame(())
+    sm = fr.smoke
+    _, boxes = TS._boxes(fr.view, cfg.width, cfg.height, sm.pos, sm.radius, sm.fade, 8)
+    ntx, nty = TS._grid(cfg.width, cfg.height, 8)
+    slots = _budget(fr, cfg).pairs
+    one = [np.asarray(a) for a in TS._sorted_pairs(boxes, ntx, nty, slots, one_key=True)]
+    two = [np.asarray(a) for a in TS._sorted_pairs(boxes, ntx, nty, slots, one_key=False)]
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a, b)
+    key, part = one
+    used = key < ntx * nty
+    assert 100 < used.sum() < slots and not used[used.sum():].any()
+    # sorted by (tile, particle), each pair once
+    order = key[used].astype(np.int64) * (part.max() + 1) + part[used]
+    assert np.all(np.diff(order) > 0)
