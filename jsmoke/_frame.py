@@ -118,7 +118,10 @@ def resolve_layout(platform: str | None = None) -> Layout:
     scatters. Splat chunks: 4 M patch pixels on a CPU (the 15,488-particle loop frame as
     fast as unchunked; 512^2 with 65k particles, one of whose classes took 10.9 GB whole,
     fits 24 GB); 64 M on a GPU (~3 GB live; not measured there: a bound on memory for 1024^2
-    with 262k particles, 16x the patch pixels of 512^2 with 65k)."""
+    with 262k particles, 16x the patch pixels of 512^2 with 65k). The frame loop's additive
+    sums by screen tiles on both: on a CPU the loop frame at 256^2 with 15k particles 778 ->
+    387 ms, at 512^2 with 65k 8.4 -> 2.7 s; on a GPU what they avoid is thousands of atomics
+    on one pixel, with 8192 items a step for fewer steps."""
     platform = jax.default_backend() if platform is None else platform
     if platform == "gpu":
         return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,
