@@ -150,9 +150,9 @@ def test_layout_names_the_loop_splat():
 
 
 def test_pairs_sorted_by_one_key_or_by_tile_alike():
-    """The binning's two sorts (one int32 key where tile x particle fits it, a stable sort
-    by tile carrying the particle where it does not, 1024^2 with 262k particles) give the
-    same pairs, every particle's tiles in particle order within a tile."""
+    """The binning's two sorts (one uint32 key where tile x particle fits it, a stable
+    sort by tile carrying the particle where it does not) give the same pairs, every
+    particle's tiles in particle order within a tile."""
     fr, cfg, _ = _frame(())
     sm = fr.smoke
     _, boxes = TS._boxes(fr.view, cfg.width, cfg.height, sm.pos, sm.radius, sm.fade, 8)
