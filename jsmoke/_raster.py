@@ -354,37 +354,54 @@ def _edge_normal(p, q, eye):
     return jnp.where(sw, -n, n)
 
 
+def sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, slots: int,
+                     one_key: bool | None = None):
+    """(tile [slots], item [slots]) int32: every (tile, item) pair of N items' inclusive
+    tile boxes (tx0..tx1, ty0..ty1, int32 [N], where live [N]), sorted by tile and then
+    item; unused slots (tile NT, item N) at the end, pairs past `slots` dropped. The pairs
+    are enumerated item-major into the slots, then sorted: by one uint32 key tile * (N + 1)
+    + item where it fits 32 bits (one_key None; a CPU sorts one array ~3x faster than a
+    key and a value), else by a stable sort on the tile carrying the item."""
+    n_items = tx0.shape[0]
+    nt = ntx * nty
+    wx = tx1 - tx0 + 1
+    n_pairs = jnp.where(live, wx * (ty1 - ty0 + 1), 0)
+    ends = jnp.cumsum(n_pairs)
+    starts = ends - n_pairs
+    # The item owning each slot: the last one with pairs whose run starts at or before it
+    # (a scatter of run starts, then a running max; cheaper than a search per slot).
+    idx = jnp.arange(n_items, dtype=jnp.int32)
+    owner = jnp.full((slots,), -1, jnp.int32).at[starts].max(
+        jnp.where(n_pairs > 0, idx, -1), mode="drop")
+    owner = jnp.clip(lax.cummax(owner), 0, max(n_items - 1, 0))
+    slot = jnp.arange(slots, dtype=jnp.int32)
+    used = slot < ends[-1]
+    local = slot - starts[owner]
+    w = jnp.maximum(wx[owner], 1)
+    key = jnp.where(used, (ty0[owner] + local // w) * ntx + tx0[owner] + local % w, nt)
+    item = jnp.where(used, owner, n_items)
+    if one_key is None:
+        one_key = (nt + 1) * (n_items + 1) < 2**32
+    if one_key:
+        u = jnp.uint32(n_items + 1)
+        both = jnp.sort(key.astype(jnp.uint32) * u + item.astype(jnp.uint32))
+        return (both // u).astype(jnp.int32), (both % u).astype(jnp.int32)
+    # slots are in item order already, so a stable sort by tile keeps it
+    return lax.sort((key, item), num_keys=1, is_stable=True)
+
+
 def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int, pairs: int | None = None):
     """(NT, k) int32 candidate lists, tile-major, each in increasing face order; F marks an
     empty slot.
 
     Every (tile, triangle) pair of the boxes is enumerated into `pairs` slots (default
     NT * k, enough when no tile holds more than k; `TileBudget.pairs`, the total over tiles,
-    is ~10x fewer for a real mesh), triangle-major, then sorted by (tile, face)."""
+    is ~10x fewer for a real mesh), triangle-major, then sorted by (tile, face)
+    (`sorted_box_pairs`)."""
     f_count = tx0.shape[0]
     nt = ntx * nty
     n = nt * k if pairs is None else max(int(pairs), 1)
-    wx = tx1 - tx0 + 1
-    n_pairs = jnp.where(live, wx * (ty1 - ty0 + 1), 0)
-    ends = jnp.cumsum(n_pairs)
-    starts = ends - n_pairs
-    # The triangle owning each slot: the last one with pairs whose run starts at or before
-    # it (a scatter of run starts, then a running max; cheaper than a search per slot).
-    fidx = jnp.arange(f_count, dtype=jnp.int32)
-    owner = jnp.full((n,), -1, jnp.int32).at[starts].max(
-        jnp.where(n_pairs > 0, fidx, -1), mode="drop")
-    owner = jnp.clip(lax.cummax(owner), 0, f_count - 1)
-    slot = jnp.arange(n, dtype=jnp.int32)
-    used = slot < ends[-1]
-    local = slot - starts[owner]
-    w = jnp.maximum(wx[owner], 1)
-    key = jnp.where(used, (ty0[owner] + local // w) * ntx + tx0[owner] + local % w, nt)
-    face = jnp.where(used, owner, f_count)
-    if (nt + 1) * (f_count + 1) < 2**31:  # one int32 sort key: (tile, face)
-        both = jnp.sort(key * (f_count + 1) + face)
-        key, face = both // (f_count + 1), both % (f_count + 1)
-    else:  # slots are in face order already, so a stable sort by tile keeps it
-        key, face = lax.sort((key, face), num_keys=1, is_stable=True)
+    key, face = sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx, nty, n)
     first = jnp.searchsorted(key, jnp.arange(nt + 1, dtype=key.dtype), side="left")
     first = first.astype(jnp.int32)
     count = first[1:] - first[:-1]

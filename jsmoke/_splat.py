@@ -92,6 +92,19 @@ def patches(view: View, width: int, height: int, bound: int, pos: Positions,
     return window_patches(view, width, height, int(bound), pos, radius, 0, 0, int(bound))
 
 
+def screen_centres(view: View, width: int, height: int, pos: Positions):
+    """Per particle [N]: view-space x and y, the view depth zs (1 where not visible, so that
+    what divides by it stays finite), visible (near < z < far), and the continuous pixel
+    coordinates (cx, cy) of the centre: x to the right, y down, pixel (i, j) centred at
+    (i + 0.5, j + 0.5)."""
+    xv, yv, z = to_view_space(view, pos)
+    visible = (z > view.near) & (z < view.far)
+    zs = jnp.where(visible, z, 1.0)
+    cx = (xv / (zs * (view.tan_half_fov * view.aspect)) + 1.0) * 0.5 * width
+    cy = (1.0 - yv / (zs * view.tan_half_fov)) * 0.5 * height
+    return xv, yv, zs, visible, cx, cy
+
+
 def window_patches(view: View, width: int, height: int, bound, pos: Positions,
                    radius: PerParticle, du, dv, size: int) -> Patches:
     """The size x size window at offset (du, dv) (columns, rows; ints or int32 [N]) of each
@@ -99,15 +112,9 @@ def window_patches(view: View, width: int, height: int, bound, pos: Positions,
     size]: the same values as those pixels of `patches`; a window pixel outside the patch
     is dropped (index H*W, kernel 0), as are the patch's pixels off screen."""
     dtype = pos.dtype
-    xv, yv, z = to_view_space(view, pos)
-    visible = (z > view.near) & (z < view.far)
-    zs = jnp.where(visible, z, 1.0)
+    xv, yv, zs, visible, cx, cy = screen_centres(view, width, height, pos)
     tx = view.tan_half_fov * view.aspect
     ty = view.tan_half_fov
-    # continuous pixel coordinates of the centre: x to the right, y down, pixel (i, j)
-    # centred at (i + 0.5, j + 0.5)
-    cx = (xv / (zs * tx) + 1.0) * 0.5 * width
-    cy = (1.0 - yv / (zs * ty)) * 0.5 * height
     whole = isinstance(bound, int) and isinstance(du, int) and isinstance(dv, int) and \
         du == dv == 0 and size == bound
     b = bound if isinstance(bound, int) else jnp.asarray(bound)[:, None, None]

@@ -30,9 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._camera import View, focal_px, lead, to_view_space
+from ._camera import View, focal_px, lead
+from ._raster import sorted_box_pairs
 from ._shadow import per_fragment, shadow_point
-from ._splat import kernel, soft_particle
+from ._splat import kernel, screen_centres, soft_particle
 from ._stored_jit import stored_jit
 
 #: tile side (pixels), candidates per work item, work items per scan step
@@ -55,13 +56,7 @@ def _boxes(view: View, width: int, height: int, pos, radius, fade, tile: int):
     """Per particle [M]: view-space x, y and depth z (1 where not visible), visibility, and
     the inclusive tile range (tx0, tx1, ty0, ty1) of the pixel centres within its disc
     (one pixel of margin), with `live` (visible, fade > 0, on screen)."""
-    xv, yv, z = to_view_space(view, pos)
-    visible = (z > view.near) & (z < view.far)
-    zs = jnp.where(visible, z, 1.0)
-    tx = view.tan_half_fov * view.aspect
-    ty = view.tan_half_fov
-    cx = (xv / (zs * tx) + 1.0) * 0.5 * width
-    cy = (1.0 - yv / (zs * ty)) * 0.5 * height
+    xv, yv, zs, visible, cx, cy = screen_centres(view, width, height, pos)
     rho = radius * focal_px(view, height) / zs          # the disc's radius in pixels
     lo_c = jnp.clip(jnp.ceil(cx - rho - 1.5), -1.0, width + 1.0).astype(jnp.int32)
     hi_c = jnp.clip(jnp.floor(cx + rho + 0.5), -1.0, width + 1.0).astype(jnp.int32)
@@ -112,40 +107,6 @@ def measure(frames, width: int, height: int, *, tile: int = TILE, chunk: int = C
                            tile, chunk, batch)
 
 
-def _sorted_pairs(boxes, ntx: int, nty: int, slots: int, one_key: bool | None = None):
-    """(tile [slots], particle [slots]) of every (tile, particle) pair, sorted by tile and
-    then particle; unused slots (tile NT, particle M) at the end. one_key: sort one uint32
-    key tile * (M + 1) + particle (default: where it fits 32 bits; a CPU sorts one array
-    3x faster than a key and a value), else a stable sort by tile carrying the particle."""
-    tx0, tx1, ty0, ty1, live = boxes
-    m = tx0.shape[0]
-    nt = ntx * nty
-    wx = tx1 - tx0 + 1
-    n_pairs = jnp.where(live, wx * (ty1 - ty0 + 1), 0)
-    ends = jnp.cumsum(n_pairs)
-    starts = ends - n_pairs
-    # the particle owning each slot: the last one whose run starts at or before it (a
-    # scatter of run starts, then a running max), as the rasteriser bins its triangles
-    idx = jnp.arange(m, dtype=jnp.int32)
-    owner = jnp.full((slots,), -1, jnp.int32).at[starts].max(
-        jnp.where(n_pairs > 0, idx, -1), mode="drop")
-    owner = jnp.clip(lax.cummax(owner), 0, max(m - 1, 0))
-    slot = jnp.arange(slots, dtype=jnp.int32)
-    used = slot < ends[-1]
-    local = slot - starts[owner]
-    w = jnp.maximum(wx[owner], 1)
-    key = jnp.where(used, (ty0[owner] + local // w) * ntx + tx0[owner] + local % w, nt)
-    part = jnp.where(used, owner, m)
-    if one_key is None:
-        one_key = (nt + 1) * (m + 1) < 2**32
-    if one_key:
-        u = jnp.uint32(m + 1)
-        both = jnp.sort(key.astype(jnp.uint32) * u + part.astype(jnp.uint32))
-        return (both // u).astype(jnp.int32), (both % u).astype(jnp.int32)
-    # slots are in particle order already, so a stable sort by tile keeps it
-    return lax.sort((key, part), num_keys=1, is_stable=True)
-
-
 def _work_items(key, part, nt: int, m: int, chunk: int, items: int):
     """Work items [items]: the tile of each (NT for unused slots) and its chunk of
     candidates [items, chunk] (M for an empty candidate)."""
@@ -181,7 +142,7 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     nt, npx = ntx * nty, tile * tile
     m = pos.shape[0]
     (xv, yv, zs, visible), boxes = _boxes(view, width, height, pos, radius, fade, tile)
-    key, part = _sorted_pairs(boxes, ntx, nty, budget.pairs)
+    key, part = sorted_box_pairs(*boxes, ntx, nty, budget.pairs)
     item_tile, cand = _work_items(key, part, nt, m, chunk, budget.items)
 
     # per particle, with one more row (index M) that adds nothing: kernel 0 (q far out)

@@ -17,6 +17,7 @@ from jsmoke import _tile_splat as TS
 from jsmoke._falloff import lit_and_falloff, target_of
 from jsmoke._params import Params
 from jsmoke._prepare import prepare
+from jsmoke._raster import sorted_box_pairs
 from jsmoke._scene import load_scene
 from jsmoke._shadow import splat_weight
 from jsmoke._splat import splat_sum
@@ -158,8 +159,8 @@ def test_pairs_sorted_by_one_key_or_by_tile_alike():
     _, boxes = TS._boxes(fr.view, cfg.width, cfg.height, sm.pos, sm.radius, sm.fade, 8)
     ntx, nty = TS._grid(cfg.width, cfg.height, 8)
     slots = _budget(fr, cfg).pairs
-    one = [np.asarray(a) for a in TS._sorted_pairs(boxes, ntx, nty, slots, one_key=True)]
-    two = [np.asarray(a) for a in TS._sorted_pairs(boxes, ntx, nty, slots, one_key=False)]
+    one = [np.asarray(a) for a in sorted_box_pairs(*boxes, ntx, nty, slots, one_key=True)]
+    two = [np.asarray(a) for a in sorted_box_pairs(*boxes, ntx, nty, slots, one_key=False)]
     for a, b in zip(one, two):
         np.testing.assert_array_equal(a, b)
     key, part = one
