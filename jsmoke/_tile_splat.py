@@ -145,7 +145,7 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     key, part = sorted_box_pairs(*boxes, ntx, nty, budget.pairs)
     item_tile, cand = _work_items(key, part, nt, m, chunk, budget.items)
 
-    # per particle, with one more row (index M) that adds nothing: kernel 0 (q far out)
+    # per particle, with one more row (index M, an empty candidate) that adds nothing: fade 0
     pad = lambda a, v: jnp.concatenate([a, jnp.full((1,) + a.shape[1:], v, a.dtype)])
     p_x, p_y, p_z = pad(xv, 0.0), pad(yv, 0.0), pad(zs, 1.0)
     p_r = pad(jnp.where(visible, radius, 1.0), 1.0)
