@@ -3,7 +3,8 @@
 #   OUT=gpu-out bash benchmarks/gpu.sh [SIZES...]     (default sizes 256:16 512:64)
 # It prints the device, checks the rasteriser's GL rules there (JAX against hand-computed
 # coverage, and against the GPU's own OpenGL driver, which may round or break ties its own
-# way), then runs the frame-loop benchmark (benchmarks/loop.py; loop.json), with RUNGS=1 the rung
+# way), then runs the frame-loop benchmark (benchmarks/loop.py; loop.json; again with the
+# additive sums patch by patch, patches/), with RUNGS=1 the rung
 # sweep of `jsmoke bench` (rungs/), start-up (`jsmoke bench --startup`; startup/), and last
 # the loop again with opacity shadow maps.
 set -uo pipefail
@@ -17,6 +18,10 @@ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader || true
 python3 -m pytest -q -p no:cacheprovider tests/test_raster.py \
     -k "edge_rule or snap or perpendicular or brute_force or gl_bit" 2>&1 | tail -15 | tee "$OUT/raster.log"
 python3 benchmarks/loop.py --sizes "${sizes[@]}" --frames 24 --out "$OUT" 2>&1 | tee "$OUT/loop.log"
+# the same loop with the additive sums patch by patch (the layout's default sums by screen
+# tiles, `_tile_splat`): what the tiles' binning buys against a scatter-add a patch pixel
+python3 benchmarks/loop.py --sizes "${sizes[@]}" --frames 12 --no-prepared --no-gl \
+    --layout uncached_splat=patches --out "$OUT/patches" 2>&1 | tee "$OUT/loop_patches.log"
 # the rungs of the model ladder (`jsmoke bench --knobs rung`), when RUNGS=1
 if [ "${RUNGS:-0}" = 1 ]; then
     python3 -m jsmoke bench --knobs rung --no-solvers --repeats 5 --out "$OUT/rungs" 2>&1 \
