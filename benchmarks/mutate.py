@@ -472,7 +472,7 @@ MUTANTS = (
       "hi_c = jnp.clip(jnp.floor(cx + rho - 1.5), -1.0, width + 1.0)",
       k("tests/test_tile_splat.py", "patch_sums")),
     M("tiles_last_chunk_dropped", "4", "jax", "jsmoke/_tile_splat.py",
-      "    per = (count + chunk - 1) // chunk", "    per = count // chunk",
+      "slot_owners((count + chunk - 1) // chunk, items)", "slot_owners(count // chunk, items)",
       k("tests/test_tile_splat.py", "patch_sums")),
     M("tiles_world_point_at_unit_depth", "4", "jax", "jsmoke/_tile_splat.py",
       "world = (lead(view.eye, 4) + zz[..., None] * (",

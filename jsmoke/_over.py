@@ -402,7 +402,7 @@ def with_over_fragments(items: list, cfg, budget_mb):
 
     if not needs_fragments(cfg):
         return items, cfg
-    # the live count does not depend on the shadow mode; "center" skips the taps
+    # the live count does not depend on the shadow mode: one compiled count ("center")
     per_pixel = [np.asarray(_fragcache.count_jit(
         *_count_args(fr, cfg), chunk_pixels=cfg.layout.splat_chunk_pixels)) for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)

@@ -354,6 +354,23 @@ def _edge_normal(p, q, eye):
     return jnp.where(sw, -n, n)
 
 
+def slot_owners(counts, slots: int):
+    """Runs of counts [N] (int32, >= 0) laid end to end into `slots` slots: for each slot
+    the run that owns it (int32 [slots]; past the last run, clipped into 0..N-1), its offset
+    in that run, and whether it is used (inside the runs' total). The owner is the last run
+    that starts at or before the slot: a scatter of run starts, then a running max
+    (cheaper than a search per slot)."""
+    n = counts.shape[0]
+    ends = jnp.cumsum(counts)
+    starts = ends - counts
+    idx = jnp.arange(n, dtype=jnp.int32)
+    owner = jnp.full((slots,), -1, jnp.int32).at[starts].max(
+        jnp.where(counts > 0, idx, -1), mode="drop")
+    owner = jnp.clip(lax.cummax(owner), 0, max(n - 1, 0))
+    slot = jnp.arange(slots, dtype=jnp.int32)
+    return owner, slot - starts[owner], slot < ends[-1]
+
+
 def sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, slots: int,
                      one_key: bool | None = None):
     """(tile [slots], item [slots]) int32: every (tile, item) pair of N items' inclusive
@@ -365,18 +382,8 @@ def sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, slots: int,
     n_items = tx0.shape[0]
     nt = ntx * nty
     wx = tx1 - tx0 + 1
-    n_pairs = jnp.where(live, wx * (ty1 - ty0 + 1), 0)
-    ends = jnp.cumsum(n_pairs)
-    starts = ends - n_pairs
-    # The item owning each slot: the last one with pairs whose run starts at or before it
-    # (a scatter of run starts, then a running max; cheaper than a search per slot).
-    idx = jnp.arange(n_items, dtype=jnp.int32)
-    owner = jnp.full((slots,), -1, jnp.int32).at[starts].max(
-        jnp.where(n_pairs > 0, idx, -1), mode="drop")
-    owner = jnp.clip(lax.cummax(owner), 0, max(n_items - 1, 0))
-    slot = jnp.arange(slots, dtype=jnp.int32)
-    used = slot < ends[-1]
-    local = slot - starts[owner]
+    # each slot's item and its pair's place in the item's box (row-major)
+    owner, local, used = slot_owners(jnp.where(live, wx * (ty1 - ty0 + 1), 0), slots)
     w = jnp.maximum(wx[owner], 1)
     key = jnp.where(used, (ty0[owner] + local // w) * ntx + tx0[owner] + local % w, nt)
     item = jnp.where(used, owner, n_items)

@@ -31,7 +31,7 @@ import numpy as np
 from jax import lax
 
 from ._camera import View, focal_px, lead
-from ._raster import sorted_box_pairs
+from ._raster import slot_owners, sorted_box_pairs
 from ._shadow import per_fragment, shadow_point
 from ._splat import kernel, screen_centres, soft_particle
 from ._stored_jit import stored_jit
@@ -113,17 +113,9 @@ def _work_items(key, part, nt: int, m: int, chunk: int, items: int):
     first = jnp.searchsorted(key, jnp.arange(nt + 1, dtype=key.dtype), side="left")
     first = first.astype(jnp.int32)
     count = first[1:] - first[:-1]
-    per = (count + chunk - 1) // chunk
-    ends = jnp.cumsum(per)
-    starts = ends - per
-    t = jnp.arange(nt, dtype=jnp.int32)
-    owner = jnp.full((items,), -1, jnp.int32).at[starts].max(jnp.where(per > 0, t, -1),
-                                                            mode="drop")
-    owner = jnp.clip(lax.cummax(owner), 0, nt - 1)
-    slot = jnp.arange(items, dtype=jnp.int32)
-    used = slot < ends[-1]
-    at = first[owner][:, None] + (slot - starts[owner])[:, None] * chunk + \
-        jnp.arange(chunk, dtype=jnp.int32)[None, :]
+    # each item's tile and its place among the tile's items
+    owner, j, used = slot_owners((count + chunk - 1) // chunk, items)
+    at = first[owner][:, None] + j[:, None] * chunk + jnp.arange(chunk, dtype=jnp.int32)[None, :]
     ok = used[:, None] & (at < first[owner + 1][:, None])
     cand = jnp.where(ok, part[jnp.minimum(at, part.shape[0] - 1)], m)
     return jnp.where(used, owner, nt), cand
