@@ -3,6 +3,21 @@ import os
 import jax
 import pytest
 
+_FUSION_EMITTERS_OFF = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _xla_accepts(flags: str) -> bool:
+    """Whether a JAX process starts and compiles with XLA_FLAGS=flags."""
+    import subprocess
+    import sys
+    code = "import jax; jax.jit(lambda x: x + 1)(1.0).block_until_ready()"
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    try:
+        return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                              timeout=300).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
 
 def pytest_configure(config):
     # A compilation cache of the run's own (here and in the CLI subprocesses): programs
@@ -28,10 +43,22 @@ def pytest_configure(config):
     import importlib.metadata
     accelerated = any((d.metadata["Name"] or "").lower().replace("_", "-").startswith(
         ("jax-cuda", "jax-rocm")) for d in importlib.metadata.distributions())
-    if os.environ.get("JSMOKE_TEST_XLA_OPT", "0") != "default" and not accelerated and \
-            "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    fast_compile = os.environ.get("JSMOKE_TEST_XLA_OPT", "0") != "default" and not accelerated
+    if fast_compile and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    " --xla_backend_optimization_level=0").strip()
+    # ... and with XLA:CPU's elemental emitters in place of its newer fusion emitters, which
+    # compile slower (the rasteriser: 0.5 s against 1.3 s) and run faster (its G-buffer:
+    # 0.66 s against 0.20 s at 256²). At the suite's sizes compiling wins: on the 2-core CPU
+    # the whole suite took 731 s against 829 s (worker time 1403 s against 1598 s; the
+    # modules that mostly run, the frame loop's and the reference fits', 5-10% slower).
+    # The programs round differently, so bit-for-bit comparisons are between runs of one
+    # program. Only where this XLA knows the flag (an unknown one aborts the process): one
+    # probe, in the process that starts the workers, whose environment they inherit.
+    if fast_compile and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+        flags = (os.environ.get("XLA_FLAGS", "") + " " + _FUSION_EMITTERS_OFF).strip()
+        if _xla_accepts(flags):
+            os.environ["XLA_FLAGS"] = flags
     # Strict numerics, as optimistix's tests run: an implicit rank promotion (a [3] vector
     # broadcast against [H, W, 3] without saying so) is an error, here and in the `jsmoke`
     # subprocesses the CLI tests start (they read the environment variable).

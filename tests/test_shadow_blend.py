@@ -68,7 +68,9 @@ def test_beta_zero_is_pixel_and_one_is_center(name):
     pixel = jax_buffers(load(path, ov + ["render.shadow_mode=pixel"]))
     zero = jax_buffers(load(path, ov + blend(0.0)))
     for buf in ("frames", "smoke"):
-        assert np.array_equal(pixel[buf], zero[buf]), buf       # bit for bit
+        # the same taps, the same sums: equal to float32 rounding (two programs, which the
+        # compiler may fuse and associate differently)
+        np.testing.assert_allclose(zero[buf], pixel[buf], rtol=1e-5, atol=1e-6, err_msg=buf)
     center = jax_buffers(load(path, ov + ["render.shadow_mode=center"]))
     one = jax_buffers(load(path, ov + blend(1.0)))
     assert np.abs(pixel["smoke"] - center["smoke"]).max() > 0.02   # the modes differ
