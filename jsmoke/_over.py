@@ -367,11 +367,11 @@ def build_args(fr, cfg) -> tuple:
     """The arguments of `build` for one prepared item (a FrameData)."""
     sm = fr.smoke
     return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
-            cfg.buckets, sm.pos, sm.radius, sm.fade, sm.order, _scene_depth(fr, cfg),
+            cfg.buckets, sm.pos, sm.radius, sm.fade, sm.order, scene_depth(fr, cfg),
             cfg.soft_fade_distance, cfg.shadow_mode)
 
 
-def _scene_depth(fr, cfg):
+def scene_depth(fr, cfg):
     """The opaque scene's view depth [H, W]: the mesh's, or the camera's far without one."""
     if fr.mesh is not None:
         return fr.mesh.depth
@@ -381,7 +381,7 @@ def _scene_depth(fr, cfg):
 def _count_args(fr, cfg) -> tuple:
     sm = fr.smoke
     return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
-            cfg.buckets, sm.pos, sm.radius, sm.fade, _scene_depth(fr, cfg),
+            cfg.buckets, sm.pos, sm.radius, sm.fade, scene_depth(fr, cfg),
             cfg.soft_fade_distance, "center")
 
 

@@ -183,11 +183,12 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
     return items
 
 
-def fragment_args(fr: FrameData, cfg: RenderConfig) -> tuple:
-    """The arguments of `_fragcache.count` / `build` for one prepared item."""
+def fragment_args(fr: FrameData, cfg: RenderConfig, mode: str | None = None) -> tuple:
+    """The arguments of `_fragcache.count` / `build` for one prepared item (mode: the shadow
+    mode passed, default the scene's)."""
     return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
             cfg.buckets, fr.smoke.pos, fr.smoke.radius, fr.smoke.fade, fr.mesh.depth,
-            cfg.soft_fade_distance, cfg.shadow_mode)
+            cfg.soft_fade_distance, cfg.shadow_mode if mode is None else mode)
 
 
 def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
@@ -198,8 +199,11 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     if _fragcache.budget_mb(budget_mb) <= 0:
         return items, cfg     # no cache: its fragments need not be counted (nor compiled)
     args = lambda fr: fragment_args(fr, cfg)
+    # the live count does not depend on the shadow mode: one compiled count ("center"), as
+    # the over rung's, not one a mode
     per_pixel = [np.asarray(_fragcache.count_jit(
-        *args(fr), chunk_pixels=cfg.layout.splat_chunk_pixels)) for fr in items]
+        *fragment_args(fr, cfg, "center"), chunk_pixels=cfg.layout.splat_chunk_pixels))
+        for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
     slab = None
     nbytes = capacity * _fragcache.bytes_per_fragment(cfg.shadow_mode)

@@ -122,7 +122,7 @@ def _direct_sums(params, frame, cfg):
         return w, w * lit(pt, sel)
 
     return splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
-                     sm.fade, _over.build_args(frame, cfg)[11], cfg.soft_fade_distance,
+                     sm.fade, _over.scene_depth(frame, cfg), cfg.soft_fade_distance,
                      chunk_pixels=cfg.layout.splat_chunk_pixels, values=values)
 
 

@@ -301,7 +301,7 @@ def test_fragment_count_in_chunks_is_the_whole_count(prepared):
     chunked = np.asarray(FC.count_jit(*args, chunk_pixels=small))
     assert whole.dtype == chunked.dtype == np.int32
     np.testing.assert_array_equal(chunked, whole)
-    idx, cov, *_ = FC._fragments(*args[:12], "center")
+    idx, cov, *_ = FC._fragments(*fragment_args(fr, cfg, "center"))
     assert int(whole.sum()) == int(jnp.sum(cov > 0)) > 1000
 
 
