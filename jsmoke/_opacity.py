@@ -320,19 +320,13 @@ def bytes_per_fragment(blend: str, shadow: bool) -> int:
     return 12 + (4 if blend in ("over", "wboit") else 0) + (33 if shadow else 0)
 
 
-def _scene_depth(fr, cfg):
-    """The opaque scene's view depth [H, W]: the mesh's, or the camera's far without one."""
-    if fr.mesh is not None:
-        return fr.mesh.depth
-    return jnp.full((cfg.height, cfg.width), fr.view.far, jnp.float32)
-
-
 def build_args(fr, cfg) -> tuple:
     """The positional arguments of `build` for one prepared item (a FrameData)."""
     sm = fr.smoke
     return (fr.view, fr.light_view, fr.shadow_map, fr.opacity, cfg.bias, cfg.width,
             cfg.height, cfg.buckets, sm.pos, sm.radius, sm.fade, sm.order,
-            _scene_depth(fr, cfg), cfg.soft_fade_distance, cfg.shadow_mode, cfg.blend)
+            _over.scene_depth(fr, cfg, jnp.float32), cfg.soft_fade_distance,
+            cfg.shadow_mode, cfg.blend)
 
 
 def with_opacity_fragments(items: list, cfg, budget_mb):
@@ -359,7 +353,8 @@ def _live_count(fr, cfg) -> int:
     """Live fragments (coverage > 0) of one item."""
     sm = fr.smoke
     return int(_live_jit(fr.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
-                         sm.fade, _scene_depth(fr, cfg), cfg.soft_fade_distance))
+                         sm.fade, _over.scene_depth(fr, cfg, jnp.float32),
+                         cfg.soft_fade_distance))
 
 
 def _live(view, width, height, buckets, pos, radius, fade, depth, fade_distance):
@@ -492,8 +487,8 @@ def _direct_lit_sum(params, frame, cfg):
     at_points = direct_lit_at(params, frame.light_view, frame.shadow_map, frame.opacity, cfg)
     weight = splat_weight(at_points, sm.pos, cfg.shadow_mode, cfg.shadow_blend)
     return splat_sum(frame.view, cfg.width, cfg.height, cfg.buckets, sm.pos, sm.radius,
-                     sm.fade, _scene_depth(frame, cfg), cfg.soft_fade_distance, weight,
-                     cfg.layout.splat_chunk_pixels)
+                     sm.fade, _over.scene_depth(frame, cfg, jnp.float32),
+                     cfg.soft_fade_distance, weight, cfg.layout.splat_chunk_pixels)
 
 
 def smoke_layer(params, frame, cfg):

@@ -371,11 +371,13 @@ def build_args(fr, cfg) -> tuple:
             cfg.soft_fade_distance, cfg.shadow_mode)
 
 
-def scene_depth(fr, cfg):
-    """The opaque scene's view depth [H, W]: the mesh's, or the camera's far without one."""
+def scene_depth(fr, cfg, dtype=None):
+    """The opaque scene's view depth [H, W]: the mesh's, or the camera's far without one (in
+    dtype, default the particles')."""
     if fr.mesh is not None:
         return fr.mesh.depth
-    return jnp.full((cfg.height, cfg.width), fr.view.far, fr.smoke.pos.dtype)
+    return jnp.full((cfg.height, cfg.width), fr.view.far,
+                    fr.smoke.pos.dtype if dtype is None else dtype)
 
 
 def _count_args(fr, cfg) -> tuple:
