@@ -48,8 +48,8 @@ def pytest_configure(config):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                    " --xla_backend_optimization_level=0").strip()
     # ... and with XLA:CPU's elemental emitters in place of its newer fusion emitters, which
-    # compile slower (the rasteriser: 0.5 s against 1.3 s) and run faster (its G-buffer:
-    # 0.66 s against 0.20 s at 256²). At the suite's sizes compiling wins: on the 2-core CPU
+    # compile slower (the rasteriser: 1.3 s against 0.5 s) and run faster (its G-buffer at
+    # 256²: 0.20 s against 0.66 s). At the suite's sizes compiling wins: on the 2-core CPU
     # the whole suite took 731 s against 829 s (worker time 1403 s against 1598 s; the
     # modules that mostly run, the frame loop's and the reference fits', 5-10% slower).
     # The programs round differently, so bit-for-bit comparisons are between runs of one
