@@ -78,6 +78,7 @@ def loop_row(width: int, kparticles: int, frames: int, sets=(), with_gl: bool = 
         st, img = loop.step(params, st)
         img.block_until_ready()
         times.append(time.perf_counter() - ta)
+    loop.check(st)     # every frame timed was drawn whole
     out = {"size": width, "particles": scene.smoke.count, "frames": frames,
            "loop_setup_s": t1 - t0, "loop_first_frame_s": t2 - t1,
            "loop_frame_ms": 1e3 * float(np.median(times)) if times else float("nan"),

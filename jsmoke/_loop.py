@@ -39,9 +39,24 @@ from ._splat import footprint_px, splat_sum
 
 class LoopState(NamedTuple):
     """particles: the system after frame `frame`'s last step; frame: int32 [] index of the
-    next frame to draw."""
+    next frame to draw; overflow: int32 [] the `OVERFLOW` bits of every budget that some
+    frame so far outgrew (0: every frame drawn whole)."""
     particles: particles.ParticleState
     frame: jax.Array
+    overflow: jax.Array
+
+
+#: The step's static sizes are measured ahead from `prepare`'s simulation of the same
+#: particles; the step's own simulation matches it to float rounding, which can carry a
+#: particle across a footprint class's edge or a screen tile's. Each bit is a size some
+#: frame outgrew, which would drop or clip particles: `FrameLoop.check` raises instead.
+OVERFLOW = {1: "a footprint class's slots", 2: "the splat bound (the largest footprint class)",
+            4: "the screen tiles' pair slots", 8: "the screen tiles' work items",
+            16: "a light footprint class's slots"}
+
+
+class LoopBudgetError(RuntimeError):
+    """A frame of the compiled loop outgrew a size measured ahead (`OVERFLOW`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,18 +70,33 @@ class FrameLoop:
     step: object        # jitted (params, state) -> (state, image)
 
     def run(self, params: Params, state: LoopState | None = None):
-        """Yield each frame [H, W, 3] (device array) in order, frames in all."""
+        """Yield each frame [H, W, 3] (device array) in order, frames in all; raises
+        `LoopBudgetError` before yielding a frame that was not drawn whole."""
         st = self.initial if state is None else state
         for _ in range(int(self.frames) - int(st.frame)):
             st, img = self.step(params, st)
+            self.check(st)
             yield img
+
+    def check(self, state: LoopState):
+        """Raise `LoopBudgetError` when some frame up to `state` outgrew a size measured
+        ahead (waits for that frame)."""
+        bits = int(state.overflow)
+        if bits:
+            what = ", ".join(v for k, v in OVERFLOW.items() if bits & k)
+            raise LoopBudgetError(
+                f"frame loop: by frame {int(state.frame) - 1} the particles outgrew {what} "
+                "measured ahead for the loop; render without --loop (prepare measures "
+                "each frame)")
 
 
 def _class_slots(cls, buckets):
     """Slot order of a frame's particles by footprint class (stable: ascending index within
-    a class, as `_buckets.bucketed`), padded with -1: int32 [M] (traceable)."""
+    a class, as `_buckets.bucketed`), padded with -1: int32 [M] (traceable); and whether
+    every class's members fit its slots (bool [])."""
     n = cls.shape[0]
     out = []
+    fits = jnp.asarray(True)
     for k, (_, cap) in enumerate(buckets):
         member = cls == k
         # the first `cap` members in index order; slots past the class's count are -1
@@ -74,22 +104,27 @@ def _class_slots(cls, buckets):
         idx = jnp.argsort(key)[:cap] if cap <= n else \
             jnp.concatenate([jnp.argsort(key), jnp.full(cap - n, n)])
         count = jnp.sum(member)
+        fits = fits & (count <= cap)
         out.append(jnp.where(jnp.arange(cap) < count, idx, -1))
-    return jnp.concatenate(out).astype(jnp.int32)
+    return jnp.concatenate(out).astype(jnp.int32), fits
 
 
 def _into_classes(view, height: int, buckets: tuple, pos, radius, fade):
     """The particles sorted into the view's footprint classes, padded with invisible ones at
-    the eye (as `_buckets.bucketed`): (pos [M, 3], radius [M], fade [M], order [M])."""
+    the eye (as `_buckets.bucketed`): (pos [M, 3], radius [M], fade [M], order [M]), and the
+    `OVERFLOW` bits this frame sets: 1 where a class has more members than slots, 2 where
+    a footprint exceeds the largest class (the splat bound), as `check_footprint` refuses
+    in `prepare` (int32 [])."""
     fp = footprint_px(view, height, pos, radius)
     cls = jnp.zeros(fp.shape, jnp.int32)
     for k, (b, _) in enumerate(buckets):   # the smallest class that holds the footprint
         cls = jnp.where(fp <= b - 2, k, cls)
-    order = _class_slots(cls, buckets)
+    order, fits = _class_slots(cls, buckets)
     take = jnp.maximum(order, 0)
     pad = order < 0
+    bits = jnp.where(fits, 0, 1) | jnp.where(jnp.max(fp) > buckets[0][0] - 2, 2, 0)
     return (jnp.where(pad[:, None], view.eye[None], pos[take]), jnp.where(pad, 1.0, radius[take]),
-            jnp.where(pad, 0.0, fade[take]), order)
+            jnp.where(pad, 0.0, fade[take]), order), bits.astype(jnp.int32)
 
 
 def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
@@ -168,7 +203,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
     state0 = particles.initial_state(consts)
     if warm > 0:
         state0, _ = jax.lax.scan(body, state0, noise[:warm])
-    initial = LoopState(state0, jnp.asarray(0, jnp.int32))
+    initial = LoopState(state0, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
     light_table = jnp.asarray(light_pos, jnp.float32)
     light_views = jax.tree.map(lambda *xs: jnp.stack(xs),
                                *[light_view(scene, light_pos[0 if still else k])
@@ -185,7 +220,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
         else:
             ps = st.particles
         rad, fad = particles.radius_and_fade(particles.age(ps, consts), sm)
-        pos, rr, ff, order = _into_classes(cam, r.height, buckets, ps.pos, rad, fad)
+        (pos, rr, ff, order), over = _into_classes(cam, r.height, buckets, ps.pos, rad, fad)
 
         # the light's path is a table of the frames' positions and views (host float64, as
         # prepare makes them), so that an orbiting light is where prepare puts it
@@ -198,7 +233,9 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
         maps = None
         if cfg.has_opacity:      # the layers from the light, this frame's (MODEL.md 8.4)
             size = cfg.opacity_size
-            lp, lr, lf, _ = _into_classes(lview, size, cfg.opacity_buckets, ps.pos, rad, fad)
+            (lp, lr, lf, _), lover = _into_classes(lview, size, cfg.opacity_buckets, ps.pos,
+                                                   rad, fad)
+            over = over | jnp.where(lover & 1, 16, 0) | (lover & 2)
             d0, dstep = _opacity.depths_in_step(lview, size, cfg.opacity_layers,
                                                 cfg.opacity_deep, cfg.opacity_buckets, lp, lr,
                                                 lf)
@@ -250,9 +287,12 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
                                         cfg.soft_fade_distance)
         else:
             cov = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels)
+        if tiles is not None:
+            over = over | _tile_splat.overflow(cam, r.width, r.height, tiles, ps.pos, rad,
+                                               fad) * 4
         frame = FrameData(cam, lview, intensity, layer, smap,
                           SmokeFrame(pos, rr, ff, order, cov, lit_sum=lit), maps)
         img = render(params, frame, cfg)
-        return LoopState(ps, f + 1), img
+        return LoopState(ps, f + 1, st.overflow | over), img
 
     return FrameLoop(scene, cfg, nframes, initial, jax.jit(step))

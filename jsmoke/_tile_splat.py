@@ -18,7 +18,9 @@ A fragment's value is the patch path's, formula for formula (`_splat.window_patc
 A pixel outside a particle's disc has kernel 0 and adds nothing, so the tile's other pixels
 cost time but not accuracy. The budget (`TileSplatBudget`: pair and item slots) is static;
 it is measured over the frames to be drawn (`measure`), as the rasteriser's tile budget is.
-A budget too small for a frame drops that frame's last pairs: measure with the frames drawn.
+A budget too small for a frame drops that frame's last pairs: measure with the frames drawn,
+and where the frames drawn are only close to those measured (the frame loop's), check each
+with `overflow`.
 """
 
 from __future__ import annotations
@@ -105,6 +107,17 @@ def measure(frames, width: int, height: int, *, tile: int = TILE, chunk: int = C
     batch = min(int(batch), -(-most_items // 64) * 64)
     return TileSplatBudget(-(-most_pairs // 1024) * 1024, -(-most_items // batch) * batch,
                            tile, chunk, batch)
+
+
+def overflow(view: View, width: int, height: int, budget: TileSplatBudget, pos, radius,
+             fade):
+    """int32 []: 1 when this frame's (tile, particle) pairs outgrow budget.pairs, | 2 when
+    its work items outgrow budget.items (`tile_sums` would drop the rest); 0 when it fits.
+    Traceable; the same counts as `measure`."""
+    n, counts = _pair_counts(view, pos, radius, fade, width, height, budget.tile)
+    items = jnp.sum((counts + budget.chunk - 1) // budget.chunk)
+    return (jnp.where(n > budget.pairs, 1, 0) | jnp.where(items > budget.items, 2, 0)).astype(
+        jnp.int32)
 
 
 def _work_items(key, part, nt: int, m: int, chunk: int, items: int):

@@ -69,6 +69,47 @@ def test_loop_frames_are_the_prepared_frames(case):
     assert np.abs(got[1] - got[0]).max() > 1e-4
 
 
+def _shrink_classes(monkeypatch, how):
+    """make_loop with its footprint classes measured ahead, then made too small: `slots`
+    one slot fewer than the frames' particles need, `bound` a largest class below the
+    particles' footprint."""
+    import jsmoke._loop as L
+    real = L.footprint_classes
+
+    def shrunk(*a, **k):
+        bound, buckets, classes = real(*a, **k)
+        (b, cap), rest = buckets[0], buckets[1:]
+        if how == "slots":
+            need = max(int(np.sum(c == 0)) for c in classes)
+            return bound, ((b, need - 1),) + rest, classes
+        return 4, ((4, cap),) + rest, classes
+    monkeypatch.setattr(L, "footprint_classes", shrunk)
+
+
+@pytest.mark.parametrize("how", ["slots", "bound", "tile pairs"])
+def test_loop_refuses_a_frame_that_outgrows_its_measured_sizes(monkeypatch, how):
+    """The step's sizes (footprint classes, splat bound, screen-tile slots) are measured
+    ahead; a frame that outgrows one (here: made too small on purpose) would drop or clip
+    particles. The loop raises, naming it, before the frame is handed out."""
+    from jsmoke import _tile_splat
+    from jsmoke._loop import LoopBudgetError
+    if how == "tile pairs":
+        real = _tile_splat.measure
+        monkeypatch.setattr(_tile_splat, "measure",
+                            lambda *a, **k: real(*a, **k)._replace(pairs=64))
+    else:
+        _shrink_classes(monkeypatch, how)
+    scene = load_scene(ROOT / "data/scenes/default.toml", SMALL)
+    loop = make_loop(scene, 2, layout=replace(resolve_layout(), uncached_splat="tiles"))
+    words = {"slots": "footprint class's slots", "bound": "splat bound",
+             "tile pairs": "pair slots"}[how]
+    with pytest.raises(LoopBudgetError, match=words) as e:
+        next(loop.run(Params.from_scene(scene)))
+    assert "\n" not in str(e.value) and "render without --loop" in str(e.value)
+    st, _ = loop.step(Params.from_scene(scene), loop.initial)
+    assert int(st.overflow) != 0
+
+
 def test_loop_state_steps_one_frame_at_a_time():
     scene = load_scene(ROOT / "data/scenes/default.toml", SMALL)
     loop = make_loop(scene, 2)
@@ -76,6 +117,7 @@ def test_loop_state_steps_one_frame_at_a_time():
     s1, a = loop.step(params, loop.initial)
     s2, b = loop.step(params, s1)
     assert int(loop.initial.frame) == 0 and int(s1.frame) == 1 and int(s2.frame) == 2
+    assert int(s2.overflow) == 0      # both frames fit the sizes measured ahead
     # the step is pure: the same state in gives the same frame out
     _, a2 = loop.step(params, loop.initial)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(a2))

@@ -16,10 +16,11 @@ class UserError(Exception):
 def user_errors() -> tuple:
     """The exception types that mean bad input rather than a bug."""
     from .._io import OutputError
+    from .._loop import LoopBudgetError
     from .._params import ParamError
     from .._scene import SceneError
     from .._splat import FootprintError
-    kinds = [SceneError, FootprintError, OutputError, ParamError, UserError]
+    kinds = [SceneError, FootprintError, OutputError, ParamError, UserError, LoopBudgetError]
     try:
         from ..gl import GLUnavailable
         kinds.append(GLUnavailable)

@@ -166,6 +166,7 @@ def loop_frames(scene, params, frames: int, progress=None, stats: dict | None = 
     t1 = time.perf_counter()
     st, img = lp.step(params, lp.initial)
     first = np.asarray(img)      # on the host: the frame is ready
+    lp.check(st)
     t2 = time.perf_counter()
     stats.update(setup=t1 - t0, first=t2 - t1)
     yield first
@@ -178,6 +179,7 @@ def loop_frames(scene, params, frames: int, progress=None, stats: dict | None = 
         st, img = lp.step(params, st)
         frame = np.asarray(img)
         times.append(time.perf_counter() - ta)
+        lp.check(st)
         yield frame
     if frames == 1:
         for _ in range(5):
