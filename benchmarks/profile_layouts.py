@@ -31,8 +31,9 @@ import numpy as np
 
 from jsmoke import _fragcache as FC
 from jsmoke._bench import median_seconds, scene_for
+from jsmoke._fragcache import fragment_args
 from jsmoke._params import Params
-from jsmoke._prepare import fragment_args, prepare
+from jsmoke._prepare import prepare
 from jsmoke._shadow import texel_coords
 from jsmoke._splat import coverage, patches
 

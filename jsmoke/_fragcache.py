@@ -212,6 +212,17 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
 
 
 _STATIC = ("width", "height", "buckets", "mode")
+def fragment_args(fr, cfg, mode: str | None = None, depth=None) -> tuple:
+    """The arguments of `count` / `build` for one prepared item (a `_frame.FrameData` and
+    its `RenderConfig`): mode the shadow mode passed (default the scene's; the count needs
+    none, so its callers pass "center" and compile one count for every mode), depth the
+    opaque scene's view depth [H, W] (default the mesh layer's)."""
+    sm = fr.smoke
+    return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
+            cfg.buckets, sm.pos, sm.radius, sm.fade, fr.mesh.depth if depth is None else depth,
+            cfg.soft_fade_distance, cfg.shadow_mode if mode is None else mode)
+
+
 count_jit = stored_jit(count, static_argnames=_STATIC + ("chunk_pixels",))
 build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"))
 

@@ -380,13 +380,6 @@ def scene_depth(fr, cfg, dtype=None):
                     fr.smoke.pos.dtype if dtype is None else dtype)
 
 
-def _count_args(fr, cfg) -> tuple:
-    sm = fr.smoke
-    return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
-            cfg.buckets, sm.pos, sm.radius, sm.fade, scene_depth(fr, cfg),
-            cfg.soft_fade_distance, "center")
-
-
 def needs_fragments(cfg) -> bool:
     """Whether the over rung's lit sum needs the fragments: a shadow caster (lit varies) or
     the light's factor (F varies: falloff, a spot cone); else it is 1 - T, a function of
@@ -406,7 +399,8 @@ def with_over_fragments(items: list, cfg, budget_mb):
         return items, cfg
     # the live count does not depend on the shadow mode: one compiled count ("center")
     per_pixel = [np.asarray(_fragcache.count_jit(
-        *_count_args(fr, cfg), chunk_pixels=cfg.layout.splat_chunk_pixels)) for fr in items]
+        *_fragcache.fragment_args(fr, cfg, "center", scene_depth(fr, cfg)),
+        chunk_pixels=cfg.layout.splat_chunk_pixels)) for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
     cfg = replace(cfg, over_capacity=capacity)
     slab = None

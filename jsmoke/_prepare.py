@@ -183,14 +183,6 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
     return items
 
 
-def fragment_args(fr: FrameData, cfg: RenderConfig, mode: str | None = None) -> tuple:
-    """The arguments of `_fragcache.count` / `build` for one prepared item (mode: the shadow
-    mode passed, default the scene's)."""
-    return (fr.view, fr.light_view, fr.shadow_map, cfg.bias, cfg.width, cfg.height,
-            cfg.buckets, fr.smoke.pos, fr.smoke.radius, fr.smoke.fade, fr.mesh.depth,
-            cfg.soft_fade_distance, cfg.shadow_mode if mode is None else mode)
-
-
 def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     """Attach the fragment cache to every item when its estimate fits the budget (MB, or
     "auto"); returns (items, cfg) with cfg.cached telling which happened."""
@@ -198,11 +190,11 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
         return items, cfg
     if _fragcache.budget_mb(budget_mb) <= 0:
         return items, cfg     # no cache: its fragments need not be counted (nor compiled)
-    args = lambda fr: fragment_args(fr, cfg)
+    args = lambda fr: _fragcache.fragment_args(fr, cfg)
     # the live count does not depend on the shadow mode: one compiled count ("center"), as
     # the over rung's, not one a mode
     per_pixel = [np.asarray(_fragcache.count_jit(
-        *fragment_args(fr, cfg, "center"), chunk_pixels=cfg.layout.splat_chunk_pixels))
+        *_fragcache.fragment_args(fr, cfg, "center"), chunk_pixels=cfg.layout.splat_chunk_pixels))
         for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
     slab = None

@@ -253,7 +253,7 @@ def test_gpu_lit_sum_kernel_matches_the_scatter(prepared):
     # one-fragment runs and a whole block of one pixel.
     from jsmoke import _fragcache as FC
     from jsmoke import _litsum_gpu as K
-    from jsmoke._prepare import fragment_args
+    from jsmoke._fragcache import fragment_args
     scene, prep = prepared
     fr, cfg = prep.frame(0), prep.cfg
     assert cfg.cached and fr.smoke.cache.taps is None
@@ -291,7 +291,7 @@ def test_fragment_count_in_chunks_is_the_whole_count(prepared):
     particles at a time, as a large frame is, equals the count of every fragment, which
     equals the live fragments a built cache holds."""
     from jsmoke import _fragcache as FC
-    from jsmoke._prepare import fragment_args
+    from jsmoke._fragcache import fragment_args
     scene, prep = prepared
     fr, cfg = prep.frame(0), prep.cfg
     args = fragment_args(fr, cfg)
@@ -309,7 +309,7 @@ def test_slab_layout_equals_the_flat_cache(prepared):
     # the CPU's slab layout (jsmoke._fragcache._to_slabs) against the flat sorted cache:
     # the same lit sum and d/d softness, every live fragment kept
     from jsmoke import _fragcache as FC
-    from jsmoke._prepare import fragment_args
+    from jsmoke._fragcache import fragment_args
     scene, prep = prepared
     fr, cfg = prep.frame(0), prep.cfg
     args = fragment_args(fr, cfg)
