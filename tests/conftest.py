@@ -3,7 +3,10 @@ import os
 import jax
 import pytest
 
-_FUSION_EMITTERS_OFF = "--xla_cpu_use_fusion_emitters=false"
+# XLA:CPU settings for the suite's compiles, each used where the installed XLA knows it
+# (pytest_configure says why each)
+_SUITE_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",
+                    "--xla_cpu_parallel_codegen_split_count=1")
 
 
 def _xla_accepts(flags: str) -> bool:
@@ -53,12 +56,22 @@ def pytest_configure(config):
     # the whole suite took 731 s against 829 s (worker time 1403 s against 1598 s; the
     # modules that mostly run, the frame loop's and the reference fits', 5-10% slower).
     # The programs round differently, so bit-for-bit comparisons are between runs of one
-    # program. Only where this XLA knows the flag (an unknown one aborts the process): one
-    # probe, in the process that starts the workers, whose environment they inherit.
-    if fast_compile and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-        flags = (os.environ.get("XLA_FLAGS", "") + " " + _FUSION_EMITTERS_OFF).strip()
-        if _xla_accepts(flags):
-            os.environ["XLA_FLAGS"] = flags
+    # program. ... and with each program's code generated as one LLVM module, not split
+    # for threads to compile side by side: the workers keep every core busy already, and
+    # the split's overhead was a sixth of a module's CPU time (test_opacity, one process:
+    # 61-63 s user time against 76 s, wall 59-61 s against 68-69 s).
+    # Each only where this XLA knows the flag (an unknown one aborts the process): probed
+    # in the process that starts the workers, whose environment they inherit.
+    if fast_compile:
+        have = os.environ.get("XLA_FLAGS", "")
+        extra = [f for f in _SUITE_XLA_FLAGS if f.split("=")[0] not in have]
+        join = lambda fs: " ".join([have] + fs).strip()
+        if extra and _xla_accepts(join(extra)):
+            os.environ["XLA_FLAGS"] = join(extra)
+        elif extra:        # one at a time: keep those this XLA knows
+            known = [f for f in extra if _xla_accepts(join([f]))]
+            if known:
+                os.environ["XLA_FLAGS"] = join(known)
     # Strict numerics, as optimistix's tests run: an implicit rank promotion (a [3] vector
     # broadcast against [H, W, 3] without saying so) is an error, here and in the `jsmoke`
     # subprocesses the CLI tests start (they read the environment variable).
