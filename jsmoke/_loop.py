@@ -49,10 +49,13 @@ class LoopState(NamedTuple):
 #: The step's static sizes are measured ahead from `prepare`'s simulation of the same
 #: particles; the step's own simulation matches it to float rounding, which can carry a
 #: particle across a footprint class's edge or a screen tile's. Each bit is a size some
-#: frame outgrew, which would drop or clip particles: `FrameLoop.check` raises instead.
-OVERFLOW = {1: "a footprint class's slots", 2: "the splat bound (the largest footprint class)",
+#: frame outgrew where the step draws with it, which would drop or clip particles:
+#: `FrameLoop.check` raises instead. (A moving light's shadow-map tile budget is measured
+#: from the same host views and triangles the step rasterises, by the same formulas; it is
+#: not checked in the step.)
+OVERFLOW = {1: "a footprint class's slots", 2: "the largest footprint class's patch",
             4: "the screen tiles' pair slots", 8: "the screen tiles' work items",
-            16: "a light footprint class's slots"}
+            16: "a light footprint class's slots", 32: "the light's largest footprint class"}
 
 
 class LoopBudgetError(RuntimeError):
@@ -71,7 +74,8 @@ class FrameLoop:
 
     def run(self, params: Params, state: LoopState | None = None):
         """Yield each frame [H, W, 3] (device array) in order, frames in all; raises
-        `LoopBudgetError` before yielding a frame that was not drawn whole."""
+        `LoopBudgetError` before yielding a frame that was not drawn whole (so each frame
+        is waited for before it is yielded)."""
         st = self.initial if state is None else state
         for _ in range(int(self.frames) - int(st.frame)):
             st, img = self.step(params, st)
@@ -112,9 +116,9 @@ def _class_slots(cls, buckets):
 def _into_classes(view, height: int, buckets: tuple, pos, radius, fade):
     """The particles sorted into the view's footprint classes, padded with invisible ones at
     the eye (as `_buckets.bucketed`): (pos [M, 3], radius [M], fade [M], order [M]), and the
-    `OVERFLOW` bits this frame sets: 1 where a class has more members than slots, 2 where
-    a footprint exceeds the largest class (the splat bound), as `check_footprint` refuses
-    in `prepare` (int32 [])."""
+    `OVERFLOW` bits a frame drawn from these classes sets: 1 where a class has more members
+    than slots (the last are dropped), 2 where a live particle's footprint exceeds the
+    largest class's patch (it is clipped) (int32 [])."""
     fp = footprint_px(view, height, pos, radius)
     cls = jnp.zeros(fp.shape, jnp.int32)
     for k, (b, _) in enumerate(buckets):   # the smallest class that holds the footprint
@@ -122,7 +126,9 @@ def _into_classes(view, height: int, buckets: tuple, pos, radius, fade):
     order, fits = _class_slots(cls, buckets)
     take = jnp.maximum(order, 0)
     pad = order < 0
-    bits = jnp.where(fits, 0, 1) | jnp.where(jnp.max(fp) > buckets[0][0] - 2, 2, 0)
+    # a particle of fade 0 draws nothing, clipped or not
+    widest = jnp.max(jnp.where(fade > 0, fp, 0.0))
+    bits = jnp.where(fits, 0, 1) | jnp.where(widest > buckets[0][0] - 2, 2, 0)
     return (jnp.where(pad[:, None], view.eye[None], pos[take]), jnp.where(pad, 1.0, radius[take]),
             jnp.where(pad, 0.0, fade[take]), order), bits.astype(jnp.int32)
 
@@ -220,7 +226,10 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
         else:
             ps = st.particles
         rad, fad = particles.radius_and_fade(particles.age(ps, consts), sm)
-        (pos, rr, ff, order), over = _into_classes(cam, r.height, buckets, ps.pos, rad, fad)
+        (pos, rr, ff, order), cam_bits = _into_classes(cam, r.height, buckets, ps.pos, rad,
+                                                       fad)
+        # the camera's classes are drawn from unless the additive sums come by screen tiles
+        over = cam_bits if tiles is None else jnp.asarray(0, jnp.int32)
 
         # the light's path is a table of the frames' positions and views (host float64, as
         # prepare makes them), so that an orbiting light is where prepare puts it
@@ -235,7 +244,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
             size = cfg.opacity_size
             (lp, lr, lf, _), lover = _into_classes(lview, size, cfg.opacity_buckets, ps.pos,
                                                    rad, fad)
-            over = over | jnp.where(lover & 1, 16, 0) | (lover & 2)
+            over = over | lover * 16
             d0, dstep = _opacity.depths_in_step(lview, size, cfg.opacity_layers,
                                                 cfg.opacity_deep, cfg.opacity_buckets, lp, lr,
                                                 lf)
@@ -263,10 +272,11 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
                 lit_at = lit_and_falloff(lview, smap, cfg.bias, params.softness,
                                          cfg.soft_weight == "one_sided", target)
             if tiles is not None:     # the particles as the system holds them: sums need no class
-                cov, lit = _tile_splat.tile_sums(cam, r.width, r.height, tiles, ps.pos, rad,
-                                                 fad, depth, cfg.soft_fade_distance,
-                                                 at_points=lit_at, mode=cfg.shadow_mode,
-                                                 beta=cfg.shadow_blend)
+                (cov, lit), tbits = _tile_splat.tile_sums(
+                    cam, r.width, r.height, tiles, ps.pos, rad, fad, depth,
+                    cfg.soft_fade_distance, at_points=lit_at, mode=cfg.shadow_mode,
+                    beta=cfg.shadow_blend, with_overflow=True)
+                over = over | tbits * 4
             else:
                 weight = splat_weight(lit_at, pos, cfg.shadow_mode, cfg.shadow_blend)
                 cov, lit = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels,
@@ -283,13 +293,12 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
                                     target=target, one_sided=cfg.soft_weight == "one_sided",
                                     beta=cfg.shadow_blend, with_coverage=True, lit_at=lit_at)
         elif tiles is not None:
-            cov = _tile_splat.tile_sums(cam, r.width, r.height, tiles, ps.pos, rad, fad, depth,
-                                        cfg.soft_fade_distance)
+            cov, tbits = _tile_splat.tile_sums(cam, r.width, r.height, tiles, ps.pos, rad, fad,
+                                               depth, cfg.soft_fade_distance,
+                                               with_overflow=True)
+            over = over | tbits * 4
         else:
             cov = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels)
-        if tiles is not None:
-            over = over | _tile_splat.overflow(cam, r.width, r.height, tiles, ps.pos, rad,
-                                               fad) * 4
         frame = FrameData(cam, lview, intensity, layer, smap,
                           SmokeFrame(pos, rr, ff, order, cov, lit_sum=lit), maps)
         img = render(params, frame, cfg)

@@ -19,8 +19,8 @@ A pixel outside a particle's disc has kernel 0 and adds nothing, so the tile's o
 cost time but not accuracy. The budget (`TileSplatBudget`: pair and item slots) is static;
 it is measured over the frames to be drawn (`measure`), as the rasteriser's tile budget is.
 A budget too small for a frame drops that frame's last pairs: measure with the frames drawn,
-and where the frames drawn are only close to those measured (the frame loop's), check each
-with `overflow`.
+and where the frames drawn are only close to those measured (the frame loop's), have
+`tile_sums` say whether each fit (`with_overflow`).
 """
 
 from __future__ import annotations
@@ -109,17 +109,6 @@ def measure(frames, width: int, height: int, *, tile: int = TILE, chunk: int = C
                            tile, chunk, batch)
 
 
-def overflow(view: View, width: int, height: int, budget: TileSplatBudget, pos, radius,
-             fade):
-    """int32 []: 1 when this frame's (tile, particle) pairs outgrow budget.pairs, | 2 when
-    its work items outgrow budget.items (`tile_sums` would drop the rest); 0 when it fits.
-    Traceable; the same counts as `measure`."""
-    n, counts = _pair_counts(view, pos, radius, fade, width, height, budget.tile)
-    items = jnp.sum((counts + budget.chunk - 1) // budget.chunk)
-    return (jnp.where(n > budget.pairs, 1, 0) | jnp.where(items > budget.items, 2, 0)).astype(
-        jnp.int32)
-
-
 def _work_items(key, part, nt: int, m: int, chunk: int, items: int):
     """Work items [items]: the tile of each (NT for unused slots) and its chunk of
     candidates [items, chunk] (M for an empty candidate)."""
@@ -131,16 +120,22 @@ def _work_items(key, part, nt: int, m: int, chunk: int, items: int):
     at = first[owner][:, None] + j[:, None] * chunk + jnp.arange(chunk, dtype=jnp.int32)[None, :]
     ok = used[:, None] & (at < first[owner + 1][:, None])
     cand = jnp.where(ok, part[jnp.minimum(at, part.shape[0] - 1)], m)
-    return jnp.where(used, owner, nt), cand
+    # the items the tiles' lists need (right whenever the pairs fit their slots)
+    need = jnp.sum((count + chunk - 1) // chunk)
+    return jnp.where(used, owner, nt), cand, need
 
 
 def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos, radius,
-              fade, depth, fade_distance, at_points=None, mode: str = "pixel", beta=None):
+              fade, depth, fade_distance, at_points=None, mode: str = "pixel", beta=None,
+              with_overflow: bool = False):
     """The smoke's coverage sum [H, W], Sum kappa f phi over particles and fragments, and
     with at_points (world points [..., 3] -> the lit side [...], `_falloff.lit_and_falloff`)
     also the lit sum [H, W], Sum kappa f phi w, with w looked up where `mode` says
     (`_shadow.splat_weight`): `(cov, lit)`. pos [M, 3], radius [M], fade [M] (padding
-    particles with fade 0 are never binned), depth [H, W] the opaque scene's view depth."""
+    particles with fade 0 are never binned), depth [H, W] the opaque scene's view depth.
+    with_overflow: return `(sums, bits)`, bits int32 [] 1 where the frame's (tile,
+    particle) pairs outgrew budget.pairs, | 2 where its work items outgrew budget.items
+    (the sums then lack the rest); 0 when the budget held the frame."""
     dtype = pos.dtype
     tile, chunk, batch = budget.tile, budget.chunk, budget.batch
     ntx, nty = _grid(width, height, tile)
@@ -148,7 +143,7 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     m = pos.shape[0]
     (xv, yv, zs, visible), boxes = _boxes(view, width, height, pos, radius, fade, tile)
     key, part = sorted_box_pairs(*boxes, ntx, nty, budget.pairs)
-    item_tile, cand = _work_items(key, part, nt, m, chunk, budget.items)
+    item_tile, cand, items_needed = _work_items(key, part, nt, m, chunk, budget.items)
 
     # per particle, with one more row (index M, an empty candidate) that adds nothing: fade 0
     pad = lambda a, v: jnp.concatenate([a, jnp.full((1,) + a.shape[1:], v, a.dtype)])
@@ -212,4 +207,11 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
                                                                           ntx * tile)
         return v[:height, :width]
     out = tuple(untile(a) for a in acc)
-    return out if with_lit else out[0]
+    out = out if with_lit else out[0]
+    if not with_overflow:
+        return out
+    tx0, tx1, ty0, ty1, live = boxes
+    pairs_needed = jnp.sum(jnp.where(live, (tx1 - tx0 + 1) * (ty1 - ty0 + 1), 0))
+    bits = jnp.where(pairs_needed > budget.pairs, 1, 0) | \
+        jnp.where(items_needed > budget.items, 2, 0)
+    return out, bits.astype(jnp.int32)

@@ -69,45 +69,103 @@ def test_loop_frames_are_the_prepared_frames(case):
     assert np.abs(got[1] - got[0]).max() > 1e-4
 
 
-def _shrink_classes(monkeypatch, how):
-    """make_loop with its footprint classes measured ahead, then made too small: `slots`
-    one slot fewer than the frames' particles need, `bound` a largest class below the
-    particles' footprint."""
+def _shrink(monkeypatch, how):
+    """make_loop with one of its sizes measured ahead, then made too small: the camera's
+    or the light's first footprint class one slot short of frame 0's members ("slots",
+    "light slots"), the camera's classes a 4-px patch below the particles' footprints
+    ("bound"), the screen tiles' pair or item slots ("tile pairs", "tile items")."""
     import jsmoke._loop as L
-    real = L.footprint_classes
-
-    def shrunk(*a, **k):
-        bound, buckets, classes = real(*a, **k)
-        (b, cap), rest = buckets[0], buckets[1:]
-        if how == "slots":
-            need = max(int(np.sum(c == 0)) for c in classes)
-            return bound, ((b, need - 1),) + rest, classes
-        return 4, ((4, cap),) + rest, classes
-    monkeypatch.setattr(L, "footprint_classes", shrunk)
-
-
-@pytest.mark.parametrize("how", ["slots", "bound", "tile pairs"])
-def test_loop_refuses_a_frame_that_outgrows_its_measured_sizes(monkeypatch, how):
-    """The step's sizes (footprint classes, splat bound, screen-tile slots) are measured
-    ahead; a frame that outgrows one (here: made too small on purpose) would drop or clip
-    particles. The loop raises, naming it, before the frame is handed out."""
-    from jsmoke import _tile_splat
-    from jsmoke._loop import LoopBudgetError
-    if how == "tile pairs":
-        real = _tile_splat.measure
+    from jsmoke import _opacity, _tile_splat
+    if how.startswith("tile"):
+        real_measure = _tile_splat.measure
+        small = {"tile pairs": dict(pairs=64), "tile items": dict(items=4, batch=4)}[how]
         monkeypatch.setattr(_tile_splat, "measure",
-                            lambda *a, **k: real(*a, **k)._replace(pairs=64))
+                            lambda *a, **k: real_measure(*a, **k)._replace(**small))
+    elif how == "light slots":
+        real_light = _opacity.light_buckets
+
+        def shrunk_light(*a, **k):
+            buckets, classes = real_light(*a, **k)
+            (b, _), rest = buckets[0], buckets[1:]
+            return ((b, int(np.sum(classes[0] == 0)) - 1),) + rest, classes
+        monkeypatch.setattr(_opacity, "light_buckets", shrunk_light)
     else:
-        _shrink_classes(monkeypatch, how)
-    scene = load_scene(ROOT / "data/scenes/default.toml", SMALL)
-    loop = make_loop(scene, 2, layout=replace(resolve_layout(), uncached_splat="tiles"))
-    words = {"slots": "footprint class's slots", "bound": "splat bound",
-             "tile pairs": "pair slots"}[how]
+        real = L.footprint_classes
+
+        def shrunk(*a, **k):
+            bound, buckets, classes = real(*a, **k)
+            assert len(buckets) == 1      # the small scene's particles fit one class
+            (b, cap), = buckets
+            if how == "slots":
+                return bound, ((b, int(np.sum(classes[0] == 0)) - 1),), classes
+            return 4, ((4, cap),), classes
+        monkeypatch.setattr(L, "footprint_classes", shrunk)
+
+
+# what each size's overflow is named, and the sums that draw with it
+OUTGROWN = {"slots": ("footprint class's slots", "patches", []),
+            "bound": ("largest footprint class's patch", "patches", []),
+            "tile pairs": ("pair slots", "tiles", []),
+            "tile items": ("work items", "tiles", []),
+            "light slots": ("light footprint class's slots", "tiles", [
+                'smoke.shadows="opacity"', "smoke.opacity_map_size=32",
+                "smoke.opacity_layers=4"])}
+
+
+@pytest.mark.parametrize("how", sorted(OUTGROWN))
+def test_loop_refuses_a_frame_that_outgrows_its_measured_sizes(monkeypatch, how):
+    """The step's sizes (footprint classes, their largest patch, screen-tile slots) are
+    measured ahead; a frame that outgrows one (here: made too small on purpose) would drop
+    or clip particles. The loop raises, naming it, before the frame is handed out, and the
+    state keeps the flag for later frames."""
+    from jsmoke._loop import LoopBudgetError
+    words, splat, sets = OUTGROWN[how]
+    scene = load_scene(ROOT / "data/scenes/default.toml", SMALL + sets)
+    params = Params.from_scene(scene)
+    layout = replace(resolve_layout(), uncached_splat=splat)
+    whole = make_loop(scene, 2, layout=layout)
+    _shrink(monkeypatch, how)
+    loop = make_loop(scene, 2, layout=layout)
     with pytest.raises(LoopBudgetError, match=words) as e:
-        next(loop.run(Params.from_scene(scene)))
+        next(loop.run(params))
     assert "\n" not in str(e.value) and "render without --loop" in str(e.value)
-    st, _ = loop.step(Params.from_scene(scene), loop.initial)
-    assert int(st.overflow) != 0
+    s1, img = loop.step(params, loop.initial)
+    s2, _ = loop.step(params, s1)
+    assert int(s1.overflow) != 0 and int(s2.overflow) == int(s1.overflow)
+    _, want = whole.step(params, whole.initial)
+    if how not in ("slots", "light slots"):    # (a dropped slot may hold a dead particle)
+        assert np.abs(np.asarray(img) - np.asarray(want)).max() > 1e-4   # something is lost
+
+
+def test_loop_does_not_flag_what_it_draws_whole(monkeypatch):
+    """The flag's edges: a live particle's footprint at the largest patch's limit (B - 2 px)
+    is drawn whole, one just past it is clipped; a particle of fade 0 draws nothing however
+    large; the camera's classes are not checked where the sums come by screen tiles."""
+    import jax.numpy as jnp
+
+    from jsmoke._loop import _into_classes
+    from jsmoke._setup import camera_view
+    from jsmoke._splat import footprint_px
+    scene = load_scene(ROOT / "data/scenes/default.toml", SMALL)
+    cam = camera_view(scene, 0)
+    pos = jnp.asarray([[-0.35, 0.95, -0.4]] * 3, jnp.float32)
+    unit = float(footprint_px(cam, 40, pos[:1], jnp.ones(1, jnp.float32))[0])
+    b = 16
+    for width, fade, flagged in ((b - 2 - 0.05, 1.0, False), (b - 2 + 0.05, 1.0, True),
+                                 (b + 20, 0.0, False)):
+        radius = jnp.asarray([width / unit, 0.01, 0.01], jnp.float32)
+        fades = jnp.asarray([fade, 1.0, 1.0], jnp.float32)
+        _, bits = _into_classes(cam, 40, ((b, 8),), pos, radius, fades)
+        assert (int(bits) & 2 != 0) == flagged, (width, fade)
+    _, bits = _into_classes(cam, 40, ((b, 2),), pos, jnp.full(3, 0.01), jnp.ones(3))
+    assert int(bits) == 1                       # three members, two slots
+    # tiles: a loop whose camera classes are too small (unused: the additive sums come by
+    # screen tiles) draws every frame whole, and says so; by patches the same is flagged
+    _shrink(monkeypatch, "slots")
+    for splat, flagged in (("tiles", False), ("patches", True)):
+        loop = make_loop(scene, 2, layout=replace(resolve_layout(), uncached_splat=splat))
+        st, _ = loop.step(Params.from_scene(scene), loop.initial)
+        assert (int(st.overflow) != 0) == flagged, splat
 
 
 def test_loop_state_steps_one_frame_at_a_time():

@@ -166,8 +166,8 @@ def loop_frames(scene, params, frames: int, progress=None, stats: dict | None = 
     t1 = time.perf_counter()
     st, img = lp.step(params, lp.initial)
     first = np.asarray(img)      # on the host: the frame is ready
-    lp.check(st)
     t2 = time.perf_counter()
+    lp.check(st)
     stats.update(setup=t1 - t0, first=t2 - t1)
     yield first
     times = []
