@@ -212,6 +212,8 @@ def build(view, light_view, shadow_map, bias, width, height, buckets, pos, radiu
 
 
 _STATIC = ("width", "height", "buckets", "mode")
+
+
 def fragment_args(fr, cfg, mode: str | None = None, depth=None) -> tuple:
     """The arguments of `count` / `build` for one prepared item (a `_frame.FrameData` and
     its `RenderConfig`): mode the shadow mode passed (default the scene's; the count needs
