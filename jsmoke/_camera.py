@@ -115,7 +115,19 @@ def texel_rays(view: View, size: int):
 def to_view_space(view: View, points):
     """World points (..., 3) -> (x, y, z): z the view depth, x and y in units of z."""
     d = points - lead(view.eye, np.ndim(points))
-    return d @ view.right, d @ view.up, d @ view.forward
+    return _dot3(d, view.right), _dot3(d, view.up), _dot3(d, view.forward)
+
+
+def _dot3(d, v):
+    """d (..., 3) . v (3,). On a GPU as products and sums: there `d @ v` over many points
+    compiles to a matrix product of inner size 3 (a Triton gemm) that fuses with nothing,
+    so that its (N, 3) operand is written to memory and read back; the frame loop's
+    per-fragment shadow lookup at 512^2 spent 12 of its 20 ms there. Written out, it fuses
+    into the arithmetic around it. XLA:CPU fuses the product already, and runs it faster
+    (the default scene's frame 15-17 ms against 17-25 ms written out)."""
+    return lax.platform_dependent(
+        d, v, cpu=lambda d, v: d @ v,
+        default=lambda d, v: d[..., 0] * v[0] + d[..., 1] * v[1] + d[..., 2] * v[2])
 
 
 def project(view: View, points):
