@@ -18,6 +18,8 @@ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader || true
 python3 -m pytest -q -p no:cacheprovider tests/test_raster.py \
     -k "edge_rule or snap or perpendicular or brute_force or gl_bit" 2>&1 | tail -15 | tee "$OUT/raster.log"
 python3 benchmarks/loop.py --sizes "${sizes[@]}" --frames 24 --out "$OUT" 2>&1 | tee "$OUT/loop.log"
+# where the 512^2 step's time goes: its kernels summed by name, and its optimised HLO
+python3 benchmarks/profile_loop.py --size 512:64 --out "$OUT/profile" 2>&1 | tee "$OUT/profile.log"
 # the same loop with the additive sums patch by patch (the layout's default sums by screen
 # tiles, `_tile_splat`): what the tiles' binning buys against a scatter-add a patch pixel
 python3 benchmarks/loop.py --sizes "${sizes[@]}" --frames 12 --no-prepared --no-gl \
