@@ -62,7 +62,10 @@ class Layout:
       "patches" (`_splat.splat_sum`: every patch pixel scatter-added into the image) or
       "tiles" (`_tile_splat.tile_sums`: the particles binned to 8 x 8 screen tiles, each
       tile's pixels summed over its particles, one add per pixel per 32 particles).
-    tile_batch: work items of 32 particles x 64 pixels per step of the tile splat's scan."""
+    tile_batch: work items of 32 particles x 64 pixels per step of the tile splat's scan.
+    tile_one_scatter: the tile splat adds its coverage and lit sums into the tiles by one
+      scatter of both (the fragments' values then have one consumer, into which XLA can
+      fuse them) instead of one scatter each."""
     platform: str
     raster_tile: int
     raster_chunk: int
@@ -74,6 +77,7 @@ class Layout:
     over_order: str = "sort"
     uncached_splat: str = "patches"
     tile_batch: int = 2048
+    tile_one_scatter: bool = False
 
     def __post_init__(self):
         if self.lit_sum not in LIT_SUMS:
@@ -104,8 +108,9 @@ class Layout:
                 + f"; splat chunks of {self.splat_chunk_pixels:,} patch pixels"
                 + f"; uncached over by {self.over_order}"
                 + f"; loop splat by {self.uncached_splat}"
-                + (f" ({self.tile_batch} items a step)" if self.uncached_splat == "tiles"
-                   else ""))
+                + (f" ({self.tile_batch} items a step"
+                   + (", one scatter" if self.tile_one_scatter else "") + ")"
+                   if self.uncached_splat == "tiles" else ""))
 
 
 def resolve_layout(platform: str | None = None) -> Layout:

@@ -201,7 +201,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
     if cfg.blend == "additive" and lay.uncached_splat == "tiles":
         tiles = _tile_splat.measure(
             [(cam, sim.pos[f], radius[f], fade[f]) for f in range(nframes)],
-            r.width, r.height, batch=lay.tile_batch)
+            r.width, r.height, batch=lay.tile_batch, one_scatter=bool(lay.tile_one_scatter))
 
     warm = r.warmup_steps
     spf = r.steps_per_frame

@@ -46,12 +46,14 @@ BATCH = 2048
 
 class TileSplatBudget(NamedTuple):
     """Static sizes of one compiled tile splat: pairs, slots for the (tile, particle) pairs
-    of a frame; items, slots for its work items; tile, chunk, batch as above."""
+    of a frame; items, slots for its work items; tile, chunk, batch as above; one_scatter,
+    the coverage and lit sums added into the tiles by one scatter (`Layout.tile_one_scatter`)."""
     pairs: int
     items: int
     tile: int = TILE
     chunk: int = CHUNK
     batch: int = BATCH
+    one_scatter: bool = False
 
 
 def _boxes(view: View, width: int, height: int, pos, radius, fade, tile: int):
@@ -91,7 +93,7 @@ _pair_counts_jit = stored_jit(_pair_counts, static_argnames=("width", "height", 
 
 
 def measure(frames, width: int, height: int, *, tile: int = TILE, chunk: int = CHUNK,
-            batch: int = BATCH) -> TileSplatBudget:
+            batch: int = BATCH, one_scatter: bool = False) -> TileSplatBudget:
     """The budget that holds every frame of `frames`, an iterable of (view, pos [M, 3],
     radius [M], fade [M]): the most pairs and work items of any one frame, with 1/64 more
     (the frame loop's particles are these to float rounding, which can move a box's edge
@@ -106,7 +108,7 @@ def measure(frames, width: int, height: int, *, tile: int = TILE, chunk: int = C
     most_items += most_items // 64 + 1
     batch = min(int(batch), -(-most_items // 64) * 64)
     return TileSplatBudget(-(-most_pairs // 1024) * 1024, -(-most_items // batch) * batch,
-                           tile, chunk, batch)
+                           tile, chunk, batch, one_scatter)
 
 
 def _work_items(key, part, nt: int, m: int, chunk: int, items: int):
@@ -183,7 +185,7 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
         kap = jnp.where(t_on[it][:, None, :], kernel(qx * qx + qy * qy), 0.0)
         phi = soft_particle(t_z[it][:, None, :], zz, fade_distance)
         cov = kap * p_f[cd][..., None] * phi                  # [b, C, P]
-        out = [jnp.sum(cov, axis=1)]
+        out = [cov]
         if with_lit:
             if per_fragment(mode):
                 world = (lead(view.eye, 4) + zz[..., None] * (
@@ -195,12 +197,20 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
                 w = at_points(pt).reshape(b_, c_, npx)
             else:
                 w = p_w[cd][..., None]
-            out.append(jnp.sum(cov * w, axis=1))
-        return tuple(a.at[it].add(o, mode="drop") for a, o in zip(acc, out)), None
+            out.append(cov * w)
+        if budget.one_scatter:
+            both = jnp.sum(jnp.stack(out, axis=-1), axis=1)   # [b, P, k]
+            return (acc[0].at[it].add(both, mode="drop"),), None
+        return tuple(a.at[it].add(jnp.sum(o, axis=1), mode="drop")
+                     for a, o in zip(acc, out)), None
 
-    init = tuple(jnp.zeros((nt, npx), dtype) for _ in range(2 if with_lit else 1))
+    k = 2 if with_lit else 1
+    init = (jnp.zeros((nt, npx, k), dtype),) if budget.one_scatter else \
+        tuple(jnp.zeros((nt, npx), dtype) for _ in range(k))
     acc, _ = lax.scan(body, init, (item_tile.reshape(steps, batch),
                                    cand.reshape(steps, batch, chunk)))
+    if budget.one_scatter:
+        acc = tuple(acc[0][..., j] for j in range(k))
 
     def untile(v):
         v = v.reshape(nty, ntx, tile, tile).transpose(0, 2, 1, 3).reshape(nty * tile,

@@ -84,6 +84,29 @@ def test_tile_sums_are_the_patch_sums(case):
     assert np.abs(want[1] - want[0]).max() > 1e-2 * want[0].max()
 
 
+@pytest.mark.parametrize("with_lit", [True, False], ids=["both sums", "coverage alone"])
+def test_one_scatter_is_two_scatters(with_lit):
+    """The sums added into the tiles by one scatter of both (`Layout.tile_one_scatter`) are
+    those of one scatter each, to float rounding, as the patches' are (XLA fuses and
+    contracts the fragments' arithmetic differently once the two sums share a scatter)."""
+    fr, cfg, params = _frame(('render.shadow_mode="blend"', "render.shadow_blend=0.4"))
+    b = _budget(fr, cfg, batch=16)
+    assert not b.one_scatter
+    if with_lit:
+        run = jax.jit(lambda f, s, b: _sums(f, cfg, s, b), static_argnums=2)
+        two, one = (run(fr, params.softness, x) for x in (b, b._replace(one_scatter=True)))
+    else:
+        sm = fr.smoke
+        run = jax.jit(lambda f, b: TS.tile_sums(f.view, cfg.width, cfg.height, b, sm.pos,
+                                                sm.radius, sm.fade, f.mesh.depth,
+                                                cfg.soft_fade_distance), static_argnums=1)
+        two, one = ((run(fr, x),) for x in (b, b._replace(one_scatter=True)))
+    for t, o in zip(two, one):
+        assert float(t.max()) > 1.0
+        np.testing.assert_allclose(np.asarray(o), np.asarray(t), rtol=1e-5,
+                                   atol=1e-5 * float(t.max()))
+
+
 def test_tile_coverage_alone_is_the_patch_coverage():
     fr, cfg, _ = _frame(())
     budget = _budget(fr, cfg)
