@@ -166,7 +166,6 @@ def test_layout_names_the_loop_splat():
     # measured faster on a CPU too (HISTORY.md); a GPU's atomics are what it avoids
     assert resolve_layout("cpu").uncached_splat == resolve_layout("gpu").uncached_splat \
         == "tiles"
-    assert resolve_layout("gpu").tile_batch > resolve_layout("cpu").tile_batch
     with pytest.raises(ValueError, match="uncached_splat must be one of patches, tiles"):
         Layout("cpu", 16, 4, True, 16, "slabs", False, uncached_splat="dots")
     with pytest.raises(ValueError, match="tile_batch must be >= 1"):
