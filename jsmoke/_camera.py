@@ -123,11 +123,14 @@ def _dot3(d, v):
     compiles to a matrix product of inner size 3 (a Triton gemm) that fuses with nothing,
     so that its (N, 3) operand is written to memory and read back; the frame loop's
     per-fragment shadow lookup at 512^2 spent 12 of its 20 ms there. Written out, it fuses
-    into the arithmetic around it. XLA:CPU fuses the product already, and runs it faster
-    (the default scene's frame 15-17 ms against 17-25 ms written out)."""
-    return lax.platform_dependent(
-        d, v, cpu=lambda d, v: d @ v,
-        default=lambda d, v: d[..., 0] * v[0] + d[..., 1] * v[1] + d[..., 2] * v[2])
+    into the arithmetic around it. On a CPU the product is kept: there it ran faster (the
+    default scene's frame 15-17 ms against 17-25 ms written out)."""
+    return lax.platform_dependent(d, v, cpu=lambda d, v: d @ v, default=_dot3_written)
+
+
+def _dot3_written(d, v):
+    """`_dot3` as products and sums (the GPU's form)."""
+    return d[..., 0] * v[0] + d[..., 1] * v[1] + d[..., 2] * v[2]
 
 
 def project(view: View, points):

@@ -245,6 +245,23 @@ def test_radius_and_life_fade(x64):
 
 # --- MODEL.md §4 kernel, footprint, soft particles, coverage ----------------------------
 
+def test_view_space_both_forms(x64):
+    """`to_view_space` at a hand-worked point, and the GPU's written-out dot product (which
+    a CPU never runs) against the CPU's `d @ v` at points of unequal components."""
+    from jsmoke import _camera
+    view = make_view([0.5, 1.0, 3.0], [0.5, 1.0, 0.0], [0, 1, 0], 60.0, 1.5, 0.1, 20.0,
+                     dtype=jnp.float64)
+    # eye (0.5, 1, 3) looking down -z: right = +x, up = +y, forward = -z; the point
+    # (1.5, -1, 1) is d = (1, -2, -2) from the eye: x = 1, y = -2, depth 2
+    x, y, z = _camera.to_view_space(view, jnp.asarray([[1.5, -1.0, 1.0]]))
+    np.testing.assert_allclose([float(x[0]), float(y[0]), float(z[0])], [1.0, -2.0, 2.0],
+                               atol=1e-12)
+    d = jnp.asarray(np.random.default_rng(3).normal(size=(4, 5, 3)))
+    for v in (view.right, view.up, view.forward, jnp.asarray([0.3, -1.7, 2.9])):
+        np.testing.assert_allclose(np.asarray(_camera._dot3_written(d, v)),
+                                   np.asarray(d @ v), rtol=1e-12, atol=1e-12)
+
+
 def test_kernel_values(x64):
     """MODEL.md §4 sprite kernel κ(q) = max(0, 1 - |q|^2)^2, from |q|^2:
     q = (0.3, -0.5): |q|^2 = 0.34, κ = 0.66^2 = 0.4356; q = (0.9, 0.2): 0.85 -> 0.0225;
