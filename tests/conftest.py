@@ -35,8 +35,20 @@ def pytest_configure(config):
         os.environ["JSMOKE_TEST_CACHE_ROOT"] = os.environ["JSMOKE_CACHE_DIR"]
         config._jsmoke_cache = os.environ["JSMOKE_CACHE_DIR"]
     elif worker and os.environ.get("JSMOKE_TEST_CACHE_ROOT") == os.environ["JSMOKE_CACHE_DIR"]:
-        os.environ["JSMOKE_CACHE_DIR"] = os.path.join(os.environ["JSMOKE_CACHE_DIR"], worker)
+        root = os.environ["JSMOKE_CACHE_DIR"]
+        os.environ["JSMOKE_CACHE_DIR"] = os.path.join(root, worker)
         os.makedirs(os.environ["JSMOKE_CACHE_DIR"], exist_ok=True)
+        # ... except jsmoke's own store of whole executables (`_stored_jit`), which the
+        # workers share: its files are written whole (a temporary file renamed into place)
+        # under keys that hold nothing of a worker's, so a program one worker compiled the
+        # other reads back (112 of the ~630 stored programs were compiled by both). JAX's
+        # cache stays per worker: its keys hold its folder's path, and it writes in place.
+        from jsmoke._stored_jit import SUBDIR
+        shared = os.path.join(root, SUBDIR)
+        os.makedirs(shared, exist_ok=True)
+        link = os.path.join(os.environ["JSMOKE_CACHE_DIR"], SUBDIR)
+        if not os.path.lexists(link):
+            os.symlink(shared, link)
     # XLA compiles the suite's CPU programs at LLVM's optimisation level 0: the suite is
     # mostly compiling (every scene setting has programs of its own), and at level 0 it ran
     # 20-40% faster per module, the programs' run time included. The images differ from the
