@@ -3,11 +3,11 @@
 #   OUT=gpu-out bash benchmarks/gpu.sh [SIZES...]     (default sizes 256:16 512:64)
 # It prints the device, checks the rasteriser's GL rules there (JAX against hand-computed
 # coverage, and against the GPU's own OpenGL driver, which may round or break ties its own
-# way), then runs the frame-loop benchmark (benchmarks/loop.py; loop.json; its 512² step
-# traced, profile/; again with the
-# additive sums patch by patch, patches/), with RUNGS=1 the rung
-# sweep of `jsmoke bench` (rungs/), start-up (`jsmoke bench --startup`; startup/), and last
-# the loop again with opacity shadow maps.
+# way), then runs the frame-loop benchmark (benchmarks/loop.py; loop.json), traces its 512²
+# step (benchmarks/profile_loop.py; profile/), runs the loop again with the additive sums
+# patch by patch (patches/), with RUNGS=1 the rung sweep of `jsmoke bench` (rungs/),
+# start-up (`jsmoke bench --startup`; startup/), and last the loop again with opacity
+# shadow maps.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-gpu-out}

@@ -17,7 +17,6 @@ those columns out. Prints a markdown table and writes loop.json.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -39,13 +38,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-gl", action="store_true", help="leave the GL frame out")
     args = ap.parse_args(argv)
     from jsmoke._frame import resolve_layout
-    layout = None
-    if args.layout:
-        fields = {}
-        for item in args.layout:
-            key, _, value = item.partition("=")
-            fields[key] = int(value) if value.lstrip("-").isdigit() else value
-        layout = dataclasses.replace(resolve_layout(), **fields)
+    layout = BF.layout_with(args.layout)
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({jax.default_backend()}), jax {jax.__version__}")
     print((layout or resolve_layout()).describe())

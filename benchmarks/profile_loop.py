@@ -1,6 +1,6 @@
 """Where the frame loop's time goes: one size of `benchmarks/loop.py`'s rows, its step
 traced with `jax.profiler` over a few frames after warm-up, the device's kernels summed by
-name (and by the named stage in their op metadata where the trace carries one).
+name.
 
     python benchmarks/profile_loop.py [--size 512:64] [--frames 6] [--out DIR]
                                       [--set KEY=VALUE ...] [--layout KEY=VALUE ...]
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import glob
 import gzip
 import json
@@ -29,31 +28,22 @@ import numpy as np
 from jsmoke import _bench_frames as BF
 
 
-def kernel_times(trace_dir: str) -> tuple[dict, dict, float]:
-    """(seconds by kernel name, seconds by stage, device busy seconds) of the device events
-    in a `jax.profiler` trace (perfetto JSON); a stage is the start of an event's op name
-    below the step's jit, where the trace gives one."""
+def kernel_times(trace_dir: str) -> tuple[dict, float]:
+    """(seconds by kernel name, device busy seconds) of the device events in a
+    `jax.profiler` trace (perfetto JSON). A kernel's name is its fusion's in the optimised
+    HLO (`--out` writes it), which names the ops it holds: the GPU's trace events carry no
+    op names of their own."""
     path = sorted(glob.glob(f"{trace_dir}/**/*.trace.json.gz", recursive=True))[-1]
     with gzip.open(path) as f:
         events = json.load(f)["traceEvents"]
     device_pids = {e["pid"] for e in events if e.get("ph") == "M"
                    and e.get("name") == "process_name"
                    and re.search(r"/device:(GPU|TPU)", str(e.get("args", {}).get("name", "")))}
-    by_name, by_stage = collections.Counter(), collections.Counter()
-    busy = 0.0
+    by_name = collections.Counter()
     for e in events:
-        if e.get("ph") != "X" or e.get("pid") not in device_pids:
-            continue
-        s = float(e.get("dur", 0.0)) * 1e-6
-        by_name[e["name"]] += s
-        args = e.get("args", {})
-        op = str(args.get("long_name") or args.get("tf_op") or args.get("hlo_op") or "")
-        # the op's path below the step's own jit, its first three scopes (nested jits,
-        # while bodies, transforms), without numbering
-        parts = [re.sub(r"\.\d+$", "", p) for p in op.split("/")[1:4] if p]
-        by_stage["/".join(parts) or "?"] += s
-        busy += s
-    return dict(by_name), dict(by_stage), busy
+        if e.get("ph") == "X" and e.get("pid") in device_pids:
+            by_name[e["name"]] += float(e.get("dur", 0.0)) * 1e-6
+    return dict(by_name), sum(by_name.values())
 
 
 def main(argv=None) -> int:
@@ -69,13 +59,7 @@ def main(argv=None) -> int:
     from jsmoke._loop import make_loop
     from jsmoke._params import Params
     from jsmoke._scene import load_scene
-    layout = resolve_layout()
-    if args.layout:
-        fields = {}
-        for item in args.layout:
-            key, _, value = item.partition("=")
-            fields[key] = int(value) if value.lstrip("-").isdigit() else value
-        layout = dataclasses.replace(layout, **fields)
+    layout = BF.layout_with(args.layout) or resolve_layout()
     w, k = BF.parse_size(args.size)
     scene = load_scene(BF.ORBIT, BF.loop_settings(w, k) + list(args.set))
     params = Params.from_scene(scene)
@@ -95,15 +79,12 @@ def main(argv=None) -> int:
             st, img = loop.step(params, st)
         img.block_until_ready()
     loop.check(st)
-    by_name, by_stage, busy = kernel_times(tdir)
+    by_name, busy = kernel_times(tdir)
     n = args.frames
     print(f"device: {jax.devices()[0].device_kind}; {scene.smoke.count:,} particles at {w}²")
     print(layout.describe())
     print(f"frame (median of {n}): {1e3 * float(np.median(times)):.2f} ms; device busy "
           f"{1e3 * busy / n:.2f} ms a frame")
-    print("by stage (ms a frame):")
-    for name, s in sorted(by_stage.items(), key=lambda kv: -kv[1])[:args.top]:
-        print(f"  {1e3 * s / n:9.3f}  {name}")
     print("by kernel (ms a frame):")
     for name, s in sorted(by_name.items(), key=lambda kv: -kv[1])[:args.top]:
         print(f"  {1e3 * s / n:9.3f}  {name}")
@@ -117,7 +98,6 @@ def main(argv=None) -> int:
             "device": str(jax.devices()[0].device_kind), "size": w,
             "particles": scene.smoke.count, "layout": layout.describe(),
             "frame_ms": 1e3 * float(np.median(times)), "busy_ms": 1e3 * busy / n,
-            "by_stage_ms": {k: 1e3 * v / n for k, v in by_stage.items()},
             "by_kernel_ms": {k: 1e3 * v / n for k, v in by_name.items()}}, indent=1))
     return 0
 

@@ -20,8 +20,12 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ._scene import DATA_DIR
+
+if TYPE_CHECKING:
+    from ._frame import Layout
 
 ORBIT = DATA_DIR / "scenes" / "orbit.toml"
 
@@ -36,6 +40,21 @@ def parse_size(text: str) -> tuple[int, int]:
     if w < 8 or k < 1:
         raise ValueError(f"a loop size needs WIDTH >= 8 and K >= 1, got {text!r}")
     return w, k
+
+
+def layout_with(items) -> Layout | None:
+    """This device's `_frame.Layout` with fields set from KEY=VALUE strings (an integer
+    VALUE as int, else str), or None when there are none (the device's own layout)."""
+    if not items:
+        return None
+    import dataclasses
+
+    from ._frame import resolve_layout
+    fields = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        fields[key] = int(value) if value.lstrip("-").isdigit() else value
+    return dataclasses.replace(resolve_layout(), **fields)
 
 
 def loop_settings(width: int, kparticles: int) -> list[str]:
