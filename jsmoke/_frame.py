@@ -27,7 +27,7 @@ if TYPE_CHECKING:
 
 LIT_SUMS = ("scatter", "slabs", "kernel")
 OVER_ORDERS = ("sort", "scan")
-UNCACHED_SPLATS = ("patches", "tiles")
+UNCACHED_SPLATS = ("patches", "tiles", "kernel")
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,10 @@ class Layout:
     uncached_splat: how the frame loop sums the additive rung's coverage and lit sum:
       "patches" (`_splat.splat_sum`: every patch pixel scatter-added into the image) or
       "tiles" (`_tile_splat.tile_sums`: the particles binned to 8 x 8 screen tiles, each
-      tile's pixels summed over its particles, one add per pixel per 32 particles).
+      tile's pixels summed over its particles, one add per pixel per 32 particles) or
+      "kernel" (the same tiles and work items summed by one Pallas kernel,
+      `_tile_splat_gpu`, whose fragments stay in registers; off a GPU it runs in Pallas's
+      interpreter, for tests; where it does not apply, a spot cone or opacity maps, "tiles").
     tile_batch: work items of 32 particles x 64 pixels per step of the tile splat's scan.
     tile_one_scatter: the tile splat adds its coverage and lit sums into the tiles by one
       scatter of both (the fragments' values then have one consumer, into which XLA can

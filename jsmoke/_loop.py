@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _opacity, _tile_splat
+from . import _opacity, _tile_splat, _tile_splat_gpu
 from . import _particles as particles
 from ._falloff import lit_and_falloff, target_of
 from ._frame import FrameData, RenderConfig, SmokeFrame, render_config, resolve_layout
@@ -198,10 +198,22 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
     # the additive rung's sums by screen tiles (`Layout.uncached_splat`): the binning's
     # slots measured over the frames' particles, as the classes' sizes are
     tiles = None
-    if cfg.blend == "additive" and lay.uncached_splat == "tiles":
+    if cfg.blend == "additive" and lay.uncached_splat in ("tiles", "kernel"):
         tiles = _tile_splat.measure(
             [(cam, sim.pos[f], radius[f], fade[f]) for f in range(nframes)],
             r.width, r.height, batch=lay.tile_batch, one_scatter=bool(lay.tile_one_scatter))
+
+    # the tile sums by one kernel where the layout asks and it applies (`_tile_splat_gpu`)
+    by_kernel = tiles is not None and lay.uncached_splat == "kernel" and \
+        not cfg.has_opacity and _tile_splat_gpu.supports(target, sim.pos.dtype)
+
+    def kernel_sums(ps_pos, rad, fad, depth, lview, smap, params, with_lit):
+        return _tile_splat_gpu.kernel_sums(
+            cam, r.width, r.height, tiles, ps_pos, rad, fad, depth, cfg.soft_fade_distance,
+            light=lview, shadow_map=smap, bias=cfg.bias, softness=params.softness,
+            one_sided=cfg.soft_weight == "one_sided", target=target, mode=cfg.shadow_mode,
+            beta=cfg.shadow_blend, with_lit=with_lit, with_overflow=True,
+            interpret=lay.platform != "gpu")
 
     warm = r.warmup_steps
     spf = r.steps_per_frame
@@ -271,7 +283,11 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
             else:
                 lit_at = lit_and_falloff(lview, smap, cfg.bias, params.softness,
                                          cfg.soft_weight == "one_sided", target)
-            if tiles is not None:     # the particles as the system holds them: sums need no class
+            if by_kernel:
+                (cov, lit), tbits = kernel_sums(ps.pos, rad, fad, depth, lview, smap, params,
+                                                True)
+                over = over | tbits * 4
+            elif tiles is not None:   # the particles as the system holds them: sums need no class
                 (cov, lit), tbits = _tile_splat.tile_sums(
                     cam, r.width, r.height, tiles, ps.pos, rad, fad, depth,
                     cfg.soft_fade_distance, at_points=lit_at, mode=cfg.shadow_mode,
@@ -293,9 +309,10 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
                                     target=target, one_sided=cfg.soft_weight == "one_sided",
                                     beta=cfg.shadow_blend, with_coverage=True, lit_at=lit_at)
         elif tiles is not None:
-            cov, tbits = _tile_splat.tile_sums(cam, r.width, r.height, tiles, ps.pos, rad, fad,
-                                               depth, cfg.soft_fade_distance,
-                                               with_overflow=True)
+            cov, tbits = kernel_sums(ps.pos, rad, fad, depth, lview, smap, params, False) \
+                if by_kernel else \
+                _tile_splat.tile_sums(cam, r.width, r.height, tiles, ps.pos, rad, fad, depth,
+                                      cfg.soft_fade_distance, with_overflow=True)
             over = over | tbits * 4
         else:
             cov = splat_sum(*args, chunk_pixels=lay.splat_chunk_pixels)

@@ -142,19 +142,12 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     tile, chunk, batch = budget.tile, budget.chunk, budget.batch
     ntx, nty = _grid(width, height, tile)
     nt, npx = ntx * nty, tile * tile
-    m = pos.shape[0]
-    (xv, yv, zs, visible), boxes = _boxes(view, width, height, pos, radius, fade, tile)
-    key, part = sorted_box_pairs(*boxes, ntx, nty, budget.pairs)
-    item_tile, cand, items_needed = _work_items(key, part, nt, m, chunk, budget.items)
-
-    # per particle, with one more row (index M, an empty candidate) that adds nothing: fade 0
-    pad = lambda a, v: jnp.concatenate([a, jnp.full((1,) + a.shape[1:], v, a.dtype)])
-    p_x, p_y, p_z = pad(xv, 0.0), pad(yv, 0.0), pad(zs, 1.0)
-    p_r = pad(jnp.where(visible, radius, 1.0), 1.0)
-    p_f = pad(jnp.where(visible, fade, 0.0), 0.0)
-    p_c = pad(pos, 0.0)
+    b = binned(view, width, height, budget, pos, radius, fade)
+    item_tile, cand = b.item_tile, b.cand
+    p_x, p_y, p_z, p_r, p_f = b.x, b.y, b.z, b.radius, b.fade
+    p_c = _pad(pos, 0.0)
     if at_points is not None and not per_fragment(mode):
-        p_w = pad(at_points(pos), 0.0)       # "center": once per particle
+        p_w = _pad(at_points(pos), 0.0)      # "center": once per particle
 
     # per tile pixel [NT + 1, P]: the ray's lateral slopes, the scene's depth, on screen
     cols = (jnp.arange(ntx, dtype=jnp.int32) * tile)[None, :, None, None] + \
@@ -170,8 +163,8 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     sy = (1.0 - (rows.astype(dtype) + 0.5) / height * 2.0) * ty
     flat = depth.reshape(-1)
     zscene = flat[jnp.minimum(rows * width + cols, flat.shape[0] - 1)]
-    t_sx, t_sy = pad(sx, 0.0), pad(sy, 0.0)
-    t_z, t_on = pad(zscene, 0.0), pad(on, False)
+    t_sx, t_sy = _pad(sx, 0.0), _pad(sy, 0.0)
+    t_z, t_on = _pad(zscene, 0.0), _pad(on, False)
 
     with_lit = at_points is not None
     steps = budget.items // batch
@@ -212,16 +205,54 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     if budget.one_scatter:
         acc = tuple(acc[0][..., j] for j in range(k))
 
-    def untile(v):
-        v = v.reshape(nty, ntx, tile, tile).transpose(0, 2, 1, 3).reshape(nty * tile,
-                                                                          ntx * tile)
-        return v[:height, :width]
-    out = tuple(untile(a) for a in acc)
+    out = tuple(untile(a, width, height, tile) for a in acc)
     out = out if with_lit else out[0]
-    if not with_overflow:
-        return out
+    return (out, b.overflow) if with_overflow else out
+
+
+def untile(v, width: int, height: int, tile: int):
+    """Per-tile pixels [NT, t^2] (tiles row-major, pixels row-major within a tile) -> the
+    image [H, W] they cover."""
+    ntx, nty = _grid(width, height, tile)
+    v = v.reshape(nty, ntx, tile, tile).transpose(0, 2, 1, 3).reshape(nty * tile, ntx * tile)
+    return v[:height, :width]
+
+
+def _pad(a, v):
+    """a [M, ...] with one more row of v (index M, the empty candidate)."""
+    return jnp.concatenate([a, jnp.full((1,) + a.shape[1:], v, a.dtype)])
+
+
+class Binned(NamedTuple):
+    """A frame's particles binned to its tiles: item_tile int32 [items] (NT for an unused
+    slot), cand int32 [items, chunk] (M for an empty candidate); per particle with the empty
+    candidate's row M appended [M + 1]: view-space x, y, depth z (1 where not visible),
+    radius (1 where not visible), fade (0 where not visible, and for row M); overflow int32
+    [] the `tile_sums` overflow bits."""
+    item_tile: jax.Array
+    cand: jax.Array
+    x: jax.Array
+    y: jax.Array
+    z: jax.Array
+    radius: jax.Array
+    fade: jax.Array
+    overflow: jax.Array
+
+
+def binned(view: View, width: int, height: int, budget: TileSplatBudget, pos, radius,
+           fade) -> Binned:
+    """Steps 1-2 of the module docstring for pos [M, 3], radius [M], fade [M]: what both
+    the scan (`tile_sums`) and the GPU kernel (`_tile_splat_gpu`) sum over."""
+    ntx, nty = _grid(width, height, budget.tile)
+    m = pos.shape[0]
+    (xv, yv, zs, visible), boxes = _boxes(view, width, height, pos, radius, fade, budget.tile)
+    key, part = sorted_box_pairs(*boxes, ntx, nty, budget.pairs)
+    item_tile, cand, items_needed = _work_items(key, part, ntx * nty, m, budget.chunk,
+                                                budget.items)
     tx0, tx1, ty0, ty1, live = boxes
     pairs_needed = jnp.sum(jnp.where(live, (tx1 - tx0 + 1) * (ty1 - ty0 + 1), 0))
     bits = jnp.where(pairs_needed > budget.pairs, 1, 0) | \
         jnp.where(items_needed > budget.items, 2, 0)
-    return out, bits.astype(jnp.int32)
+    return Binned(item_tile, cand, _pad(xv, 0.0), _pad(yv, 0.0), _pad(zs, 1.0),
+                  _pad(jnp.where(visible, radius, 1.0), 1.0),
+                  _pad(jnp.where(visible, fade, 0.0), 0.0), bits.astype(jnp.int32))

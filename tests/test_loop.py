@@ -51,13 +51,20 @@ PATCHED = ("still light, additive", "orbit, additive, centre mode, one-sided",
            "smoke only, falloff", "still light, additive, deep opacity maps")
 
 
-@pytest.mark.parametrize("case", sorted(CASES) + [c + ", patches" for c in PATCHED])
+# and by the tile-splat kernel (`_tile_splat_gpu`, a GPU's layout; here interpreted): pixel
+# mode under a shadow map, falloff without one
+KERNEL = ("still light, additive", "smoke only, falloff")
+
+
+@pytest.mark.parametrize("case", sorted(CASES) + [c + ", patches" for c in PATCHED]
+                         + [c + ", kernel" for c in KERNEL])
 def test_loop_frames_are_the_prepared_frames(case):
-    path, sets = CASES[case.removesuffix(", patches")]
+    splat = case.rsplit(", ", 1)[-1]
+    splat = splat if splat in ("patches", "kernel") else "tiles"
+    path, sets = CASES[case.removesuffix(", " + splat)]
     scene = load_scene(path, SMALL + sets)
     frames = 3
     params = Params.from_scene(scene)
-    splat = "patches" if case.endswith("patches") else "tiles"
     loop = make_loop(scene, frames, layout=replace(resolve_layout(), uncached_splat=splat))
     assert loop.cfg.layout.uncached_splat == splat
     got = np.stack([np.asarray(im) for im in loop.run(params)])

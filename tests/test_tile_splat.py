@@ -107,6 +107,53 @@ def test_one_scatter_is_two_scatters(with_lit):
                                    atol=1e-5 * float(t.max()))
 
 
+def _kernel(fr, cfg, softness, budget, with_lit=True):
+    """The tile sums by the GPU kernel (`_tile_splat_gpu`): compiled on a GPU, in Pallas's
+    interpreter elsewhere."""
+    from jsmoke import _tile_splat_gpu as K
+    sm = fr.smoke
+    return K.kernel_sums(fr.view, cfg.width, cfg.height, budget, sm.pos, sm.radius, sm.fade,
+                         fr.mesh.depth, cfg.soft_fade_distance, light=fr.light_view,
+                         shadow_map=fr.shadow_map, bias=cfg.bias, softness=softness,
+                         one_sided=cfg.soft_weight == "one_sided", target=target_of(cfg),
+                         mode=cfg.shadow_mode, beta=cfg.shadow_blend, with_lit=with_lit,
+                         interpret=jax.default_backend() != "gpu")
+
+
+@pytest.mark.parametrize("case", sorted(CASES) + ["coverage alone"])
+def test_kernel_sums_are_the_tile_sums(case):
+    """The kernel writes out the lit side that `tile_sums` takes as a closure (the shadow
+    map's 4 taps, the soft weight centred or one-sided, the blend point, the falloff): the
+    same sums in every shadow mode, the same overflow bits; work items of one tile add into
+    it at once (a budget of more items than tiles)."""
+    with_lit = case != "coverage alone"
+    fr, cfg, params = _frame(tuple(CASES.get(case, ())))
+    budget = _budget(fr, cfg, batch=64)
+    assert budget.items > (-(-cfg.width // 8)) * (-(-cfg.height // 8))
+    want = jax.jit(lambda f, s: _sums(f, cfg, s, budget))(fr, params.softness)
+    got = jax.jit(lambda f, s: _kernel(f, cfg, s, budget, with_lit))(fr, params.softness)
+    want = want if with_lit else want[:1]
+    got = got if with_lit else (got,)
+    for w, g in zip(want, got):
+        w, g = np.asarray(w), np.asarray(g)
+        assert g.shape == (44, 60) and w.max() > 1.0
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5 * w.max())
+
+
+def test_kernel_refuses_what_it_does_not_compute():
+    from jsmoke import _tile_splat_gpu as K
+    from jsmoke._falloff import Cone, LightFactor
+    fr, cfg, params = _frame(())
+    spot = LightFactor(jnp.zeros(3), cone=Cone.of(30.0, 20.0))
+    assert K.supports(None, jnp.float32) and K.supports(LightFactor(jnp.zeros(3)), jnp.float32)
+    assert not K.supports(spot, jnp.float32) and not K.supports(None, jnp.float64)
+    with pytest.raises(ValueError, match="no spot cone"):
+        sm = fr.smoke
+        K.kernel_sums(fr.view, cfg.width, cfg.height, _budget(fr, cfg), sm.pos, sm.radius,
+                      sm.fade, fr.mesh.depth, cfg.soft_fade_distance, target=spot,
+                      with_lit=True, interpret=True)
+
+
 def test_tile_coverage_alone_is_the_patch_coverage():
     fr, cfg, _ = _frame(())
     budget = _budget(fr, cfg)
@@ -166,7 +213,8 @@ def test_layout_names_the_loop_splat():
     # measured faster on a CPU too (HISTORY.md); a GPU's atomics are what it avoids
     assert resolve_layout("cpu").uncached_splat == resolve_layout("gpu").uncached_splat \
         == "tiles"
-    with pytest.raises(ValueError, match="uncached_splat must be one of patches, tiles"):
+    with pytest.raises(ValueError, match="uncached_splat must be one of patches, tiles, "
+                                         "kernel"):
         Layout("cpu", 16, 4, True, 16, "slabs", False, uncached_splat="dots")
     with pytest.raises(ValueError, match="tile_batch must be >= 1"):
         Layout("cpu", 16, 4, True, 16, "slabs", False, tile_batch=0)
