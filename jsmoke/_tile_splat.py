@@ -72,13 +72,13 @@ def _boxes(view: View, width: int, height: int, pos, radius, fade, tile: int):
     return (xv, yv, zs, visible), (c0 // tile, c1 // tile, r0 // tile, r1 // tile, live)
 
 
-def _grid(width: int, height: int, tile: int):
+def tile_grid(width: int, height: int, tile: int):
     return -(-width // tile), -(-height // tile)
 
 
 def _pair_counts(view, pos, radius, fade, width, height, tile):
     """(pairs, per-tile counts [NT]) of one frame."""
-    ntx, nty = _grid(width, height, tile)
+    ntx, nty = tile_grid(width, height, tile)
     _, (tx0, tx1, ty0, ty1, live) = _boxes(view, width, height, pos, radius, fade, tile)
     one = live.astype(jnp.int32)
     diff = jnp.zeros((nty + 1, ntx + 1), jnp.int32)
@@ -140,14 +140,14 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     (the sums then lack the rest); 0 when the budget held the frame."""
     dtype = pos.dtype
     tile, chunk, batch = budget.tile, budget.chunk, budget.batch
-    ntx, nty = _grid(width, height, tile)
+    ntx, nty = tile_grid(width, height, tile)
     nt, npx = ntx * nty, tile * tile
     b = binned(view, width, height, budget, pos, radius, fade)
     item_tile, cand = b.item_tile, b.cand
     p_x, p_y, p_z, p_r, p_f = b.x, b.y, b.z, b.radius, b.fade
-    p_c = _pad(pos, 0.0)
+    p_c = pad_empty(pos, 0.0)
     if at_points is not None and not per_fragment(mode):
-        p_w = _pad(at_points(pos), 0.0)      # "center": once per particle
+        p_w = pad_empty(at_points(pos), 0.0)      # "center": once per particle
 
     # per tile pixel [NT + 1, P]: the ray's lateral slopes, the scene's depth, on screen
     cols = (jnp.arange(ntx, dtype=jnp.int32) * tile)[None, :, None, None] + \
@@ -163,8 +163,8 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     sy = (1.0 - (rows.astype(dtype) + 0.5) / height * 2.0) * ty
     flat = depth.reshape(-1)
     zscene = flat[jnp.minimum(rows * width + cols, flat.shape[0] - 1)]
-    t_sx, t_sy = _pad(sx, 0.0), _pad(sy, 0.0)
-    t_z, t_on = _pad(zscene, 0.0), _pad(on, False)
+    t_sx, t_sy = pad_empty(sx, 0.0), pad_empty(sy, 0.0)
+    t_z, t_on = pad_empty(zscene, 0.0), pad_empty(on, False)
 
     with_lit = at_points is not None
     steps = budget.items // batch
@@ -213,12 +213,12 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
 def untile(v, width: int, height: int, tile: int):
     """Per-tile pixels [NT, t^2] (tiles row-major, pixels row-major within a tile) -> the
     image [H, W] they cover."""
-    ntx, nty = _grid(width, height, tile)
+    ntx, nty = tile_grid(width, height, tile)
     v = v.reshape(nty, ntx, tile, tile).transpose(0, 2, 1, 3).reshape(nty * tile, ntx * tile)
     return v[:height, :width]
 
 
-def _pad(a, v):
+def pad_empty(a, v):
     """a [M, ...] with one more row of v (index M, the empty candidate)."""
     return jnp.concatenate([a, jnp.full((1,) + a.shape[1:], v, a.dtype)])
 
@@ -243,7 +243,7 @@ def binned(view: View, width: int, height: int, budget: TileSplatBudget, pos, ra
            fade) -> Binned:
     """Steps 1-2 of the module docstring for pos [M, 3], radius [M], fade [M]: what both
     the scan (`tile_sums`) and the GPU kernel (`_tile_splat_gpu`) sum over."""
-    ntx, nty = _grid(width, height, budget.tile)
+    ntx, nty = tile_grid(width, height, budget.tile)
     m = pos.shape[0]
     (xv, yv, zs, visible), boxes = _boxes(view, width, height, pos, radius, fade, budget.tile)
     key, part = sorted_box_pairs(*boxes, ntx, nty, budget.pairs)
@@ -253,6 +253,6 @@ def binned(view: View, width: int, height: int, budget: TileSplatBudget, pos, ra
     pairs_needed = jnp.sum(jnp.where(live, (tx1 - tx0 + 1) * (ty1 - ty0 + 1), 0))
     bits = jnp.where(pairs_needed > budget.pairs, 1, 0) | \
         jnp.where(items_needed > budget.items, 2, 0)
-    return Binned(item_tile, cand, _pad(xv, 0.0), _pad(yv, 0.0), _pad(zs, 1.0),
-                  _pad(jnp.where(visible, radius, 1.0), 1.0),
-                  _pad(jnp.where(visible, fade, 0.0), 0.0), bits.astype(jnp.int32))
+    return Binned(item_tile, cand, pad_empty(xv, 0.0), pad_empty(yv, 0.0), pad_empty(zs, 1.0),
+                  pad_empty(jnp.where(visible, radius, 1.0), 1.0),
+                  pad_empty(jnp.where(visible, fade, 0.0), 0.0), bits.astype(jnp.int32))

@@ -37,7 +37,7 @@ from jax.experimental.pallas import triton as plgpu
 from ._camera import View
 from ._falloff import DIST2_FLOOR, LightFactor, lit_and_falloff
 from ._shadow import SOFTNESS_FLOOR, per_fragment
-from ._tile_splat import TileSplatBudget, _grid, _pad, binned, untile
+from ._tile_splat import TileSplatBudget, binned, pad_empty, tile_grid, untile
 
 #: the scalars' slots in the kernel's one float32 vector
 _CAM, _LIGHT = 0, 16
@@ -90,7 +90,7 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
     outs = refs[len(refs) - n_out:]
     refs = refs[:len(refs) - 2 * n_out]
     sc = lambda k: scal_ref[k]
-    ntx, _ = _grid(width, height, tile)
+    ntx, _ = tile_grid(width, height, tile)
     npx = tile * tile
     i = pl.program_id(0)
     it = item_ref[i]                                      # this item's tile (NT: unused)
@@ -185,26 +185,26 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
         raise ValueError("the tile-splat kernel takes float32 and no spot cone "
                          "(`_tile_splat_gpu.supports`); use `_tile_splat.tile_sums`")
     tile, chunk = budget.tile, budget.chunk
-    ntx, nty = _grid(width, height, tile)
+    ntx, nty = tile_grid(width, height, tile)
     nt, npx = ntx * nty, tile * tile
     b = binned(view, width, height, budget, pos, radius, fade)
     # the scene's depth by tiles [(NT + 1) * P]: one row per tile, one more for unused items
     dp = jnp.pad(depth, ((0, nty * tile - height), (0, ntx * tile - width)))
     dp = dp.reshape(nty, tile, ntx, tile).transpose(0, 2, 1, 3).reshape(nt, npx)
-    dp = _pad(dp, 0.0).reshape(-1)
+    dp = pad_empty(dp, 0.0).reshape(-1)
     lit = "none"
     extra = []
     if with_lit:
         if not per_fragment(mode):
             lit = "center"
-            extra = [_pad(lit_and_falloff(light, shadow_map, bias, softness, one_sided,
+            extra = [pad_empty(lit_and_falloff(light, shadow_map, bias, softness, one_sided,
                                           target)(pos), 0.0)]
         else:
             lit = mode
             if mode == "blend":
                 if beta is None:
                     raise ValueError("blend mode needs beta (render.shadow_blend)")
-                extra = [_pad(pos[:, k], 0.0) for k in range(3)]
+                extra = [pad_empty(pos[:, k], 0.0) for k in range(3)]
             if shadow_map is not None:
                 extra.append(shadow_map.reshape(-1).astype(jnp.float32))
     map_size = int(shadow_map.shape[0]) if (lit in ("pixel", "blend")
