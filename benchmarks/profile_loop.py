@@ -28,8 +28,8 @@ import numpy as np
 from jsmoke import _bench_frames as BF
 
 
-def kernel_times(trace_dir: str) -> tuple[dict, float]:
-    """(seconds by kernel name, device busy seconds) of the device events in a
+def kernel_times(trace_dir: str) -> tuple[dict, float, int]:
+    """(seconds by kernel name, device busy seconds, device events) of the device events in a
     `jax.profiler` trace (perfetto JSON). A kernel's name is its fusion's in the optimised
     HLO (`--out` writes it), which names the ops it holds: the GPU's trace events carry no
     op names of their own."""
@@ -40,10 +40,12 @@ def kernel_times(trace_dir: str) -> tuple[dict, float]:
                    and e.get("name") == "process_name"
                    and re.search(r"/device:(GPU|TPU)", str(e.get("args", {}).get("name", "")))}
     by_name = collections.Counter()
+    count = 0
     for e in events:
         if e.get("ph") == "X" and e.get("pid") in device_pids:
             by_name[e["name"]] += float(e.get("dur", 0.0)) * 1e-6
-    return dict(by_name), sum(by_name.values())
+            count += 1
+    return dict(by_name), sum(by_name.values()), count
 
 
 def main(argv=None) -> int:
@@ -79,12 +81,12 @@ def main(argv=None) -> int:
             st, img = loop.step(params, st)
         img.block_until_ready()
     loop.check(st)
-    by_name, busy = kernel_times(tdir)
+    by_name, busy, count = kernel_times(tdir)
     n = args.frames
     print(f"device: {jax.devices()[0].device_kind}; {scene.smoke.count:,} particles at {w}²")
     print(layout.describe())
     print(f"frame (median of {n}): {1e3 * float(np.median(times)):.2f} ms; device busy "
-          f"{1e3 * busy / n:.2f} ms a frame")
+          f"{1e3 * busy / n:.2f} ms a frame, {count / n:.0f} device events a frame")
     print("by kernel (ms a frame):")
     for name, s in sorted(by_name.items(), key=lambda kv: -kv[1])[:args.top]:
         print(f"  {1e3 * s / n:9.3f}  {name}")
@@ -98,6 +100,7 @@ def main(argv=None) -> int:
             "device": str(jax.devices()[0].device_kind), "size": w,
             "particles": scene.smoke.count, "layout": layout.describe(),
             "frame_ms": 1e3 * float(np.median(times)), "busy_ms": 1e3 * busy / n,
+            "events_a_frame": count / n,
             "by_kernel_ms": {k: 1e3 * v / n for k, v in by_name.items()}}, indent=1))
     return 0
 

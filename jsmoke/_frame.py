@@ -132,12 +132,15 @@ def resolve_layout(platform: str | None = None) -> Layout:
     on one pixel. 2048 work items a step on both: on an H100 the loop frame at 512^2 with
     65k particles took 6.9 ms against 10.1 ms with 8192 (a step's fragment arrays, 16.7 MB
     against 67 MB, stay in the GPU's 50 MB L2; one process each, medians of 6 frames); one
-    scatter for both sums (`tile_one_scatter`) 7.9 ms with 8192 and 10.2 ms with 2048."""
+    scatter for both sums (`tile_one_scatter`) 7.9 ms with 8192 and 10.2 ms with 2048. On a
+    GPU the tiles are summed by one Pallas kernel (`uncached_splat = "kernel"`,
+    `_tile_splat_gpu`): on an H200 the same frame 7.44 -> 5.67 ms, 1024^2 with 259k particles
+    75 -> 39.5 ms (docs/bench/HISTORY.md)."""
     platform = jax.default_backend() if platform is None else platform
     if platform == "gpu":
         return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,
                       raster_group=None, lit_sum="kernel", scatter_runs=True,
-                      splat_chunk_pixels=1 << 26, uncached_splat="tiles")
+                      splat_chunk_pixels=1 << 26, uncached_splat="kernel")
     return Layout(platform, raster_tile=16, raster_chunk=4, raster_pair_slots=True,
                   raster_group=16,
                   lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False,

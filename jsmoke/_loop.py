@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _opacity, _tile_splat, _tile_splat_gpu
+from . import _opacity, _tile_splat
 from . import _particles as particles
 from ._falloff import lit_and_falloff, target_of
 from ._frame import FrameData, RenderConfig, SmokeFrame, render_config, resolve_layout
@@ -203,9 +203,12 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
             [(cam, sim.pos[f], radius[f], fade[f]) for f in range(nframes)],
             r.width, r.height, batch=lay.tile_batch, one_scatter=bool(lay.tile_one_scatter))
 
-    # the tile sums by one kernel where the layout asks and it applies (`_tile_splat_gpu`)
-    by_kernel = tiles is not None and lay.uncached_splat == "kernel" and \
-        not cfg.has_opacity and _tile_splat_gpu.supports(target, sim.pos.dtype)
+    # the tile sums by one kernel where the layout asks and it applies (`_tile_splat_gpu`,
+    # imported here: Pallas's Triton lowering takes 0.17 s to import)
+    by_kernel = tiles is not None and lay.uncached_splat == "kernel" and not cfg.has_opacity
+    if by_kernel:
+        from . import _tile_splat_gpu
+        by_kernel = _tile_splat_gpu.supports(target, sim.pos.dtype)
 
     def kernel_sums(ps_pos, rad, fad, depth, lview, smap, params, with_lit):
         return _tile_splat_gpu.kernel_sums(

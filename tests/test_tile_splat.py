@@ -210,9 +210,10 @@ def test_tile_gradient_is_the_patch_gradient(x64):
 def test_layout_names_the_loop_splat():
     from jsmoke._frame import Layout, resolve_layout
 
-    # measured faster on a CPU too (HISTORY.md); a GPU's atomics are what it avoids
-    assert resolve_layout("cpu").uncached_splat == resolve_layout("gpu").uncached_splat \
-        == "tiles"
+    # measured faster on a CPU too (HISTORY.md); a GPU's atomics are what it avoids, and
+    # there one kernel sums the tiles
+    assert resolve_layout("cpu").uncached_splat == "tiles"
+    assert resolve_layout("gpu").uncached_splat == "kernel"
     with pytest.raises(ValueError, match="uncached_splat must be one of patches, tiles, "
                                          "kernel"):
         Layout("cpu", 16, 4, True, 16, "slabs", False, uncached_splat="dots")
@@ -227,7 +228,7 @@ def test_pairs_sorted_by_one_key_or_by_tile_alike():
     fr, cfg, _ = _frame(())
     sm = fr.smoke
     _, boxes = TS._boxes(fr.view, cfg.width, cfg.height, sm.pos, sm.radius, sm.fade, 8)
-    ntx, nty = TS._grid(cfg.width, cfg.height, 8)
+    ntx, nty = TS.tile_grid(cfg.width, cfg.height, 8)
     slots = _budget(fr, cfg).pairs
     one = [np.asarray(a) for a in sorted_box_pairs(*boxes, ntx, nty, slots, one_key=True)]
     two = [np.asarray(a) for a in sorted_box_pairs(*boxes, ntx, nty, slots, one_key=False)]
