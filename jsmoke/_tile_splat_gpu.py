@@ -156,12 +156,7 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
         ci = lambda q: jnp.clip(q, 0, map_size - 1)
         ia, ib, ja, jb = ci(i0), ci(i0 + 1), ci(j0), ci(j0 + 1)
         bias, soft = sc(_S["bias"]), sc(_S["softness"])
-        # a tap is read only for a fragment that adds something (cov > 0: inside its disc,
-        # in front of the scene); a tile's box holds many that add nothing
-        live = cov > 0.0
-        tap = lambda jj, ii: _soft(
-            plgpu.load(smap.at[jj * map_size + ii], mask=live, other=0.0) + bias - lz, soft,
-            one_sided)
+        tap = lambda jj, ii: _soft(smap[jj * map_size + ii] + bias - lz, soft, one_sided)
         lit_v = ((1 - fu) * (1 - fv) * tap(ja, ia) + fu * (1 - fv) * tap(ja, ib)) + \
             ((1 - fu) * fv * tap(jb, ia) + fu * fv * tap(jb, ib))
         val = jnp.where(inside, lit_v, 1.0)
