@@ -70,7 +70,7 @@ class FrameLoop:
     cfg: RenderConfig
     frames: int
     initial: LoopState
-    step: object        # jitted (params, state) -> (state, image)
+    step: object        # `BoundStep`: (params, state) -> (state, image), jitted
 
     def run(self, params: Params, state: LoopState | None = None):
         """Yield each frame [H, W, 3] (device array) in order, frames in all; raises
@@ -230,7 +230,17 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
                                *[light_view(scene, light_pos[0 if still else k])
                                  for k in range(nframes)])
 
-    def step(params: Params, st: LoopState):
+    # what the frames share goes into the step as arguments: closed over, each array would be
+    # a constant of the program, which XLA folds and copies into it (at 1024^2 the mesh's
+    # per-pixel triangle corners, a [1 M, 3, 3] gather of constants folded at compile time)
+    data = dict(noise=noise, consts=consts, light_table=light_table, light_views=light_views,
+                fixed_map=fixed_map, occ=occ, gbuf=gbuf, marr=marr, intensity=intensity)
+
+    def step(d, params: Params, st: LoopState):
+        noise, consts, light_table, light_views, fixed_map, occ, gbuf, marr, intensity = (
+            d[k] for k in ("noise", "consts", "light_table", "light_views", "fixed_map", "occ",
+                           "gbuf", "marr", "intensity"))
+        body = lambda s, xi: (particles.step(s, xi, consts), None)
         f = st.frame
         # frame 0 is drawn at the end of the warm-up; frame f > 0 after spf more steps
         if spf > 0 and nframes > 1:
@@ -324,4 +334,18 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
         img = render(params, frame, cfg)
         return LoopState(ps, f + 1, st.overflow | over), img
 
-    return FrameLoop(scene, cfg, nframes, initial, jax.jit(step))
+    return FrameLoop(scene, cfg, nframes, initial, BoundStep(jax.jit(step), data))
+
+
+@dataclass(frozen=True, eq=False)
+class BoundStep:
+    """`step(params, state) -> (state, image)`: the jitted `fn(data, params, state)` with the
+    frames' shared arrays `data` bound as arguments; `lower(params, state)` lowers it."""
+    fn: object
+    data: dict
+
+    def __call__(self, params, state):
+        return self.fn(self.data, params, state)
+
+    def lower(self, params, state):
+        return self.fn.lower(self.data, params, state)
