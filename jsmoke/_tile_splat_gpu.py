@@ -185,6 +185,11 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
         raise ValueError("the tile-splat kernel takes float32 and no spot cone "
                          "(`_tile_splat_gpu.supports`); use `_tile_splat.tile_sums`")
     tile, chunk = budget.tile, budget.chunk
+    if chunk & (chunk - 1) or tile & (tile - 1):
+        raise ValueError(f"the tile-splat kernel needs a chunk and a tile side that are powers "
+                         f"of two (Triton's blocks), got chunk {chunk}, tile {tile}")
+    if with_lit and light is None and (shadow_map is not None or target is not None):
+        raise ValueError("kernel_sums: a shadow map or a falloff needs the light's view")
     ntx, nty = tile_grid(width, height, tile)
     nt, npx = ntx * nty, tile * tile
     b = binned(view, width, height, budget, pos, radius, fade)

@@ -147,11 +147,16 @@ def test_kernel_refuses_what_it_does_not_compute():
     spot = LightFactor(jnp.zeros(3), cone=Cone.of(30.0, 20.0))
     assert K.supports(None, jnp.float32) and K.supports(LightFactor(jnp.zeros(3)), jnp.float32)
     assert not K.supports(spot, jnp.float32) and not K.supports(None, jnp.float64)
+    sm = fr.smoke
+    call = lambda budget, **kw: K.kernel_sums(
+        fr.view, cfg.width, cfg.height, budget, sm.pos, sm.radius, sm.fade, fr.mesh.depth,
+        cfg.soft_fade_distance, with_lit=True, interpret=True, **kw)
     with pytest.raises(ValueError, match="no spot cone"):
-        sm = fr.smoke
-        K.kernel_sums(fr.view, cfg.width, cfg.height, _budget(fr, cfg), sm.pos, sm.radius,
-                      sm.fade, fr.mesh.depth, cfg.soft_fade_distance, target=spot,
-                      with_lit=True, interpret=True)
+        call(_budget(fr, cfg), target=spot)
+    with pytest.raises(ValueError, match="powers of two"):
+        call(_budget(fr, cfg, chunk=24))
+    with pytest.raises(ValueError, match="needs the light's view"):
+        call(_budget(fr, cfg), shadow_map=fr.shadow_map)
 
 
 def test_tile_coverage_alone_is_the_patch_coverage():
