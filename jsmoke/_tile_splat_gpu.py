@@ -2,9 +2,11 @@
 
 `_tile_splat.tile_sums` scans batches of work items, each a tile's chunk of 32 particles:
 XLA forms a batch's [batch, 32, 64] fragment values in memory, reduces them over the chunk
-and scatters the [batch, 64] partial sums into the tiles (on an H100 at 512^2 with 65k
-particles, 3.4 of a frame's ~8 ms went to the lit sum's fused reduction and scatter, 1.2 ms
-to writing the fragment arrays, 1.5 ms to gaps between the scan's kernels). Here one program
+and scatters the [batch, 64] partial sums into the tiles (on an H200 at 512^2 with 65k
+particles and 8192 items a step, 3.4 of a frame's ~8 ms went to the lit sum's fused
+reduction and scatter, 1.2 ms to writing the fragment arrays, 1.5 ms to gaps between the
+scan's kernels; the loop frame there 7.44 ms with 2048 items a step, 5.67 ms with this
+kernel, which takes 2.56 ms of it, bound by its arithmetic). Here one program
 is one work item: it loads its chunk's particles and its tile's depths, forms the chunk x
 t^2 fragments' coverage (and lit side) in registers, sums them over the chunk and adds the
 t^2 sums into its tile's pixels (atomic adds: a tile's items may run at once). Nothing per
@@ -16,9 +18,9 @@ shadow map (one-sided or centred) times the inverse-square falloff; in "center" 
 evaluated once per particle by XLA and read per fragment. The kernel writes these formulas
 out (a Pallas kernel reads arrays through refs, not through the closures the XLA path takes);
 `tests/test_tile_splat.py` holds them to `tile_sums`, which holds them to the patch splat.
-What it does not cover (a spot cone, opacity maps, float64) `supports` says, and the caller
-takes `tile_sums` there. `interpret=True` runs the kernel in Pallas's interpreter (the tests,
-on a CPU).
+What it does not cover, a spot cone and float64 (`supports`) and opacity maps (whose lit
+side the loop forms otherwise), the caller sums by `tile_sums`. `interpret=True` runs the
+kernel in Pallas's interpreter (the tests, on a CPU).
 
 Shapes: the budget's work items [items] and candidates [items, chunk]; chunk and t^2 powers
 of two (Triton's blocks); float32 throughout.
@@ -83,7 +85,7 @@ def _soft(margin, s, one_sided: bool):
 
 def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, depth_ref,
             *refs, width: int, height: int, tile: int, chunk: int, lit: str, falloff: bool,
-            one_sided: bool, map_size: int, interpret: bool):
+            one_sided: bool, map_size: int):
     # refs: [centre x, y, z (blend) | lit per particle (center)], [shadow map], then the
     # outputs' aliased inputs and the outputs (cov, [lit])
     n_out = 1 if lit == "none" else 2
@@ -115,12 +117,12 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
     phi = jnp.where(u <= 0.5, 0.5 * lo * lo, 1.0 - 0.5 * hi * hi)
     cov = kap * f_ref[cd][:, None] * phi
     at = it * npx + lane
-    _add(outs[0], at, jnp.sum(cov, axis=0), interpret)
+    _add(outs[0], at, jnp.sum(cov, axis=0))
     if lit == "none":
         return
     if lit == "center":
         w = refs[0][cd][:, None]
-        _add(outs[1], at, jnp.sum(cov * w, axis=0), interpret)
+        _add(outs[1], at, jnp.sum(cov * w, axis=0))
         return
 
     # the fragment's world point on the pixel's ray at the particle's depth
@@ -163,10 +165,10 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
     if falloff:
         dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
         val = val * (sc(_S["d02"]) / jnp.maximum(dd, DIST2_FLOOR))
-    _add(outs[1], at, jnp.sum(cov * val, axis=0), interpret)
+    _add(outs[1], at, jnp.sum(cov * val, axis=0))
 
 
-def _add(ref, at, v, interpret: bool):
+def _add(ref, at, v):
     """ref[at] += v, atomically (another item of the same tile may add at once)."""
     plgpu.atomic_add(ref, (at,), v)
 
@@ -223,7 +225,7 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
     call = pl.pallas_call(
         partial(_kernel, width=width, height=height, tile=tile, chunk=chunk, lit=lit,
                 falloff=with_lit and target is not None, one_sided=one_sided,
-                map_size=map_size, interpret=interpret),
+                map_size=map_size),
         out_shape=[jax.ShapeDtypeStruct((size,), jnp.float32)] * n_out,
         grid=(budget.items,),
         input_output_aliases={len(ins) + k: k for k in range(n_out)},
