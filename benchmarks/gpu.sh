@@ -29,7 +29,7 @@ python3 benchmarks/profile_loop.py --size 512:64 --out "$OUT/profile" 2>&1 | tee
 python3 benchmarks/profile_loop.py --size 512:64 --layout uncached_splat=tiles 2>&1 \
     | tee "$OUT/profile_scan.log"
 # the same loop with the additive sums patch by patch (the layout's default sums by screen
-# tiles, `_tile_splat`): what the tiles' binning buys against a scatter-add a patch pixel
+# tiles, by the kernel): what the tiles' binning buys against a scatter-add a patch pixel
 python3 benchmarks/loop.py --sizes "${sizes[@]}" --frames 12 --no-prepared --no-gl \
     --layout uncached_splat=patches --out "$OUT/patches" 2>&1 | tee "$OUT/loop_patches.log"
 # the rungs of the model ladder (`jsmoke bench --knobs rung`), when RUNGS=1

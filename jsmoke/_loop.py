@@ -65,12 +65,16 @@ class LoopBudgetError(RuntimeError):
 @dataclass(frozen=True, eq=False)
 class FrameLoop:
     """A compiled frame step for one scene and camera: `step(state) -> (state, image [H, W,
-    3] linear RGB)`; `initial` is the state before frame 0 (after the warm-up)."""
+    3] linear RGB)`; `initial` is the state before frame 0 (after the warm-up); tile_kernel:
+    whether the step sums the screen tiles by the kernel (`_tile_splat_gpu`; False where
+    the layout asks for it but the scene has what it does not compute: a spot cone,
+    opacity maps)."""
     scene: Scene
     cfg: RenderConfig
     frames: int
     initial: LoopState
     step: object        # `BoundStep`: (params, state) -> (state, image), jitted
+    tile_kernel: bool = False
 
     def run(self, params: Params, state: LoopState | None = None):
         """Yield each frame [H, W, 3] (device array) in order, frames in all; raises
@@ -334,7 +338,7 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
         img = render(params, frame, cfg)
         return LoopState(ps, f + 1, st.overflow | over), img
 
-    return FrameLoop(scene, cfg, nframes, initial, BoundStep(jax.jit(step), data))
+    return FrameLoop(scene, cfg, nframes, initial, BoundStep(jax.jit(step), data), by_kernel)
 
 
 @dataclass(frozen=True, eq=False)

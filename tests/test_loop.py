@@ -67,6 +67,7 @@ def test_loop_frames_are_the_prepared_frames(case):
     params = Params.from_scene(scene)
     loop = make_loop(scene, frames, layout=replace(resolve_layout(), uncached_splat=splat))
     assert loop.cfg.layout.uncached_splat == splat
+    assert loop.tile_kernel == (splat == "kernel")     # the kernel ran, not the scan
     got = np.stack([np.asarray(im) for im in loop.run(params)])
     want = render_params(prepare(scene, frames=frames, views=(0,)), params.as_dict())
     assert got.shape == want.shape == (frames, 40, 40, 3)
@@ -85,7 +86,8 @@ def _shrink(monkeypatch, how):
     from jsmoke import _opacity, _tile_splat
     if how.startswith("tile"):
         real_measure = _tile_splat.measure
-        small = {"tile pairs": dict(pairs=64), "tile items": dict(items=4, batch=4)}[how]
+        small = {"tile pairs": dict(pairs=64), "tile items": dict(items=4, batch=4),
+                 "tile items, kernel": dict(items=4, batch=4)}[how]
         monkeypatch.setattr(_tile_splat, "measure",
                             lambda *a, **k: real_measure(*a, **k)._replace(**small))
     elif how == "light slots":
@@ -114,6 +116,7 @@ OUTGROWN = {"slots": ("footprint class's slots", "patches", []),
             "bound": ("largest footprint class's patch", "patches", []),
             "tile pairs": ("pair slots", "tiles", []),
             "tile items": ("work items", "tiles", []),
+            "tile items, kernel": ("work items", "kernel", []),
             "light slots": ("light footprint class's slots", "tiles", [
                 'smoke.shadows="opacity"', "smoke.opacity_map_size=32",
                 "smoke.opacity_layers=4"])}

@@ -124,12 +124,15 @@ def _kernel(fr, cfg, softness, budget, with_lit=True):
 def test_kernel_sums_are_the_tile_sums(case):
     """The kernel writes out the lit side that `tile_sums` takes as a closure (the shadow
     map's 4 taps, the soft weight centred or one-sided, the blend point, the falloff): the
-    same sums in every shadow mode, the same overflow bits; work items of one tile add into
-    it at once (a budget of more items than tiles)."""
+    same sums in every shadow mode; a tile of several work items gets each item's adds."""
     with_lit = case != "coverage alone"
     fr, cfg, params = _frame(tuple(CASES.get(case, ())))
     budget = _budget(fr, cfg, batch=64)
-    assert budget.items > (-(-cfg.width // 8)) * (-(-cfg.height // 8))
+    sm = fr.smoke
+    items = np.asarray(TS.binned(fr.view, cfg.width, cfg.height, budget, sm.pos, sm.radius,
+                                 sm.fade).item_tile)
+    nt = (-(-cfg.width // 8)) * (-(-cfg.height // 8))
+    assert np.bincount(items[items < nt]).max() >= 3
     want = jax.jit(lambda f, s: _sums(f, cfg, s, budget))(fr, params.softness)
     got = jax.jit(lambda f, s: _kernel(f, cfg, s, budget, with_lit))(fr, params.softness)
     want = want if with_lit else want[:1]
