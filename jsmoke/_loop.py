@@ -224,10 +224,9 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
 
     warm = r.warmup_steps
     spf = r.steps_per_frame
-    body = lambda s, xi: (particles.step(s, xi, consts), None)
     state0 = particles.initial_state(consts)
     if warm > 0:
-        state0, _ = jax.lax.scan(body, state0, noise[:warm])
+        state0 = _advance(consts, state0, noise[:warm])
     initial = LoopState(state0, jnp.asarray(0, jnp.int32), jnp.asarray(0, jnp.int32))
     light_table = jnp.asarray(light_pos, jnp.float32)
     light_views = jax.tree.map(lambda *xs: jnp.stack(xs),
@@ -244,13 +243,12 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
         noise, consts, light_table, light_views, fixed_map, occ, gbuf, marr, intensity = (
             d[k] for k in ("noise", "consts", "light_table", "light_views", "fixed_map", "occ",
                            "gbuf", "marr", "intensity"))
-        body = lambda s, xi: (particles.step(s, xi, consts), None)
         f = st.frame
         # frame 0 is drawn at the end of the warm-up; frame f > 0 after spf more steps
         if spf > 0 and nframes > 1:
             rows = jax.lax.dynamic_slice_in_dim(
                 noise, jnp.asarray(warm, jnp.int32) + (jnp.maximum(f, 1) - 1) * spf, spf)
-            moved, _ = jax.lax.scan(body, st.particles, rows)
+            moved = _advance(consts, st.particles, rows)
             ps = jax.tree.map(lambda a, b: jnp.where(f > 0, a, b), moved, st.particles)
         else:
             ps = st.particles
@@ -339,6 +337,11 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
         return LoopState(ps, f + 1, st.overflow | over), img
 
     return FrameLoop(scene, cfg, nframes, initial, BoundStep(jax.jit(step), data), by_kernel)
+
+
+def _advance(consts, state, rows):
+    """The particle system after one step per row of noise rows [n, M, 3]."""
+    return jax.lax.scan(lambda s, xi: (particles.step(s, xi, consts), None), state, rows)[0]
 
 
 @dataclass(frozen=True, eq=False)
