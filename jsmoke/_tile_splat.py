@@ -161,8 +161,7 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     ty = view.tan_half_fov
     sx = ((cols.astype(dtype) + 0.5) / width * 2.0 - 1.0) * tx
     sy = (1.0 - (rows.astype(dtype) + 0.5) / height * 2.0) * ty
-    flat = depth.reshape(-1)
-    zscene = flat[jnp.minimum(rows * width + cols, flat.shape[0] - 1)]
+    zscene = to_tiles(depth, tile)
     t_sx, t_sy = pad_empty(sx, 0.0), pad_empty(sy, 0.0)
     t_z, t_on = pad_empty(zscene, 0.0), pad_empty(on, False)
 
@@ -216,6 +215,16 @@ def untile(v, width: int, height: int, tile: int):
     ntx, nty = tile_grid(width, height, tile)
     v = v.reshape(nty, ntx, tile, tile).transpose(0, 2, 1, 3).reshape(nty * tile, ntx * tile)
     return v[:height, :width]
+
+
+def to_tiles(image, tile: int):
+    """`untile`'s inverse: the image [H, W] as per-tile pixels [NT, t^2], pixels past the
+    image's edge (in its partial tiles) 0."""
+    height, width = image.shape
+    ntx, nty = tile_grid(width, height, tile)
+    v = jnp.pad(image, ((0, nty * tile - height), (0, ntx * tile - width)))
+    return v.reshape(nty, tile, ntx, tile).transpose(0, 2, 1, 3).reshape(ntx * nty,
+                                                                          tile * tile)
 
 
 def pad_empty(a, v):

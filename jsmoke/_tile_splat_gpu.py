@@ -39,7 +39,7 @@ from jax.experimental.pallas import triton as plgpu
 from ._camera import View
 from ._falloff import DIST2_FLOOR, LightFactor, lit_and_falloff
 from ._shadow import SOFTNESS_FLOOR, per_fragment
-from ._tile_splat import TileSplatBudget, binned, pad_empty, tile_grid, untile
+from ._tile_splat import TileSplatBudget, binned, pad_empty, tile_grid, to_tiles, untile
 
 #: the scalars' slots in the kernel's one float32 vector
 _CAM, _LIGHT = 0, 16
@@ -177,7 +177,7 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
                 fade, depth, fade_distance, *, light: View | None = None, shadow_map=None,
                 bias=0.0, softness=1.0, one_sided: bool = False, target=None,
                 mode: str = "pixel", beta=None, with_lit: bool = False,
-                with_overflow: bool = False, interpret: bool = False, num_warps: int = 4):
+                with_overflow: bool = False, interpret: bool = False):
     """`_tile_splat.tile_sums` by the kernel: the coverage sum [H, W] and, with_lit, the lit
     sum [H, W] of the lit side `lit_and_falloff(light, shadow_map, bias, softness, one_sided,
     target)` (shadow_map None: no shadow; target None: no falloff) evaluated where `mode`
@@ -196,9 +196,7 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
     nt, npx = ntx * nty, tile * tile
     b = binned(view, width, height, budget, pos, radius, fade)
     # the scene's depth by tiles [(NT + 1) * P]: one row per tile, one more for unused items
-    dp = jnp.pad(depth, ((0, nty * tile - height), (0, ntx * tile - width)))
-    dp = dp.reshape(nty, tile, ntx, tile).transpose(0, 2, 1, 3).reshape(nt, npx)
-    dp = pad_empty(dp, 0.0).reshape(-1)
+    dp = pad_empty(to_tiles(depth, tile), 0.0).reshape(-1)
     lit = "none"
     extra = []
     if with_lit:
@@ -230,7 +228,7 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
         grid=(budget.items,),
         input_output_aliases={len(ins) + k: k for k in range(n_out)},
         interpret=interpret,
-        compiler_params=None if interpret else plgpu.CompilerParams(num_warps=num_warps,
+        compiler_params=None if interpret else plgpu.CompilerParams(num_warps=4,
                                                                     num_stages=1),
         name="jsmoke_tile_splat",
     )
