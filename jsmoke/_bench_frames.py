@@ -7,8 +7,10 @@
   --report ... --out ...`), each run twice in a fresh process with an empty compile cache
   of its own: the first run compiles, the second reads back what the first kept.
 
-Medians over the frames after the first, each timed to `block_until_ready`. Nothing here is
-asserted; the rows are printed and written as JSON.
+Medians over the frames after the first, each timed to `block_until_ready`; the loop's frames
+also as streamed (`FrameLoop.run`, each frame copied to the host, the next dispatched
+first): all of them, the first included, over their count. Nothing here is asserted; the
+rows are printed and written as JSON.
 """
 
 from __future__ import annotations
@@ -98,9 +100,16 @@ def loop_row(width: int, kparticles: int, frames: int, sets=(), with_gl: bool = 
         img.block_until_ready()
         times.append(time.perf_counter() - ta)
     loop.check(st)     # every frame timed was drawn whole
+    # the frames again as `FrameLoop.run` streams them, each to the host: the next frame is
+    # dispatched before this one is waited for, so the device does not idle between frames
+    ta = time.perf_counter()
+    for img in loop.run(params):
+        np.asarray(img)
+    stream = time.perf_counter() - ta
     out = {"size": width, "particles": scene.smoke.count, "frames": frames,
            "loop_setup_s": t1 - t0, "loop_first_frame_s": t2 - t1,
            "loop_frame_ms": 1e3 * float(np.median(times)) if times else float("nan"),
+           "loop_stream_ms": 1e3 * stream / frames,
            "layout": loop.cfg.layout.describe()}
     if not with_prepared:
         return out | (gl_frames(scene, frames) if with_gl else {})
@@ -141,9 +150,10 @@ def gl_frames(scene, frames: int) -> dict:
             "gl_renderer": info}
 
 
-LOOP_HEADER = ("| size | particles | loop setup | loop first frame | loop frame | prepare (all "
-               "frames) | prepared first frame | prepared render | GL frame (+ readback) |\n"
-               "|---|---|---|---|---|---|---|---|---|")
+LOOP_HEADER = ("| size | particles | loop setup | loop first frame | loop frame | loop frame, "
+               "streamed | prepare (all frames) | prepared first frame | prepared render | "
+               "GL frame (+ readback) |\n"
+               "|---|---|---|---|---|---|---|---|---|---|")
 
 
 def loop_line(r: dict) -> str:
@@ -151,9 +161,10 @@ def loop_line(r: dict) -> str:
           if "gl_frame_ms" in r else "-")
     prep = (f"{r['prepare_s']:.2f} s | {r['prepared_first_frame_s']:.2f} s | "
             f"{r['prepared_render_ms']:.2f} ms" if "prepare_s" in r else "- | - | -")
+    stream = f"{r['loop_stream_ms']:.2f} ms" if "loop_stream_ms" in r else "-"
     return (f"| {r['size']}² | {r['particles']:,} | {r['loop_setup_s']:.2f} s | "
             f"{r['loop_first_frame_s']:.2f} s | {r['loop_frame_ms']:.2f} ms | "
-            f"{prep} | {gl} |")
+            f"{stream} | {prep} | {gl} |")
 
 
 #: The commands `--startup` times, as a user types them (after `jsmoke`): a frame of the

@@ -78,13 +78,20 @@ class FrameLoop:
 
     def run(self, params: Params, state: LoopState | None = None):
         """Yield each frame [H, W, 3] (device array) in order, frames in all; raises
-        `LoopBudgetError` before yielding a frame that was not drawn whole (so each frame
-        is waited for before it is yielded)."""
+        `LoopBudgetError` before yielding a frame that was not drawn whole. Frame k + 1 is
+        dispatched before frame k is checked (which waits for it), so that the device
+        draws the next frame while the caller writes this one."""
         st = self.initial if state is None else state
-        for _ in range(int(self.frames) - int(st.frame)):
-            st, img = self.step(params, st)
-            self.check(st)
-            yield img
+        left = int(self.frames) - int(st.frame)
+        if left <= 0:
+            return
+        st, img = self.step(params, st)
+        for k in range(left):
+            done, shown = st, img
+            if k + 1 < left:
+                st, img = self.step(params, st)
+            self.check(done)
+            yield shown
 
     def check(self, state: LoopState):
         """Raise `LoopBudgetError` when some frame up to `state` outgrew a size measured

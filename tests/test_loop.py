@@ -224,7 +224,7 @@ def test_bench_loop_writes_its_row(tmp_path):
     assert [(r["size"], r["particles"], r["frames"]) for r in rows] == [(32, 1024, 2)]
     r = rows[0]
     assert all(r[k] > 0 for k in ("loop_setup_s", "loop_first_frame_s", "loop_frame_ms",
-                                  "prepare_s", "prepared_render_ms"))
+                                  "loop_stream_ms", "prepare_s", "prepared_render_ms"))
     from jsmoke.gl import gl_available
     assert ("gl_frame_ms" in r) == gl_available()[0]
     assert "| 32² | 1,024 |" in p.stdout
