@@ -72,11 +72,14 @@ def cmd_render(args) -> int:
             write_raw(args.raw, imgs[0] if frames == 1 else imgs)
     r = scene.render
     if args.loop:
+        # the later frames are drawn while the writer takes the one before: what the stream
+        # waited for each, the writer's time not in it
+        wait = ", waited for beyond the writer's" if frames > 1 else ""
         print(f"jax loop: {frames} frame(s) at {r.width}x{r.height}, {scene.smoke.count} "
               f"particles; setup {stats['setup']:.2f} s, first frame {stats['first']:.2f} s "
               f"after setup (compile included), then {1e3 * stats['per_frame']:.1f} ms a frame "
-              f"(median of {stats['timed']}); wrote {out}" + (f" and {args.raw}" if args.raw
-                                                              else ""))
+              f"(median of {stats['timed']}{wait}); wrote {out}"
+              + (f" and {args.raw}" if args.raw else ""))
         return 0
     print(f"{args.backend}: {frames} frame(s) at {r.width}x{r.height}, "
           f"{scene.smoke.count if scene.smoke else 0} particles; prepare {stats['prepare']:.2f} s, "
@@ -154,11 +157,13 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
 
 def loop_frames(scene, params, frames: int, progress=None, stats: dict | None = None):
     """Yield `frames` frames [H, W, 3] float32 of camera 0, each on the host as soon as the
-    compiled frame loop (`_loop`) has drawn it. When the last is out, `stats` (a dict, if
-    given) holds the timings: setup (what the frames share), first (the first frame, its
-    compile included), per_frame (median of the later frames' step and transfer, what the
-    consumer does with a frame not counted; or of 5 reruns of the first when there is
-    one)."""
+    compiled frame loop (`_loop`) has drawn it; frame k + 1 is dispatched before frame k is
+    handed out, so that the device draws it while the consumer writes frame k. When the
+    last is out, `stats` (a dict, if given) holds the timings: setup (what the frames
+    share), first (the first frame, its compile included), per_frame (median over the later
+    frames of the time the stream waited for each: the frame's cost beyond what the
+    consumer took, as little as its transfer where the consumer is the slower; or of 5
+    reruns of the first, each waited for, when there is one)."""
     from .._loop import make_loop
     stats = {} if stats is None else stats
     t0 = time.perf_counter()
@@ -169,14 +174,17 @@ def loop_frames(scene, params, frames: int, progress=None, stats: dict | None = 
     t2 = time.perf_counter()
     lp.check(st)
     stats.update(setup=t1 - t0, first=t2 - t1)
+    ahead = lp.step(params, st) if frames > 1 else None
     yield first
     times = []
     it = range(1, frames)
     if progress is not None and frames > 1:
         it = progress(it, desc="render", unit="frame")
-    for _ in it:
+    for k in it:
         ta = time.perf_counter()
-        st, img = lp.step(params, st)
+        st, img = ahead
+        if k + 1 < frames:
+            ahead = lp.step(params, st)
         frame = np.asarray(img)
         times.append(time.perf_counter() - ta)
         lp.check(st)
