@@ -397,6 +397,18 @@ def sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, slots: int,
     return lax.sort((key, item), num_keys=1, is_stable=True)
 
 
+def first_of_keys(key, n: int):
+    """first int32 [n + 1]: first[t] the index of the first of the sorted keys key [P] that
+    is >= t (searchsorted of 0..n, from the left), so that key t holds first[t]:first[t + 1].
+    On a GPU the binary search is unrolled: as a loop, each of its ~20 steps is a launch
+    and a copy of the loop's predicate to the host (an H100's 512^2 loop frame, whose
+    binnings search twice, in one process each, one call: 344 -> 176 device events a frame,
+    4.68 -> 4.19 ms back to back). A CPU keeps the loop, its programs as before."""
+    method = "scan_unrolled" if jax.default_backend() == "gpu" else "scan"
+    return jnp.searchsorted(key, jnp.arange(n + 1, dtype=key.dtype), side="left",
+                            method=method).astype(jnp.int32)
+
+
 def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int, pairs: int | None = None):
     """(NT, k) int32 candidate lists, tile-major, each in increasing face order; F marks an
     empty slot.
@@ -409,8 +421,7 @@ def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int, pairs: int | None
     nt = ntx * nty
     n = nt * k if pairs is None else max(int(pairs), 1)
     key, face = sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx, nty, n)
-    first = jnp.searchsorted(key, jnp.arange(nt + 1, dtype=key.dtype), side="left")
-    first = first.astype(jnp.int32)
+    first = first_of_keys(key, nt)
     count = first[1:] - first[:-1]
     j = jnp.arange(k, dtype=jnp.int32)[None, :]
     pos = jnp.minimum(first[:-1, None] + j, n - 1)

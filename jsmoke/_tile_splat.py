@@ -33,7 +33,7 @@ import numpy as np
 from jax import lax
 
 from ._camera import View, focal_px, lead
-from ._raster import slot_owners, sorted_box_pairs
+from ._raster import first_of_keys, slot_owners, sorted_box_pairs
 from ._shadow import per_fragment, shadow_point
 from ._splat import kernel, screen_centres, soft_particle
 from ._stored_jit import stored_jit
@@ -114,8 +114,7 @@ def measure(frames, width: int, height: int, *, tile: int = TILE, chunk: int = C
 def _work_items(key, part, nt: int, m: int, chunk: int, items: int):
     """Work items [items]: the tile of each (NT for unused slots) and its chunk of
     candidates [items, chunk] (M for an empty candidate)."""
-    first = jnp.searchsorted(key, jnp.arange(nt + 1, dtype=key.dtype), side="left")
-    first = first.astype(jnp.int32)
+    first = first_of_keys(key, nt)
     count = first[1:] - first[:-1]
     # each item's tile and its place among the tile's items
     owner, j, used = slot_owners((count + chunk - 1) // chunk, items)

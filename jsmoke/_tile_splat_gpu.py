@@ -10,7 +10,14 @@ kernel, which takes 2.56 ms of it, bound by its arithmetic). Here one program
 is one work item: it loads its chunk's particles and its tile's depths, forms the chunk x
 t^2 fragments' coverage (and lit side) in registers, sums them over the chunk and adds the
 t^2 sums into its tile's pixels (atomic adds: a tile's items may run at once). Nothing per
-fragment touches memory but the shadow map's taps.
+fragment touches memory but the shadow map's taps. An unused item (the budget's slack)
+returns at once, and the divisors that a particle's or the frame's fragments share go in
+as reciprocals (1 / r, 1 / the fade distance, 1 / the softness, 1 / the light's tangents;
+one division a fragment is left for the light's depth): on an H100 at 512^2 the kernel
+2.58 -> 2.40 ms (one call). Cutting further made it slower, in another call 2.62 -> 3.23
+ms (one denominator for the 4 taps' soft weights, the light coordinates affine in the
+pixel's slopes with 9 coefficients a particle; 2.86 ms with 8 warps): more values live a
+thread, not fewer operations, set the kernel's pace.
 
 The lit side is the uncached additive rung's, `_falloff.lit_and_falloff` at the point the
 shadow mode looks up (`_shadow.shadow_point`): the soft weight of the 4 bilinear taps of the
@@ -43,8 +50,8 @@ from ._tile_splat import TileSplatBudget, binned, pad_empty, tile_grid, to_tiles
 
 #: the scalars' slots in the kernel's one float32 vector
 _CAM, _LIGHT = 0, 16
-_S = dict(tx=12, ty=13, fade_distance=14, beta=15,
-          l_tan=28, l_aspect=29, l_near=30, l_far=31, bias=32, softness=33, d02=34)
+_S = dict(tx=12, ty=13, inv_fade=14, beta=15,
+          l_inv_t=28, l_inv_ta=29, l_near=30, l_far=31, bias=32, inv_soft=33, d02=34)
 _NSCAL = 36
 
 
@@ -57,8 +64,10 @@ def supports(target, dtype) -> bool:
 
 def _scalars(view: View, light: View | None, fade_distance, beta, bias, softness, target):
     f = lambda v: jnp.asarray(v, jnp.float32).reshape(-1)
+    # the divisors the fragments share go in as reciprocals: a division is a slow
+    # special-function op on a GPU, a product is not
     cam = [f(view.eye), f(view.right), f(view.up), f(view.forward),
-           f(view.tan_half_fov * view.aspect), f(view.tan_half_fov), f(fade_distance),
+           f(view.tan_half_fov * view.aspect), f(view.tan_half_fov), f(1.0 / fade_distance),
            f(0.0 if beta is None else beta)]
     if light is None:
         lit = [jnp.zeros(_NSCAL - _LIGHT, jnp.float32)]
@@ -69,18 +78,20 @@ def _scalars(view: View, light: View | None, fade_distance, beta, bias, softness
             d0 = jnp.asarray(t, jnp.float32) - light.eye
             d02 = jnp.sum(d0 * d0)
         lit = [f(light.eye), f(light.right), f(light.up), f(light.forward),
-               f(light.tan_half_fov), f(light.aspect), f(light.near), f(light.far), f(bias),
-               f(jnp.maximum(softness, SOFTNESS_FLOOR)), f(d02), f(0.0)]
+               f(1.0 / light.tan_half_fov), f(1.0 / (light.tan_half_fov * light.aspect)),
+               f(light.near), f(light.far), f(bias),
+               f(1.0 / jnp.maximum(softness, SOFTNESS_FLOOR)), f(d02), f(0.0)]
     out = jnp.concatenate(cam + lit)
     assert out.shape == (_NSCAL,), out.shape
     return out
 
 
-def _soft(margin, s, one_sided: bool):
-    """`_shadow.soft_step` written out: sigma(margin / s), one-sided 2 sigma(min(m, 0) / s)."""
+def _soft(margin, inv_s, one_sided: bool):
+    """`_shadow.soft_step` written out: sigma(margin / s), one-sided 2 sigma(min(m, 0) / s),
+    with inv_s = 1 / s."""
     if one_sided:
-        return 2.0 / (1.0 + jnp.exp(-jnp.minimum(margin, 0.0) / s))
-    return 1.0 / (1.0 + jnp.exp(-margin / s))
+        return 2.0 / (1.0 + jnp.exp(-jnp.minimum(margin, 0.0) * inv_s))
+    return 1.0 / (1.0 + jnp.exp(-margin * inv_s))
 
 
 def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, depth_ref,
@@ -91,11 +102,24 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
     n_out = 1 if lit == "none" else 2
     outs = refs[len(refs) - n_out:]
     refs = refs[:len(refs) - 2 * n_out]
+    ntx, nty = tile_grid(width, height, tile)
+    i = pl.program_id(0)
+    it = item_ref[i]                                      # this item's tile (NT: unused)
+
+    # an unused item (the budget's slack) adds nothing: its program returns at once
+    @pl.when(it < ntx * nty)
+    def _():
+        _item(i, it, scal_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, depth_ref, refs,
+              outs, width=width, height=height, tile=tile, chunk=chunk, lit=lit,
+              falloff=falloff, one_sided=one_sided, map_size=map_size)
+
+
+def _item(i, it, scal_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, depth_ref, refs, outs,
+          *, width, height, tile, chunk, lit, falloff, one_sided, map_size):
+    """One work item's sums added into its tile (the body of `_kernel`)."""
     sc = lambda k: scal_ref[k]
     ntx, _ = tile_grid(width, height, tile)
     npx = tile * tile
-    i = pl.program_id(0)
-    it = item_ref[i]                                      # this item's tile (NT: unused)
     cd = cand_ref[pl.ds(i * chunk, chunk)]                # [C] its particles (M: none)
     lane = lax.broadcasted_iota(jnp.int32, (npx,), 0)
     col = (it % ntx) * tile + lane % tile
@@ -106,13 +130,13 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
     zscene = depth_ref[pl.ds(it * npx, npx)]
 
     zz = z_ref[cd][:, None]                               # [C, 1]
-    rr = r_ref[cd][:, None]
-    qx = (zz * sx[None, :] - x_ref[cd][:, None]) / rr     # [C, P]
-    qy = (zz * sy[None, :] - y_ref[cd][:, None]) / rr
+    ir = 1.0 / r_ref[cd][:, None]                         # [C, 1] one division a particle
+    qx = (zz * sx[None, :] - x_ref[cd][:, None]) * ir     # [C, P]
+    qy = (zz * sy[None, :] - y_ref[cd][:, None]) * ir
     k1 = jnp.maximum(1.0 - (qx * qx + qy * qy), 0.0)
     kap = jnp.where(on[None, :], k1 * k1, 0.0)
     # Lorach's contrast curve of `_splat.soft_particle` (p = 2)
-    u = jnp.clip((zscene[None, :] - zz) / sc(_S["fade_distance"]), 0.0, 1.0)
+    u = jnp.clip((zscene[None, :] - zz) * sc(_S["inv_fade"]), 0.0, 1.0)
     lo, hi = 2.0 * u, 2.0 * (1.0 - u)
     phi = jnp.where(u <= 0.5, 0.5 * lo * lo, 1.0 - 0.5 * hi * hi)
     cov = kap * f_ref[cd][:, None] * phi
@@ -142,10 +166,9 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
         dot = lambda o: d[0] * sc(_LIGHT + o) + d[1] * sc(_LIGHT + o + 1) + \
             d[2] * sc(_LIGHT + o + 2)
         lx, ly, lz = dot(3), dot(6), dot(9)
-        zs = jnp.where(jnp.abs(lz) > 1e-12, lz, 1e-12)
-        t, a = sc(_S["l_tan"]), sc(_S["l_aspect"])
-        s_ = 0.5 * (lx / (zs * t * a) + 1.0)
-        t_ = 0.5 * (ly / (zs * t) + 1.0)
+        iz = 1.0 / jnp.where(jnp.abs(lz) > 1e-12, lz, 1e-12)
+        s_ = 0.5 * (lx * iz * sc(_S["l_inv_ta"]) + 1.0)
+        t_ = 0.5 * (ly * iz * sc(_S["l_inv_t"]) + 1.0)
         inside = (lz > sc(_S["l_near"])) & (lz < sc(_S["l_far"])) & (s_ >= 0) & (s_ <= 1) & \
             (t_ >= 0) & (t_ <= 1)
         s_ = jnp.where(inside, s_, 0.5)
@@ -157,8 +180,8 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
         i0, j0 = i0.astype(jnp.int32), j0.astype(jnp.int32)
         ci = lambda q: jnp.clip(q, 0, map_size - 1)
         ia, ib, ja, jb = ci(i0), ci(i0 + 1), ci(j0), ci(j0 + 1)
-        bias, soft = sc(_S["bias"]), sc(_S["softness"])
-        tap = lambda jj, ii: _soft(smap[jj * map_size + ii] + bias - lz, soft, one_sided)
+        bias, inv_s = sc(_S["bias"]), sc(_S["inv_soft"])
+        tap = lambda jj, ii: _soft(smap[jj * map_size + ii] + bias - lz, inv_s, one_sided)
         lit_v = ((1 - fu) * (1 - fv) * tap(ja, ia) + fu * (1 - fv) * tap(ja, ib)) + \
             ((1 - fu) * fv * tap(jb, ia) + fu * fv * tap(jb, ib))
         val = jnp.where(inside, lit_v, 1.0)

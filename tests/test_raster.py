@@ -416,3 +416,19 @@ def test_coverage_matches_gl_bit_for_bit(gl):
     finally:
         fbo.release()
         prog.release()
+
+
+def test_first_of_keys_is_the_left_search_on_either_backend(monkeypatch):
+    """The binnings' per-tile offsets (`first_of_keys`): numpy's left searchsorted of 0..n
+    in sorted keys with repeats, gaps and keys past n, by the loop a CPU compiles and by
+    the unrolled search a GPU does (chosen by the backend at trace time)."""
+    from jsmoke._raster import first_of_keys
+    rng = np.random.default_rng(3)
+    keys = np.sort(np.concatenate([rng.integers(0, 40, 300), rng.integers(45, 48, 20),
+                                   np.full(7, 50)])).astype(np.int32)   # 50: unused slots
+    want = np.searchsorted(keys, np.arange(51), side="left")
+    for backend in ("cpu", "gpu"):
+        monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+        got = np.asarray(first_of_keys(jnp.asarray(keys), 50))
+        assert got.dtype == np.int32 and got.shape == (51,)
+        np.testing.assert_array_equal(got, want)

@@ -143,6 +143,36 @@ def test_kernel_sums_are_the_tile_sums(case):
         np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5 * w.max())
 
 
+def test_kernel_sums_the_last_tile_beside_unused_items():
+    """Particles put on the frame's last tile (its bottom-right corner, a tile only partly
+    on screen), in a budget with unused work items (whose programs return at once, the
+    tile index past the last): the kernel's coverage there and everywhere is the scan's."""
+    from jsmoke import _tile_splat_gpu as K
+    fr, cfg, _ = _frame(())
+    v, sm = fr.view, fr.smoke
+    w, h = cfg.width, cfg.height
+    # world points on the rays of pixels near the corner, 1 unit in front of the camera
+    px = np.array([[w - 1.5, h - 1.5], [w - 4.5, h - 2.5], [w - 2.5, h - 5.5]])
+    sx = (px[:, 0] / w * 2.0 - 1.0) * float(v.tan_half_fov * v.aspect)
+    sy = (1.0 - px[:, 1] / h * 2.0) * float(v.tan_half_fov)
+    e, r, u, f = (np.asarray(a, np.float32) for a in (v.eye, v.right, v.up, v.forward))
+    extra = e + f + sx[:, None] * r + sy[:, None] * u
+    pos = jnp.concatenate([sm.pos, jnp.asarray(extra, jnp.float32)])
+    radius = jnp.concatenate([sm.radius, jnp.full((3,), 0.05, jnp.float32)])
+    fade = jnp.concatenate([sm.fade, jnp.ones((3,), jnp.float32)])
+    budget = TS.measure([(v, pos, radius, fade)], w, h, batch=64)
+    ntx, nty = -(-w // 8), -(-h // 8)
+    nt = ntx * nty
+    items = np.asarray(TS.binned(v, w, h, budget, pos, radius, fade).item_tile)
+    assert (items == nt - 1).any() and (items == nt).sum() >= 1    # the last tile; unused
+    args = (v, w, h, budget, pos, radius, fade, fr.mesh.depth, cfg.soft_fade_distance)
+    want = np.asarray(jax.jit(lambda: TS.tile_sums(*args))())
+    got = np.asarray(jax.jit(lambda: K.kernel_sums(
+        *args, interpret=jax.default_backend() != "gpu"))())
+    assert want[(nty - 1) * 8:, (ntx - 1) * 8:].max() > 0.1
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * want.max())
+
+
 def test_kernel_refuses_what_it_does_not_compute():
     from jsmoke import _tile_splat_gpu as K
     from jsmoke._falloff import Cone, LightFactor
