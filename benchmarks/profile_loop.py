@@ -31,10 +31,9 @@ from jsmoke import _bench_frames as BF
 
 def kernel_times(trace_dir: str) -> tuple[dict, float, int, dict]:
     """(seconds by kernel name, device busy seconds, device events, events by kernel name) of
-    the device events in a
-    `jax.profiler` trace (perfetto JSON). A kernel's name is its fusion's in the optimised
-    HLO (`--out` writes it), which names the ops it holds: the GPU's trace events carry no
-    op names of their own."""
+    the device events in a `jax.profiler` trace (perfetto JSON). A kernel's name is its
+    fusion's in the optimised HLO (`--out` writes it), which names the ops it holds: the
+    GPU's trace events carry no op names of their own."""
     path = sorted(glob.glob(f"{trace_dir}/**/*.trace.json.gz", recursive=True))[-1]
     with gzip.open(path) as f:
         events = json.load(f)["traceEvents"]

@@ -6,7 +6,7 @@ and scatters the [batch, 64] partial sums into the tiles (on an H200 at 512^2 wi
 particles and 8192 items a step, 3.4 of a frame's ~8 ms went to the lit sum's fused
 reduction and scatter, 1.2 ms to writing the fragment arrays, 1.5 ms to gaps between the
 scan's kernels; the loop frame there 7.44 ms with 2048 items a step, 5.67 ms with this
-kernel, which takes 2.56 ms of it, bound by its arithmetic). Here one program
+kernel, which takes 2.56 ms of it, as on an H100: not bound by memory). Here one program
 is one work item: it loads its chunk's particles and its tile's depths, forms the chunk x
 t^2 fragments' coverage (and lit side) in registers, sums them over the chunk and adds the
 t^2 sums into its tile's pixels (atomic adds: a tile's items may run at once). Nothing per
