@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     by_name, busy, count, counts = kernel_times(tdir)
     n = args.frames
     print(f"device: {jax.devices()[0].device_kind}; {scene.smoke.count:,} particles at {w}²")
-    print(layout.describe())
+    print(loop.describe())
     print(f"frame (median of {n}): {1e3 * float(np.median(times)):.2f} ms; device busy "
           f"{1e3 * busy / n:.2f} ms a frame, {count / n:.0f} device events a frame; "
           f"back to back {1e3 * stream:.2f} ms a frame")
@@ -106,7 +106,7 @@ def main(argv=None) -> int:
             f.write(hlo)
         (out / "profile.json").write_text(json.dumps({
             "device": str(jax.devices()[0].device_kind), "size": w,
-            "particles": scene.smoke.count, "layout": layout.describe(),
+            "particles": scene.smoke.count, "layout": loop.describe(),
             "frame_ms": 1e3 * float(np.median(times)), "stream_ms": 1e3 * stream,
             "busy_ms": 1e3 * busy / n,
             "events_a_frame": count / n,

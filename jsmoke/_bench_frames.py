@@ -110,7 +110,7 @@ def loop_row(width: int, kparticles: int, frames: int, sets=(), with_gl: bool = 
            "loop_setup_s": t1 - t0, "loop_first_frame_s": t2 - t1,
            "loop_frame_ms": 1e3 * float(np.median(times)) if times else float("nan"),
            "loop_stream_ms": 1e3 * stream / frames,
-           "layout": loop.cfg.layout.describe()}
+           "layout": loop.describe()}
     if not with_prepared:
         return out | (gl_frames(scene, frames) if with_gl else {})
     t3 = time.perf_counter()

@@ -93,6 +93,15 @@ class FrameLoop:
             self.check(done)
             yield shown
 
+    def describe(self) -> str:
+        """The layout's line (`Layout.describe`), saying where this scene's loop does not
+        sum the tiles by the kernel that the layout names."""
+        text = self.cfg.layout.describe()
+        if self.cfg.layout.uncached_splat == "kernel" and not self.tile_kernel:
+            text += (" (not in this loop: the kernel takes the additive rung's float32 sums "
+                     "without a spot cone or opacity maps)")
+        return text
+
     def check(self, state: LoopState):
         """Raise `LoopBudgetError` when some frame up to `state` outgrew a size measured
         ahead (waits for that frame)."""
