@@ -76,7 +76,7 @@ def main(argv=None) -> int:
         img.block_until_ready()
         times.append(time.perf_counter() - t)
     # the same number of frames dispatched back to back, waited for once at the end: the
-    # frame's cost with no idle device between frames (as `FrameLoop.run` streams them)
+    # frame's cost with no idle device between frames
     t = time.perf_counter()
     for _ in range(args.frames):
         st, img = loop.step(params, st)

@@ -100,8 +100,9 @@ def loop_row(width: int, kparticles: int, frames: int, sets=(), with_gl: bool = 
         img.block_until_ready()
         times.append(time.perf_counter() - ta)
     loop.check(st)     # every frame timed was drawn whole
-    # the frames again as `FrameLoop.run` streams them, each to the host: the next frame is
-    # dispatched before this one is waited for, so the device does not idle between frames
+    # the frames again as `FrameLoop.run` streams them, each to the host (the next frame
+    # dispatched before this one is waited for): the frame as a consumer of the stream
+    # meets it, each frame's copy and the check of its flags included
     ta = time.perf_counter()
     for img in loop.run(params):
         np.asarray(img)

@@ -81,6 +81,8 @@ class FrameLoop:
         `LoopBudgetError` before yielding a frame that was not drawn whole. Frame k + 1 is
         dispatched before frame k is checked (which waits for it), so that the device
         draws the next frame while the caller writes this one."""
+        # (the step takes `done` before `check` reads its flags: a step that donated its
+        # state's buffers would need the check first)
         st = self.initial if state is None else state
         left = int(self.frames) - int(st.frame)
         if left <= 0:

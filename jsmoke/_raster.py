@@ -400,10 +400,11 @@ def sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, slots: int,
 def first_of_keys(key, n: int):
     """first int32 [n + 1]: first[t] the index of the first of the sorted keys key [P] that
     is >= t (searchsorted of 0..n, from the left), so that key t holds first[t]:first[t + 1].
-    On a GPU the binary search is unrolled: as a loop, each of its ~20 steps is a launch
-    and a copy of the loop's predicate to the host (an H100's 512^2 loop frame, whose
-    binnings search twice, in one process each, one call: 344 -> 176 device events a frame,
-    4.68 -> 4.19 ms back to back). A CPU keeps the loop, its programs as before."""
+    On a GPU the binary search is unrolled: as a loop, each of its ~20 steps has launches
+    and copies of its own (an H100's 512^2 loop frame, whose binnings search twice, one
+    process each on one machine: 344 -> 176 device events a frame, 4.68 -> 4.19 ms back to
+    back). A CPU keeps the loop, its programs as before. The choice follows the default
+    backend at trace time, where JAX places the programs."""
     method = "scan_unrolled" if jax.default_backend() == "gpu" else "scan"
     return jnp.searchsorted(key, jnp.arange(n + 1, dtype=key.dtype), side="left",
                             method=method).astype(jnp.int32)

@@ -14,7 +14,7 @@ fragment touches memory but the shadow map's taps. An unused item (the budget's 
 returns at once, and the divisors that a particle's or the frame's fragments share go in
 as reciprocals (1 / r, 1 / the fade distance, 1 / the softness, 1 / the light's tangents;
 one division a fragment is left for the light's depth): on an H100 at 512^2 the kernel
-2.58 -> 2.40 ms (one call). Cutting further made it slower, in another call 2.62 -> 3.23
+2.58 -> 2.40 ms (one machine). Cutting further made it slower, on another 2.62 -> 3.23
 ms (one denominator for the 4 taps' soft weights, the light coordinates affine in the
 pixel's slopes with 9 coefficients a particle; 2.86 ms with 8 warps): more values live a
 thread, not fewer operations, set the kernel's pace.

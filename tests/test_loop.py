@@ -246,3 +246,40 @@ def test_render_loop_refuses_the_gl_backend():
     p = subprocess.run([sys.executable, "-m", "jsmoke", "render", "--loop", "--backend", "gl"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "--loop" in p.stderr and p.stderr.count("\n") == 1
+
+
+@pytest.mark.parametrize("frames, start, bad, want", [
+    (1, 0, None, [0]),                  # one frame: nothing dispatched ahead
+    (5, 0, None, [0, 1, 2, 3, 4]),
+    (5, 3, None, [3, 4]),               # from a state part way through
+    (5, 5, None, []),                   # a state past the last frame: nothing
+    (5, 0, 2, [0, 1]),                  # frame 2 outgrew a size: raised before it is out
+])
+def test_run_streams_each_frame_once_dispatching_one_ahead(frames, start, bad, want):
+    """`FrameLoop.run` on a stand-in step (the image is the frame's index): every frame from
+    the state's on, in order, each checked before it is handed out; the step runs at most
+    one frame ahead of the frame handed out, and a frame that set an overflow bit raises
+    before it is handed out."""
+    from jsmoke._loop import FrameLoop, LoopBudgetError, LoopState
+    calls = []
+
+    def step(params, st):
+        f = int(st.frame)
+        calls.append(f)
+        return LoopState(None, np.int32(f + 1), np.int32(int(st.overflow) | (8 if f == bad
+                                                                              else 0))), f
+
+    loop = FrameLoop(None, None, frames, LoopState(None, np.int32(0), np.int32(0)), step)
+    got, ahead = [], []
+    stream = loop.run(None, LoopState(None, np.int32(start), np.int32(0)))
+    if bad is None:
+        for img in stream:
+            got.append(img)
+            ahead.append(len(calls) - len(got))
+    else:
+        with pytest.raises(LoopBudgetError, match="work items"):
+            for img in stream:
+                got.append(img)
+    assert got == want
+    assert all(a <= 1 for a in ahead)
+    assert calls == list(range(start, min(frames, (bad if bad is not None else frames) + 2)))

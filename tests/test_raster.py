@@ -420,8 +420,9 @@ def test_coverage_matches_gl_bit_for_bit(gl):
 
 def test_first_of_keys_is_the_left_search_on_either_backend(monkeypatch):
     """The binnings' per-tile offsets (`first_of_keys`): numpy's left searchsorted of 0..n
-    in sorted keys with repeats, gaps and keys past n, by the loop a CPU compiles and by
-    the unrolled search a GPU does (chosen by the backend at trace time)."""
+    in sorted keys with repeats, gaps and keys equal to n (the unused slots), by the loop a
+    CPU compiles and by the unrolled search, no loop in its program, a GPU does (chosen by
+    the backend at trace time)."""
     from jsmoke._raster import first_of_keys
     rng = np.random.default_rng(3)
     keys = np.sort(np.concatenate([rng.integers(0, 40, 300), rng.integers(45, 48, 20),
@@ -432,3 +433,5 @@ def test_first_of_keys_is_the_left_search_on_either_backend(monkeypatch):
         got = np.asarray(first_of_keys(jnp.asarray(keys), 50))
         assert got.dtype == np.int32 and got.shape == (51,)
         np.testing.assert_array_equal(got, want)
+        program = jax.jit(lambda k: first_of_keys(k, 50)).lower(jnp.asarray(keys)).as_text()
+        assert ("stablehlo.while" in program) == (backend == "cpu")

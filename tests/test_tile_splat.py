@@ -161,7 +161,8 @@ def test_kernel_sums_the_last_tile_beside_unused_items():
     radius = jnp.concatenate([sm.radius, jnp.full((3,), 0.05, jnp.float32)])
     fade = jnp.concatenate([sm.fade, jnp.ones((3,), jnp.float32)])
     budget = TS.measure([(v, pos, radius, fade)], w, h, batch=64)
-    ntx, nty = -(-w // 8), -(-h // 8)
+    t = budget.tile
+    ntx, nty = -(-w // t), -(-h // t)
     nt = ntx * nty
     items = np.asarray(TS.binned(v, w, h, budget, pos, radius, fade).item_tile)
     assert (items == nt - 1).any() and (items == nt).sum() >= 1    # the last tile; unused
@@ -169,7 +170,7 @@ def test_kernel_sums_the_last_tile_beside_unused_items():
     want = np.asarray(jax.jit(lambda: TS.tile_sums(*args))())
     got = np.asarray(jax.jit(lambda: K.kernel_sums(
         *args, interpret=jax.default_backend() != "gpu"))())
-    assert want[(nty - 1) * 8:, (ntx - 1) * 8:].max() > 0.1
+    assert want[(nty - 1) * t:, (ntx - 1) * t:].max() > 0.1
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * want.max())
 
 

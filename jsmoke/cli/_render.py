@@ -72,9 +72,9 @@ def cmd_render(args) -> int:
             write_raw(args.raw, imgs[0] if frames == 1 else imgs)
     r = scene.render
     if args.loop:
-        # the later frames are drawn while the writer takes the one before: what the stream
-        # waited for each, the writer's time not in it
-        wait = ", waited for beyond the writer's" if frames > 1 else ""
+        # each later frame timed from its turn to its arrival on the host, the next frame
+        # dispatched first (drawn while the consumer takes this one)
+        wait = ", each the wait for it with the next one dispatched" if frames > 1 else ""
         print(f"jax loop: {frames} frame(s) at {r.width}x{r.height}, {scene.smoke.count} "
               f"particles; setup {stats['setup']:.2f} s, first frame {stats['first']:.2f} s "
               f"after setup (compile included), then {1e3 * stats['per_frame']:.1f} ms a frame "
@@ -161,9 +161,10 @@ def loop_frames(scene, params, frames: int, progress=None, stats: dict | None = 
     handed out, so that the device draws it while the consumer writes frame k. When the
     last is out, `stats` (a dict, if given) holds the timings: setup (what the frames
     share), first (the first frame, its compile included), per_frame (median over the later
-    frames of the time the stream waited for each: the frame's cost beyond what the
-    consumer took, as little as its transfer where the consumer is the slower; or of 5
-    reruns of the first, each waited for, when there is one)."""
+    frames of the time the stream waited for each, the next frame's dispatch included: the
+    frame's cost beyond what the consumer took, as little as its transfer where the
+    consumer is the slower; or of 5 reruns of the first, each waited for, when there is
+    one)."""
     from .._loop import make_loop
     stats = {} if stats is None else stats
     t0 = time.perf_counter()
