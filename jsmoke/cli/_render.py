@@ -170,25 +170,21 @@ def loop_frames(scene, params, frames: int, progress=None, stats: dict | None = 
     t0 = time.perf_counter()
     lp = make_loop(scene, frames)
     t1 = time.perf_counter()
-    st, img = lp.step(params, lp.initial)
-    first = np.asarray(img)      # on the host: the frame is ready
+    # the loop's own stream (`FrameLoop.run`): each frame checked before it comes, the next
+    # one dispatched first
+    stream = lp.run(params)
+    first = np.asarray(next(stream))     # on the host: the frame is ready
     t2 = time.perf_counter()
-    lp.check(st)
     stats.update(setup=t1 - t0, first=t2 - t1)
-    ahead = lp.step(params, st) if frames > 1 else None
     yield first
     times = []
     it = range(1, frames)
     if progress is not None and frames > 1:
         it = progress(it, desc="render", unit="frame")
-    for k in it:
+    for _ in it:
         ta = time.perf_counter()
-        st, img = ahead
-        if k + 1 < frames:
-            ahead = lp.step(params, st)
-        frame = np.asarray(img)
+        frame = np.asarray(next(stream))
         times.append(time.perf_counter() - ta)
-        lp.check(st)
         yield frame
     if frames == 1:
         for _ in range(5):
