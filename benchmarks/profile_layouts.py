@@ -226,7 +226,7 @@ def main():
 
         from jsmoke._bench import bench_raster
         from jsmoke._camera import make_view
-        from jsmoke._raster import _bin, _tile_grid, _tile_ranges, tile_capacity
+        from jsmoke._raster import _bin, _tile_ranges, tile_capacity, tile_grid
 
         m = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
         av = np.asarray(m.vertices)[np.asarray(m.faces)]
@@ -236,7 +236,7 @@ def main():
         rast = {}
         for tile in (8, 16, 32):
             k = tile_capacity(cam, tris, 512, 512, tile=tile)
-            ntx, nty = _tile_grid(512, 512, tile)
+            ntx, nty = tile_grid(512, 512, tile)
             rng = jax.jit(_tile_ranges, static_argnums=(2, 3, 4, 5))(cam, tris, 512, 512,
                                                                      False, tile)
             tx0, tx1, ty0, ty1, lv = (np.asarray(x) for x in rng)

@@ -101,7 +101,9 @@ def _check_args(triangles, width, height, tile):
             raise ValueError(f"{name} must be >= 1, got {v}")
 
 
-def _tile_grid(width: int, height: int, tile: int) -> tuple[int, int]:
+def tile_grid(width: int, height: int, tile: int) -> tuple[int, int]:
+    """(tiles across, tiles down) of a width x height image in tile x tile tiles, the last
+    row and column partial where a side is not a whole number of tiles."""
     return -(-width // tile), -(-height // tile)
 
 
@@ -151,7 +153,7 @@ def _tile_ranges(view: View, tri, width: int, height: int, bottom_up: bool, tile
 @stored_jit(static_argnames=("width", "height", "bottom_up", "tile"), one_shot=True)
 def _tile_counts(view, tri, width, height, bottom_up, tile):
     """(NT,) int32: the number of (near-clipped) triangle boxes meeting each tile."""
-    ntx, nty = _tile_grid(width, height, tile)
+    ntx, nty = tile_grid(width, height, tile)
     tx0, tx1, ty0, ty1, live = _tile_ranges(view, tri, width, height, bottom_up, tile)
     one = live.astype(jnp.int32)
     # 2-D difference array: +1 at each box's corner, -1 past its ends, then prefix sums.
@@ -462,7 +464,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     if bottom_up and width != height:
         raise ValueError(f"a bottom-up (shadow map) raster is square, got {width}x{height}")
     f_count = tri.shape[0]
-    ntx, nty = _tile_grid(width, height, tile)
+    ntx, nty = tile_grid(width, height, tile)
     nt, npx = ntx * nty, tile * tile
     chunk = min(operator.index(chunk), max_per_tile)
     k = -(-max_per_tile // chunk) * chunk

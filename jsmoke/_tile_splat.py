@@ -33,7 +33,7 @@ import numpy as np
 from jax import lax
 
 from ._camera import View, focal_px, lead
-from ._raster import first_of_keys, slot_owners, sorted_box_pairs
+from ._raster import first_of_keys, slot_owners, sorted_box_pairs, tile_grid
 from ._shadow import per_fragment, shadow_point
 from ._splat import kernel, screen_centres, soft_particle
 from ._stored_jit import stored_jit
@@ -70,10 +70,6 @@ def _boxes(view: View, width: int, height: int, pos, radius, fade, tile: int):
     r0, r1 = jnp.maximum(lo_r, 0), jnp.minimum(hi_r, height - 1)
     live = visible & (fade > 0) & (c0 <= c1) & (r0 <= r1)
     return (xv, yv, zs, visible), (c0 // tile, c1 // tile, r0 // tile, r1 // tile, live)
-
-
-def tile_grid(width: int, height: int, tile: int):
-    return -(-width // tile), -(-height // tile)
 
 
 def _pair_counts(view, pos, radius, fade, width, height, tile):
