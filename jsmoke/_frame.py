@@ -20,6 +20,7 @@ from ._raster import tile_budget
 from ._shading import MeshLayer
 from ._splat import SPLAT_CHUNK_PIXELS
 from ._stored_jit import stored_jit
+from ._tile_splat import CHUNK as TILE_CHUNK
 
 if TYPE_CHECKING:
     from ._mesh import SceneMesh
@@ -65,6 +66,9 @@ class Layout:
       "kernel" (the same tiles and work items summed by one Pallas kernel,
       `_tile_splat_gpu`, whose fragments stay in registers; off a GPU it runs in Pallas's
       interpreter, for tests; where it does not apply, a spot cone or opacity maps, "tiles").
+    kernel_chunk: particles a work item of the tile-splat kernel holds (a power of two): one
+      program forms its chunk x 64 fragments in registers. (The scan's items hold
+      `_tile_splat.CHUNK`.)
     tile_batch: work items of 32 particles x 64 pixels per step of the tile splat's scan.
     tile_one_scatter: the tile splat adds its coverage and lit sums into the tiles by one
       scatter of both (the fragments' values then have one consumer, into which XLA can
@@ -79,6 +83,7 @@ class Layout:
     splat_chunk_pixels: int = SPLAT_CHUNK_PIXELS
     over_order: str = "sort"
     uncached_splat: str = "patches"
+    kernel_chunk: int = TILE_CHUNK
     tile_batch: int = 2048
     tile_one_scatter: bool = False
 
@@ -93,6 +98,9 @@ class Layout:
                              f"got {self.uncached_splat!r}")
         if int(self.tile_batch) < 1:
             raise ValueError(f"tile_batch must be >= 1, got {self.tile_batch}")
+        c = int(self.kernel_chunk)
+        if c < 1 or c & (c - 1):
+            raise ValueError(f"kernel_chunk must be a power of two, got {self.kernel_chunk}")
 
     def tile_budget(self, *counts):
         """The rasteriser's `TileBudget` for these `_raster.tile_counts` in this layout: its
@@ -113,7 +121,9 @@ class Layout:
                 + f"; loop splat by {self.uncached_splat}"
                 + (f" ({self.tile_batch} items a step"
                    + (", one scatter" if self.tile_one_scatter else "") + ")"
-                   if self.uncached_splat == "tiles" else ""))
+                   if self.uncached_splat == "tiles" else
+                   f" ({self.kernel_chunk} particles an item)"
+                   if self.uncached_splat == "kernel" else ""))
 
 
 def resolve_layout(platform: str | None = None) -> Layout:
@@ -135,12 +145,15 @@ def resolve_layout(platform: str | None = None) -> Layout:
     scatter for both sums (`tile_one_scatter`) 7.9 ms with 8192 and 10.2 ms with 2048. On a
     GPU the tiles are summed by one Pallas kernel (`uncached_splat = "kernel"`,
     `_tile_splat_gpu`): on an H200 the same frame 7.44 -> 5.67 ms, 1024^2 with 259k particles
-    75 -> 39.5 ms (docs/bench/HISTORY.md)."""
+    75 -> 39.5 ms (docs/bench/HISTORY.md). The kernel's work items hold 16 particles (the
+    scan's 32): a kernel program of 16 x 64 fragments holds fewer values a thread live (on an
+    H100, one machine, the kernel at 512^2 2.37 -> 1.92 ms, at 1024^2 33.2 -> 26.9 ms; 8 or
+    4 particles, or 8 or 2 warps, slower)."""
     platform = jax.default_backend() if platform is None else platform
     if platform == "gpu":
         return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,
                       raster_group=None, lit_sum="kernel", scatter_runs=True,
-                      splat_chunk_pixels=1 << 26, uncached_splat="kernel")
+                      splat_chunk_pixels=1 << 26, uncached_splat="kernel", kernel_chunk=16)
     return Layout(platform, raster_tile=16, raster_chunk=4, raster_pair_slots=True,
                   raster_group=16,
                   lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False,

@@ -125,16 +125,22 @@ def test_kernel_sums_are_the_tile_sums(case):
     """The kernel writes out the lit side that `tile_sums` takes as a closure (the shadow
     map's 4 taps, the soft weight centred or one-sided, the blend point, the falloff): the
     same sums in every shadow mode; a tile of several work items gets each item's adds."""
+    from jsmoke._frame import resolve_layout
+
     with_lit = case != "coverage alone"
     fr, cfg, params = _frame(tuple(CASES.get(case, ())))
     budget = _budget(fr, cfg, batch=64)
+    # the kernel's items as a GPU's layout cuts them (16 particles; the scan's hold 32)
+    chunk = resolve_layout("gpu").kernel_chunk
+    assert chunk != budget.chunk
+    kbudget = _budget(fr, cfg, chunk=chunk, batch=64)
     sm = fr.smoke
-    items = np.asarray(TS.binned(fr.view, cfg.width, cfg.height, budget, sm.pos, sm.radius,
+    items = np.asarray(TS.binned(fr.view, cfg.width, cfg.height, kbudget, sm.pos, sm.radius,
                                  sm.fade).item_tile)
     nt = (-(-cfg.width // 8)) * (-(-cfg.height // 8))
     assert np.bincount(items[items < nt]).max() >= 3
     want = jax.jit(lambda f, s: _sums(f, cfg, s, budget))(fr, params.softness)
-    got = jax.jit(lambda f, s: _kernel(f, cfg, s, budget, with_lit))(fr, params.softness)
+    got = jax.jit(lambda f, s: _kernel(f, cfg, s, kbudget, with_lit))(fr, params.softness)
     want = want if with_lit else want[:1]
     got = got if with_lit else (got,)
     for w, g in zip(want, got):
@@ -258,6 +264,8 @@ def test_layout_names_the_loop_splat():
         Layout("cpu", 16, 4, True, 16, "slabs", False, uncached_splat="dots")
     with pytest.raises(ValueError, match="tile_batch must be >= 1"):
         Layout("cpu", 16, 4, True, 16, "slabs", False, tile_batch=0)
+    with pytest.raises(ValueError, match="kernel_chunk must be a power of two"):
+        Layout("cpu", 16, 4, True, 16, "slabs", False, kernel_chunk=24)
 
 
 def test_pairs_sorted_by_one_key_or_by_tile_alike():
