@@ -33,10 +33,16 @@ arrays on another device than the default one, or over several, are `jax.jit`'s.
 that cannot be read back is deleted and the program compiled again; so is one that reads
 back but fails at its first run (`FirstRunChecked`). A program that cannot be serialized
 leaves a marker, and later runs compile it through JAX's cache.
+
+Reading an executable back is XLA's linking of its code, ~0.25 ms a kB on a 2-core CPU:
+0.8 s of a warm `jsmoke render`'s ~1 s prepare. XLA does it without Python's lock, so a
+command wrapped in `read_ahead` (render, fit) has the files its last run with the same scene
+used read back by two worker threads from its start, while it imports, prepares and draws.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import inspect
@@ -46,6 +52,7 @@ import os
 import pickle
 import re
 import tempfile
+import threading
 import weakref
 from pathlib import Path
 
@@ -82,6 +89,9 @@ def _environment_folder(root: Path) -> Path | None:
     # one folder per environment (code, versions, flags): a new version of the code makes new
     # keys, and the executables of old ones are never read again
     return versioned_folder(root, hashlib.sha256(repr(_environment()).encode()).hexdigest()[:16])
+
+
+_lapack_lock = threading.Lock()   # _lapack_ready from read_ahead's threads: once
 
 
 @functools.lru_cache(maxsize=1)
@@ -206,22 +216,105 @@ def calls_lapack(compiled) -> bool:
     return bool(targets & registered) or not registered
 
 
-def load(path: Path):
-    """A stored executable, or None (a missing or unreadable file; the latter is removed)."""
+def _read(path: Path):
+    """The executable stored at path, or None (a missing or unreadable file; the latter is
+    removed). Safe in a worker thread (`read_ahead`)."""
     try:
         blob = path.read_bytes()
     except OSError:
         return None
     try:
         payload, in_tree, out_tree, lapack = _Unpickler(io.BytesIO(blob)).load()
-        if lapack and not _lapack_ready():
-            raise RuntimeError("LAPACK handlers cannot be bound")
+        if lapack:
+            with _lapack_lock:
+                if not _lapack_ready():
+                    raise RuntimeError("LAPACK handlers cannot be bound")
         exe = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
     except Exception:   # a half-written or foreign file: compile again
         path.unlink(missing_ok=True)
         return None
-    stats["loaded"] += 1
     return exe
+
+
+def load(path: Path):
+    """A stored executable, or None (a missing or unreadable file; the latter is removed):
+    the one `read_ahead` is reading back, when it is."""
+    ahead = _ahead.pending.pop(path, None)
+    exe = ahead.result() if ahead is not None else None
+    if exe is None:
+        exe = _read(path)
+    if exe is not None:
+        stats["loaded"] += 1
+    return exe
+
+
+class _Ahead:
+    """The state of `read_ahead`: files being read back, and the files used meanwhile."""
+
+    def __init__(self):
+        self.pending: dict = {}     # path -> Future of _read(path)
+        self.used: list | None = None
+
+
+_ahead = _Ahead()
+READ_AHEAD_SUBDIR = "read-ahead"
+READ_AHEAD_THREADS = 2
+
+
+@contextlib.contextmanager
+def read_ahead(*what):
+    """Within: the stored executables that the last run under the same `what` (any values
+    with a stable repr: a command and its scene, say) used are read back in background
+    threads from the start, in the order that run used them, while the caller does its other
+    work; the files this run uses are recorded for the next. Reading an executable back is
+    XLA's work (linking its code: ~0.25 ms a kB on a 2-core CPU, most of a warm `jsmoke
+    render`'s prepare), and XLA does it without Python's lock. A file read ahead that this
+    run does not ask for costs its reading only: a wrong guess changes no result. Off (a
+    plain block) where the stored level is off, and inside another read_ahead."""
+    base = folder()
+    if base is None or _ahead.used is not None:
+        yield
+        return
+    import concurrent.futures
+    key = hashlib.sha256(repr(what).encode()).hexdigest()[:24]
+    listing = base / READ_AHEAD_SUBDIR / f"{key}.txt"
+    try:
+        names = listing.read_text().split()
+    except OSError:
+        names = []
+    pool = concurrent.futures.ThreadPoolExecutor(READ_AHEAD_THREADS,
+                                                 thread_name_prefix="jsmoke-read-ahead")
+    for name in names:
+        path = base / name
+        if re.fullmatch(r"[0-9a-f]{64}\.bin", name) and path not in _ahead.pending:
+            _ahead.pending[path] = pool.submit(_read, path)
+    _ahead.used = []
+    try:
+        yield
+    finally:
+        used, _ahead.used = _ahead.used, None
+        _ahead.pending.clear()
+        pool.shutdown(wait=True, cancel_futures=True)
+        if used and used != names:
+            _write_atomic(listing, "\n".join(used).encode())
+
+
+def _used(path: Path) -> None:
+    if _ahead.used is not None and path.name not in _ahead.used:
+        _ahead.used.append(path.name)
+
+
+def _write_atomic(path: Path, blob: bytes) -> bool:
+    """Write a file whole (a temporary file renamed into place); False where it cannot."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        os.replace(tmp, path)
+    except OSError:
+        return False
+    return True
 
 
 def store(path: Path, compiled) -> bool:
@@ -234,12 +327,8 @@ def store(path: Path, compiled) -> bool:
         payload, in_tree, out_tree = serialize_executable.serialize(compiled)
         buf = io.BytesIO()
         _Pickler(buf).dump((payload, in_tree, out_tree, lapack))
-        blob = buf.getvalue()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
-        os.replace(tmp, path)
+        if not _write_atomic(path, buf.getvalue()):
+            return False
     except Exception:
         return False
     stats["stored"] += 1
@@ -270,12 +359,15 @@ def load_or_compile(name: str, lower, statics: str, leaves, treedef, fresh=None)
     if path is not None and not marker.exists():
         exe = load(path)
         if exe is not None:
+            _used(path)
             return FirstRunChecked(exe, path, lambda: lower().compile()), False
     stats["compiled"] += 1
     if path is None or marker.exists():
         return lower().compile(), True
     exe = _compile_fresh(fresh or lower)
-    if not store(path, exe):
+    if store(path, exe):
+        _used(path)
+    else:
         # not serializable: the next runs compile through JAX's cache, not afresh
         try:
             marker.touch()

@@ -240,6 +240,66 @@ def test_old_environments_are_pruned(tmp_path, monkeypatch):
     assert kept == sorted([here.name, *newest])
 
 
+def test_read_ahead_reads_back_in_threads_what_the_last_run_used(store, monkeypatch):
+    """A run under `read_ahead` lists the files it used, in order; the next run under the
+    same key has each read back by a worker thread from the start, and calls the same
+    program; the list is then what that run used. Another key reads nothing ahead."""
+    import threading
+
+    x = np.arange(4, dtype=np.float32)
+    with _stored_jit.read_ahead("render", 1):
+        first = _fresh()(x, 1.5, n=3)
+        _fresh()(x, 1.5, n=4)
+    (listing,) = (store / _stored_jit.READ_AHEAD_SUBDIR).glob("*.txt")
+    names = listing.read_text().split()
+    assert len(names) == 2 and set(names) == {p.name for p in store.glob("*.bin")}
+    readers = []
+    real = _stored_jit._read
+
+    def spy(path):
+        readers.append((threading.current_thread().name, path.name))
+        return real(path)
+
+    monkeypatch.setattr(_stored_jit, "_read", spy)
+    with _stored_jit.read_ahead("render", 2):
+        assert not _stored_jit._ahead.pending          # another key: nothing listed
+    with _stored_jit.read_ahead("render", 1):
+        assert set(_stored_jit._ahead.pending) == {store / n for n in names}
+        again = _fresh()(x, 1.5, n=3)
+    assert _stored_jit.stats["loaded"] == 1 and _stored_jit.stats["compiled"] == 2
+    assert (names[0]) in [n for _, n in readers]
+    assert readers and all(t.startswith("jsmoke-read-ahead") for t, _ in readers)
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert listing.read_text().split() == names[:1]
+    assert not _stored_jit._ahead.pending and _stored_jit._ahead.used is None
+
+
+def test_a_wrong_read_ahead_list_costs_nothing_but_its_reading(store):
+    """A list naming a missing file, a file that is not an executable, a path outside the
+    folder: the run compiles or reads back what it calls, as without the list."""
+    x = np.arange(4, dtype=np.float32)
+    with _stored_jit.read_ahead("render"):
+        want = _fresh()(x, 1.5, n=3)
+    (listing,) = (store / _stored_jit.READ_AHEAD_SUBDIR).glob("*.txt")
+    stored = listing.read_text().split()
+    junk = store / ("0" * 64 + ".bin")
+    junk.write_bytes(b"not an executable")
+    outside = store.parent / f"{store.name}-outside.bin"      # not the folder's: left alone
+    outside.write_bytes(b"not an executable")
+    listing.write_text("\n".join(["f" * 64 + ".bin", junk.name, f"../{outside.name}",
+                                  *stored]))
+    with _stored_jit.read_ahead("render"):
+        got = _fresh()(x, 1.5, n=3)
+        with _stored_jit.read_ahead("render"):      # inside another: a plain block
+            _fresh()(x, 1.5, n=3)
+    assert not junk.exists()          # read ahead, found unreadable, removed (as load does)
+    assert outside.exists()
+    assert _stored_jit.stats["loaded"] == 2 and _stored_jit.stats["compiled"] == 1
+    np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(want[0]))
+    assert listing.read_text().split() == stored
+
+
 def _run(*args, cache, stored=True, code=None):
     """`python -m jsmoke ARGS` (or `python -c CODE ARGS`) in a process of its own with the
     cache folder given; its stdout."""

@@ -307,6 +307,7 @@ def cmd_fit(args) -> int:
     from .._prepare import prepare
     from .._render import render_params
     from .._scene import load_scene
+    from .._stored_jit import read_ahead
 
     if args.max_steps is not None and args.max_steps < 1:
         raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
@@ -340,34 +341,36 @@ def cmd_fit(args) -> int:
                         "smoke)")
     # names the user gives are checked before the seconds of preparation
     names = parse_names(args.params, None) if args.params is not None else None
-    prepared = prepare(scene, frames=frames)
-    names = names or default_names(prepared.cfg)
-    if args.plate:
-        prepared, names = plated(args.plate, prepared, names)
-    start = start_values(scene, names, init)
-    truth = None
-    if targets is None:
-        targets = render_targets(scene, prepared, frames, args.target_backend)
-        truth = {k: getattr(scene.params, k) for k in PARAM_NAMES}
-    source = [str(p) for p in args.targets] or f"rendered by {args.target_backend} at [params]"
-    shown = ", ".join(source) if isinstance(source, list) else source
+    # the stored executables this fit used last time read back while it prepares
+    with read_ahead("fit", scene, frames, args.solver):
+        prepared = prepare(scene, frames=frames)
+        names = names or default_names(prepared.cfg)
+        if args.plate:
+            prepared, names = plated(args.plate, prepared, names)
+        start = start_values(scene, names, init)
+        truth = None
+        if targets is None:
+            targets = render_targets(scene, prepared, frames, args.target_backend)
+            truth = {k: getattr(scene.params, k) for k in PARAM_NAMES}
+        source = [str(p) for p in args.targets] or f"rendered by {args.target_backend} at [params]"
+        shown = ", ".join(source) if isinstance(source, list) else source
 
-    weights, noise, mask = pixel_weights(args, prepared, weights)
+        weights, noise, mask = pixel_weights(args, prepared, weights)
 
-    print(f"fit: {', '.join(names)} to {prepared.count} image(s) ({frames} frame(s) x {views} "
-          f"view(s)) at {r.width}x{r.height}; targets {shown}; "
-          f"solver {args.solver}")
+        print(f"fit: {', '.join(names)} to {prepared.count} image(s) ({frames} frame(s) x {views} "
+              f"view(s)) at {r.width}x{r.height}; targets {shown}; "
+              f"solver {args.solver}")
 
-    def progress(step, loss, size):
-        if not args.quiet:
-            print(f"  step {step:3d}  loss {loss:.6e}  |du| {size:.3e}", flush=True)
+        def progress(step, loss, size):
+            if not args.quiet:
+                print(f"  step {step:3d}  loss {loss:.6e}  |du| {size:.3e}", flush=True)
 
-    try:
-        res = fit(prepared, targets, names, start, truth, solver=args.solver,
-                  max_steps=args.max_steps, rtol=args.rtol, atol=args.atol, progress=progress,
-                  auto_freeze=args.auto_freeze, weights=weights, clip_model=clip)
-    except FitError as e:
-        raise UserError(str(e)) from None
+        try:
+            res = fit(prepared, targets, names, start, truth, solver=args.solver,
+                      max_steps=args.max_steps, rtol=args.rtol, atol=args.atol, progress=progress,
+                      auto_freeze=args.auto_freeze, weights=weights, clip_model=clip)
+        except FitError as e:
+            raise UserError(str(e)) from None
 
     _print_table(res)
     floor = noise_floor(prepared, targets, res, noise, mask)
