@@ -211,3 +211,23 @@ def test_fit_output_cannot_be_written(capsys, tmp_path, argv, needle):
     (tmp_path / "afile").write_text("")
     _, line = run(capsys, ["fit", SMOKE_ONLY, "--target-backend", "jax"] + argv, tmp_path)
     assert needle in line, line
+
+
+def test_the_command_exits_with_mains_code_after_its_exit_handlers(tmp_path):
+    """`jsmoke` (`cli.run`) skips Python's teardown of JAX's runtime: it still returns
+    main's exit code, with its output flushed and the exit handlers run."""
+    import subprocess
+    import sys
+    code = ("import atexit, sys\n"
+            "atexit.register(lambda: print('handler ran'))\n"
+            "print('before', end='')\n"
+            "sys.argv = ['jsmoke', 'no-such-command']\n"
+            "from jsmoke.cli import run\n"
+            "run()\n")
+    import os
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}   # pipes buffered
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=300, cwd=tmp_path, env=env)
+    assert r.returncode == 2, r.stderr
+    assert r.stdout == "beforehandler ran\n", r.stdout
+    assert r.stderr.startswith("jsmoke: error: ") and len(r.stderr.splitlines()) == 1

@@ -4,6 +4,7 @@ line on stderr and exit code 2; a fit that fails exits 1."""
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
 import signal
 import sys
@@ -85,7 +86,20 @@ def _interrupted(signum, frame):
 def run():
     """The `jsmoke` console command: `main` with Ctrl-C answered by one line and exit 130."""
     signal.signal(signal.SIGINT, _interrupted)
-    sys.exit(main())
+    code = main()
+    # Python's teardown of JAX's runtime (its modules, buffers and threads) takes ~0.3 s, an
+    # eighth of a warm `jsmoke render` on a 2-core CPU, and none of it is the command's:
+    # every file is written whole before main returns. So once the output is flushed and
+    # the exit handlers have run, the process ends at once.
+    exit_handlers = getattr(atexit, "_run_exitfuncs", None)
+    if exit_handlers is None:       # not CPython: the usual exit
+        sys.exit(code)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    exit_handlers()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code if isinstance(code, int) else EXIT_USAGE)
 
 
 if __name__ == "__main__":
