@@ -215,7 +215,8 @@ def test_fit_output_cannot_be_written(capsys, tmp_path, argv, needle):
 
 def test_the_command_exits_with_mains_code_after_its_exit_handlers(tmp_path):
     """`jsmoke` (`cli.run`) skips Python's teardown of JAX's runtime: it still returns
-    main's exit code, with its output flushed and the exit handlers run."""
+    main's exit code, with its output flushed and the exit handlers run, and not under a
+    profiler."""
     import subprocess
     import sys
     code = ("import atexit, sys\n"
@@ -231,3 +232,10 @@ def test_the_command_exits_with_mains_code_after_its_exit_handlers(tmp_path):
     assert r.returncode == 2, r.stderr
     assert r.stdout == "beforehandler ran\n", r.stdout
     assert r.stderr.startswith("jsmoke: error: ") and len(r.stderr.splitlines()) == 1
+    # and a profiler's results, written after the command returns, are not lost
+    prof = tmp_path / "cli.prof"
+    r = subprocess.run([sys.executable, "-m", "cProfile", "-o", str(prof), "-m", "jsmoke",
+                        "no-such-command"], capture_output=True, text=True, timeout=300,
+                       cwd=tmp_path, env=env)
+    assert r.stderr.startswith("jsmoke: error: "), r.stderr
+    assert prof.is_file() and prof.stat().st_size > 0, (r.returncode, r.stderr)

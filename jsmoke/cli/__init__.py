@@ -90,9 +90,12 @@ def run():
     # Python's teardown of JAX's runtime (its modules, buffers and threads) takes ~0.3 s, an
     # eighth of a warm `jsmoke render` on a 2-core CPU, and none of it is the command's:
     # every file is written whole before main returns. So once the output is flushed and
-    # the exit handlers have run, the process ends at once.
+    # the exit handlers have run, the process ends at once; but not under a profiler, a
+    # tracer or coverage (`python -m cProfile -o ...`), which write their results after the
+    # command returns, nor where Python has no such handlers to run (not CPython).
     exit_handlers = getattr(atexit, "_run_exitfuncs", None)
-    if exit_handlers is None:       # not CPython: the usual exit
+    if exit_handlers is None or sys.getprofile() is not None or sys.gettrace() is not None \
+            or "coverage" in sys.modules:
         sys.exit(code)
     sys.stdout.flush()
     sys.stderr.flush()
