@@ -91,11 +91,16 @@ def _environment_folder(root: Path) -> Path | None:
     return versioned_folder(root, hashlib.sha256(repr(_environment()).encode()).hexdigest()[:16])
 
 
-_lapack_lock = threading.Lock()   # _lapack_ready from read_ahead's threads: once
+_lapack_lock = threading.Lock()   # read_ahead's threads and the main one: bound once
+
+
+def _lapack_ready() -> bool:
+    with _lapack_lock:
+        return _bind_lapack()
 
 
 @functools.lru_cache(maxsize=1)
-def _lapack_ready() -> bool:
+def _bind_lapack() -> bool:
     # An XLA:CPU program that solves a linear system calls LAPACK through handlers that JAX
     # binds to SciPy's LAPACK when it first lowers such a program. A program read back
     # unlowered finds them unbound and crashes (a segfault in the fit's solve), so they are
@@ -216,22 +221,22 @@ def calls_lapack(compiled) -> bool:
     return bool(targets & registered) or not registered
 
 
-def _read(path: Path):
+def _read(path: Path, remove: bool = True):
     """The executable stored at path, or None (a missing or unreadable file; the latter is
-    removed). Safe in a worker thread (`read_ahead`)."""
+    removed where `remove`). read_ahead's workers leave the file: a failure there may be the
+    thread's own (memory), and the main thread reads it again."""
     try:
         blob = path.read_bytes()
     except OSError:
         return None
     try:
         payload, in_tree, out_tree, lapack = _Unpickler(io.BytesIO(blob)).load()
-        if lapack:
-            with _lapack_lock:
-                if not _lapack_ready():
-                    raise RuntimeError("LAPACK handlers cannot be bound")
+        if lapack and not _lapack_ready():
+            raise RuntimeError("LAPACK handlers cannot be bound")
         exe = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
     except Exception:   # a half-written or foreign file: compile again
-        path.unlink(missing_ok=True)
+        if remove:
+            path.unlink(missing_ok=True)
         return None
     return exe
 
@@ -240,7 +245,8 @@ def load(path: Path):
     """A stored executable, or None (a missing or unreadable file; the latter is removed):
     the one `read_ahead` is reading back, when it is."""
     ahead = _ahead.pending.pop(path, None)
-    exe = ahead.result() if ahead is not None else None
+    # one still queued behind others is read here at once, not waited for
+    exe = ahead.result() if ahead is not None and not ahead.cancel() else None
     if exe is None:
         exe = _read(path)
     if exe is not None:
@@ -266,11 +272,14 @@ def read_ahead(*what):
     """Within: the stored executables that the last run under the same `what` (any values
     with a stable repr: a command and its scene, say) used are read back in background
     threads from the start, in the order that run used them, while the caller does its other
-    work; the files this run uses are recorded for the next. Reading an executable back is
-    XLA's work (linking its code: ~0.25 ms a kB on a 2-core CPU, most of a warm `jsmoke
-    render`'s prepare), and XLA does it without Python's lock. A file read ahead that this
-    run does not ask for costs its reading only: a wrong guess changes no result. Off (a
-    plain block) where the stored level is off, and inside another read_ahead."""
+    work; the files this run uses are recorded for the next (after an error, before the
+    listed ones it did not reach). Reading an executable back is XLA's work (linking its
+    code: ~0.25 ms a kB on a 2-core CPU, most of a warm `jsmoke render`'s prepare), and XLA
+    does it without Python's lock. A wrong list changes no result (only the exact file a
+    call's key names is used): a file read ahead that this run does not ask for costs its
+    reading, CPU time beside the run's; one asked for but still queued is read by the caller
+    at once. Off (a plain block) where the stored level is off, and inside another
+    read_ahead."""
     base = folder()
     if base is None or _ahead.used is not None:
         yield
@@ -287,16 +296,29 @@ def read_ahead(*what):
     for name in names:
         path = base / name
         if re.fullmatch(r"[0-9a-f]{64}\.bin", name) and path not in _ahead.pending:
-            _ahead.pending[path] = pool.submit(_read, path)
+            _ahead.pending[path] = pool.submit(_read, path, False)
     _ahead.used = []
+    done = False
     try:
         yield
+        done = True
     finally:
         used, _ahead.used = _ahead.used, None
         _ahead.pending.clear()
         pool.shutdown(wait=True, cancel_futures=True)
+        # a run that ended early (an error) lists what it used before those it did not reach
+        if not done:
+            used = used + [n for n in names if n not in used]
         if used and used != names:
             _write_atomic(listing, "\n".join(used).encode())
+
+
+def programs_key(scene) -> str:
+    """A `read_ahead` key of a scene: the scene without its `[params]` (and its starts, `init`),
+    which are its programs' inputs, not part of any program (a render at fitted parameters
+    reads ahead what the one at the scene's did)."""
+    import dataclasses
+    return repr(dataclasses.replace(scene, params=type(scene.params)(), init=()))
 
 
 def _used(path: Path) -> None:

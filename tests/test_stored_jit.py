@@ -244,6 +244,7 @@ def test_read_ahead_reads_back_in_threads_what_the_last_run_used(store, monkeypa
     """A run under `read_ahead` lists the files it used, in order; the next run under the
     same key has each read back by a worker thread from the start, and calls the same
     program; the list is then what that run used. Another key reads nothing ahead."""
+    import concurrent.futures
     import threading
 
     x = np.arange(4, dtype=np.float32)
@@ -256,15 +257,16 @@ def test_read_ahead_reads_back_in_threads_what_the_last_run_used(store, monkeypa
     readers = []
     real = _stored_jit._read
 
-    def spy(path):
+    def spy(path, remove=True):
         readers.append((threading.current_thread().name, path.name))
-        return real(path)
+        return real(path, remove)
 
     monkeypatch.setattr(_stored_jit, "_read", spy)
     with _stored_jit.read_ahead("render", 2):
         assert not _stored_jit._ahead.pending          # another key: nothing listed
     with _stored_jit.read_ahead("render", 1):
         assert set(_stored_jit._ahead.pending) == {store / n for n in names}
+        concurrent.futures.wait(list(_stored_jit._ahead.pending.values()))
         again = _fresh()(x, 1.5, n=3)
     assert _stored_jit.stats["loaded"] == 1 and _stored_jit.stats["compiled"] == 2
     assert (names[0]) in [n for _, n in readers]
@@ -293,11 +295,62 @@ def test_a_wrong_read_ahead_list_costs_nothing_but_its_reading(store):
         got = _fresh()(x, 1.5, n=3)
         with _stored_jit.read_ahead("render"):      # inside another: a plain block
             _fresh()(x, 1.5, n=3)
-    assert not junk.exists()          # read ahead, found unreadable, removed (as load does)
-    assert outside.exists()
+    # read ahead and found unreadable, but left: only a caller's own read removes a file
+    assert junk.exists() and outside.exists()
     assert _stored_jit.stats["loaded"] == 2 and _stored_jit.stats["compiled"] == 1
     np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(want[0]))
     assert listing.read_text().split() == stored
+
+
+def test_a_file_still_queued_is_read_by_its_caller(store, monkeypatch):
+    """With the one worker busy on the first file listed, a call for the second does not
+    wait behind it: its queued read is cancelled and done by the caller; the first is
+    still the worker's, and a run that raises lists what it used first and keeps the rest."""
+    import threading
+
+    x = np.arange(4, dtype=np.float32)
+    with _stored_jit.read_ahead("render"):
+        _fresh()(x, 1.5, n=3)
+        _fresh()(x, 1.5, n=4)
+    (listing,) = (store / _stored_jit.READ_AHEAD_SUBDIR).glob("*.txt")
+    names = listing.read_text().split()
+    go, readers = threading.Event(), []
+    real = _stored_jit._read
+
+    def held(path, remove=True):
+        readers.append((threading.current_thread() is threading.main_thread(), path.name))
+        if threading.current_thread() is not threading.main_thread():
+            assert go.wait(60)
+        return real(path, remove)
+
+    monkeypatch.setattr(_stored_jit, "_read", held)
+    monkeypatch.setattr(_stored_jit, "READ_AHEAD_THREADS", 1)
+    with pytest.raises(RuntimeError, match="stopped"):
+        with _stored_jit.read_ahead("render"):
+            got = _fresh()(x, 1.5, n=4)             # the second file: queued, so read here
+            go.set()
+            raise RuntimeError("stopped")
+    assert (True, names[1]) in readers and (False, names[0]) in readers
+    assert (False, names[1]) not in readers
+    np.testing.assert_array_equal(np.asarray(got[0]), x * 4 + 3.0)
+    assert listing.read_text().split() == [names[1], names[0]]
+
+
+def test_the_read_ahead_key_of_a_scene_leaves_out_its_parameters():
+    """`programs_key`: a scene at other [params] or another fit start runs the same
+    programs, one of another size does not."""
+    from pathlib import Path
+
+    from jsmoke._scene import load_scene, with_params
+    path = Path(__file__).resolve().parent.parent / "data/scenes/default.toml"
+    scene = load_scene(path)
+    fitted = with_params(scene, {"density": 0.05, "softness": 0.4})
+    assert repr(fitted) != repr(scene)
+    assert _stored_jit.programs_key(fitted) == _stored_jit.programs_key(scene)
+    started = load_scene(path, ["init.density=0.09"])
+    assert started.init and _stored_jit.programs_key(started) == _stored_jit.programs_key(scene)
+    wider = load_scene(path, ["render.width=64"])
+    assert _stored_jit.programs_key(wider) != _stored_jit.programs_key(scene)
 
 
 def _run(*args, cache, stored=True, code=None):

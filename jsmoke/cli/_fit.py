@@ -307,7 +307,7 @@ def cmd_fit(args) -> int:
     from .._prepare import prepare
     from .._render import render_params
     from .._scene import load_scene
-    from .._stored_jit import read_ahead
+    from .._stored_jit import programs_key, read_ahead
 
     if args.max_steps is not None and args.max_steps < 1:
         raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
@@ -342,7 +342,7 @@ def cmd_fit(args) -> int:
     # names the user gives are checked before the seconds of preparation
     names = parse_names(args.params, None) if args.params is not None else None
     # the stored executables this fit used last time read back while it prepares
-    with read_ahead("fit", scene, frames, args.solver):
+    with read_ahead("fit", programs_key(scene), frames, args.solver):
         prepared = prepare(scene, frames=frames)
         names = names or default_names(prepared.cfg)
         if args.plate:

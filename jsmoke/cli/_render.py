@@ -107,10 +107,10 @@ def render_frames(scene, params, frames: int, backend: str = "jax", progress=Non
             t3 = time.perf_counter()
         return res.frames, {"prepare": t1 - t0, "compile": (t2 - t1) - (t3 - t2),
                             "per_frame": (t3 - t2) / frames, "timed": frames}
-    from .._stored_jit import read_ahead
+    from .._stored_jit import programs_key, read_ahead
 
     # the stored executables this render used last time read back while it prepares
-    with read_ahead("render", scene, frames):
+    with read_ahead("render", programs_key(scene), frames):
         return _render_jax(scene, params, frames, progress)
 
 
