@@ -221,6 +221,10 @@ def test_the_command_exits_with_mains_code_after_its_exit_handlers(tmp_path):
     import sys
     code = ("import atexit, sys\n"
             "atexit.register(lambda: print('handler ran'))\n"
+            "class Torn:\n"
+            "    def __del__(self):\n"
+            "        print('torn down')\n"            # only by Python's own teardown
+            "kept = Torn()\n"
             "print('before', end='')\n"
             "sys.argv = ['jsmoke', 'no-such-command']\n"
             "from jsmoke.cli import run\n"
@@ -230,7 +234,13 @@ def test_the_command_exits_with_mains_code_after_its_exit_handlers(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=300, cwd=tmp_path, env=env)
     assert r.returncode == 2, r.stderr
-    assert r.stdout == "beforehandler ran\n", r.stdout
+    assert r.stdout == "beforehandler ran\n", r.stdout          # not torn down
+    # the same process with a thread Python would wait for: the usual exit, teardown and all
+    waits = code.replace("run()\n", "import threading, time\n"
+                         "threading.Thread(target=time.sleep, args=(1,)).start()\nrun()\n")
+    r = subprocess.run([sys.executable, "-c", waits], capture_output=True, text=True,
+                       timeout=300, cwd=tmp_path, env=env)
+    assert r.returncode == 2 and r.stdout == "beforehandler ran\ntorn down\n", r.stdout
     assert r.stderr.startswith("jsmoke: error: ") and len(r.stderr.splitlines()) == 1
     # and a profiler's results, written after the command returns, are not lost
     prof = tmp_path / "cli.prof"

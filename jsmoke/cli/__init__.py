@@ -90,20 +90,42 @@ def run():
     # Python's teardown of JAX's runtime (its modules, buffers and threads) takes ~0.3 s, an
     # eighth of a warm `jsmoke render` on a 2-core CPU, and none of it is the command's:
     # every file is written whole before main returns. So once the output is flushed and
-    # the exit handlers have run, the process ends at once; but not under a profiler, a
-    # tracer or coverage (`python -m cProfile -o ...`), which write their results after the
-    # command returns, nor where Python has no such handlers to run (not CPython).
-    exit_handlers = getattr(atexit, "_run_exitfuncs", None)
-    if exit_handlers is None or sys.getprofile() is not None or sys.gettrace() is not None \
-            or "coverage" in sys.modules:
+    # the exit handlers have run, the process ends at once where that is safe.
+    if not _quick_exit_safe():
         sys.exit(code)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    exit_handlers()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    _flush()
+    atexit._run_exitfuncs()
+    _flush()
     os._exit(code if isinstance(code, int) else EXIT_USAGE)
 
+
+def _quick_exit_safe() -> bool:
+    """Whether nothing is left for Python's own exit to do: CPython (whose exit handlers can
+    be run first), no profiler, tracer or coverage (`python -m cProfile -o ...`: they write
+    their results after the command returns; from Python 3.12 they may watch through
+    sys.monitoring), and no thread but this one that Python would wait for."""
+    import threading
+    if not hasattr(atexit, "_run_exitfuncs"):
+        return False
+    if sys.getprofile() is not None or sys.gettrace() is not None:
+        return False
+    if any(m in sys.modules for m in ("cProfile", "profile", "coverage")):
+        return False
+    monitoring = getattr(sys, "monitoring", None)
+    if monitoring is not None and any(monitoring.get_tool(i) for i in range(6)):
+        return False
+    main_thread = threading.main_thread()
+    return not any(t is not main_thread and t.is_alive() and not t.daemon
+                   for t in threading.enumerate())
+
+
+def _flush():
+    # a stream closed or gone (stdout of a closed pipe) is no reason to fail a finished command
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
 
 if __name__ == "__main__":
     run()
