@@ -30,7 +30,9 @@ side the loop forms otherwise), the caller sums by `tile_sums`. `interpret=True`
 kernel in Pallas's interpreter (the tests, on a CPU).
 
 Shapes: the budget's work items [items] and candidates [items, chunk]; chunk and t^2 powers
-of two (Triton's blocks); float32 throughout.
+of two (Triton's blocks); float32 throughout. A GPU's layout cuts the items at 16 particles
+(`Layout.kernel_chunk`; the scan's hold 32): on an H100 the kernel 2.37 -> 1.92 ms at 512^2
+against 32.
 """
 
 from __future__ import annotations

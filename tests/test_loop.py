@@ -283,3 +283,29 @@ def test_run_streams_each_frame_once_dispatching_one_ahead(frames, start, bad, w
     assert got == want
     assert all(a <= 1 for a in ahead)
     assert calls == list(range(start, min(frames, (bad if bad is not None else frames) + 2)))
+
+
+@pytest.mark.parametrize("case, splat, chunk", [
+    ("still light, additive", "kernel", 16),         # the kernel's items: the layout's
+    ("still light, additive, deep opacity maps", "kernel", 32),   # it does not draw them
+    ("still light, additive", "tiles", 32),          # the scan's own items
+])
+def test_the_kernel_and_the_scan_each_get_their_work_items(case, splat, chunk, monkeypatch):
+    """The budget's items hold the layout's kernel_chunk particles where the kernel sums
+    the tiles, and the scan's `_tile_splat.CHUNK` where the scan does (also where the
+    layout asks for the kernel but the scene has what it does not compute)."""
+    from jsmoke import _tile_splat
+    assert _tile_splat.CHUNK == 32
+    seen = []
+    real = _tile_splat.measure
+
+    def spy(*a, **k):
+        seen.append(k["chunk"])
+        return real(*a, **k)
+
+    monkeypatch.setattr(_tile_splat, "measure", spy)
+    path, sets = CASES[case]
+    loop = make_loop(load_scene(path, SMALL + sets), 2,
+                     layout=replace(resolve_layout(), uncached_splat=splat, kernel_chunk=16))
+    assert seen == [chunk]
+    assert loop.tile_kernel == (chunk == 16)
