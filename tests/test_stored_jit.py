@@ -423,7 +423,7 @@ def test_a_render_read_back_binds_no_lapack(tmp_path):
              "--set", "smoke.per_slot=16"]
     code = ("import sys; from jsmoke.cli import main; main(sys.argv[1:]); "
             "from jsmoke import _stored_jit; "
-            "print('lapack', _stored_jit._lapack_ready.cache_info().currsize)")
+            "print('lapack', _stored_jit._bind_lapack.cache_info().currsize)")
     outs = [_run("render", *small, "-v", "-o", str(tmp_path / f"r{i}.png"), cache=cache,
                  code=code) for i in range(2)]
     assert ", 0 compiled" in outs[1], outs[1]

@@ -127,5 +127,6 @@ def _flush():
         except (AttributeError, OSError, ValueError):
             pass
 
+
 if __name__ == "__main__":
     run()
