@@ -51,7 +51,6 @@ import marshal
 import os
 import pickle
 import re
-import tempfile
 import threading
 import weakref
 from pathlib import Path
@@ -327,13 +326,12 @@ def _used(path: Path) -> None:
 
 
 def _write_atomic(path: Path, blob: bytes) -> bool:
-    """Write a file whole (a temporary file renamed into place); False where it cannot."""
+    """Write a file whole (`_io.atomic_write`: a temporary file renamed into place, removed
+    on a failure or Ctrl-C); False where it cannot."""
+    from ._io import atomic_write
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp: Path(tmp).write_bytes(blob))
     except OSError:
         return False
     return True
