@@ -223,12 +223,12 @@ def make_loop(scene: Scene, frames: int | None = None, view: int = 0,
     # the tile sums by one kernel where the layout asks and it applies (`_tile_splat_gpu`,
     # imported here: Pallas's Triton lowering takes 0.17 s to import); its work items hold
     # the layout's kernel_chunk particles, the scan's `_tile_splat.CHUNK`
-    by_kernel = (cfg.blend == "additive" and lay.uncached_splat == "kernel"
-                 and not cfg.has_opacity)
+    tiled = cfg.blend == "additive" and lay.uncached_splat in ("tiles", "kernel")
+    by_kernel = tiled and lay.uncached_splat == "kernel" and not cfg.has_opacity
     if by_kernel:
         from . import _tile_splat_gpu
         by_kernel = _tile_splat_gpu.supports(target, sim.pos.dtype)
-    if cfg.blend == "additive" and lay.uncached_splat in ("tiles", "kernel"):
+    if tiled:
         tiles = _tile_splat.measure(
             [(cam, sim.pos[f], radius[f], fade[f]) for f in range(nframes)],
             r.width, r.height, chunk=lay.kernel_chunk if by_kernel else _tile_splat.CHUNK,
