@@ -67,8 +67,8 @@ class Layout:
       `_tile_splat_gpu`, whose fragments stay in registers; off a GPU it runs in Pallas's
       interpreter, for tests; where it does not apply, a spot cone or opacity maps, "tiles").
     kernel_chunk: particles a work item of the tile-splat kernel holds (a power of two): one
-      program forms its chunk x 64 fragments in registers. (The scan's items hold
-      `_tile_splat.CHUNK`.)
+      program loops over them, one particle's 64 fragments a step, in registers. (The
+      scan's items hold `_tile_splat.CHUNK`.)
     tile_batch: work items of 32 particles x 64 pixels per step of the tile splat's scan.
     tile_one_scatter: the tile splat adds its coverage and lit sums into the tiles by one
       scatter of both (the fragments' values then have one consumer, into which XLA can
@@ -145,15 +145,14 @@ def resolve_layout(platform: str | None = None) -> Layout:
     scatter for both sums (`tile_one_scatter`) 7.9 ms with 8192 and 10.2 ms with 2048. On a
     GPU the tiles are summed by one Pallas kernel (`uncached_splat = "kernel"`,
     `_tile_splat_gpu`): on an H200 the same frame 7.44 -> 5.67 ms, 1024^2 with 259k particles
-    75 -> 39.5 ms (docs/bench/HISTORY.md). The kernel's work items hold 16 particles (the
-    scan's 32): a kernel program of 16 x 64 fragments holds fewer values a thread live (on an
-    H100, one machine, the kernel at 512^2 2.37 -> 1.92 ms, at 1024^2 33.2 -> 26.9 ms; 8 or
-    4 particles, or 8 or 2 warps, slower)."""
+    75 -> 39.5 ms (docs/bench/HISTORY.md). The kernel's work items hold 64 particles (the
+    scan's 32), which a program loops over: on an H100 items of 32 to 128 ran alike (the
+    kernel at 1024^2 18.5-18.6 ms), and fewer items mean fewer atomic adds."""
     platform = jax.default_backend() if platform is None else platform
     if platform == "gpu":
         return Layout(platform, raster_tile=8, raster_chunk=32, raster_pair_slots=False,
                       raster_group=None, lit_sum="kernel", scatter_runs=True,
-                      splat_chunk_pixels=1 << 26, uncached_splat="kernel", kernel_chunk=16)
+                      splat_chunk_pixels=1 << 26, uncached_splat="kernel", kernel_chunk=64)
     return Layout(platform, raster_tile=16, raster_chunk=4, raster_pair_slots=True,
                   raster_group=16,
                   lit_sum="slabs" if platform == "cpu" else "scatter", scatter_runs=False,

@@ -98,11 +98,13 @@ class FrameLoop:
     def describe(self) -> str:
         """The layout's line (`Layout.describe`), saying where this scene's loop does not
         sum the tiles by the kernel that the layout names."""
-        text = self.cfg.layout.describe()
-        if self.cfg.layout.uncached_splat == "kernel" and not self.tile_kernel:
-            text += (" (not in this loop: the kernel takes the additive rung's float32 sums "
-                     "without a spot cone or opacity maps)")
-        return text
+        lay = self.cfg.layout
+        if lay.uncached_splat == "kernel" and not self.tile_kernel:
+            # the loop sums by the scan: say so, with the scan's sizes, not the kernel's
+            return (replace(lay, uncached_splat="tiles").describe() +
+                    " (not the layout's kernel: it takes the additive rung's float32 sums "
+                    "without a spot cone or opacity maps)")
+        return lay.describe()
 
     def check(self, state: LoopState):
         """Raise `LoopBudgetError` when some frame up to `state` outgrew a size measured

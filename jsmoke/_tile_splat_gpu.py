@@ -7,17 +7,30 @@ particles and 8192 items a step, 3.4 of a frame's ~8 ms went to the lit sum's fu
 reduction and scatter, 1.2 ms to writing the fragment arrays, 1.5 ms to gaps between the
 scan's kernels; the loop frame there 7.44 ms with 2048 items a step, 5.67 ms with this
 kernel, which takes 2.56 ms of it, as on an H100: not bound by memory). Here one program
-is one work item: it loads its chunk's particles and its tile's depths, forms the chunk x
-t^2 fragments' coverage (and lit side) in registers, sums them over the chunk and adds the
-t^2 sums into its tile's pixels (atomic adds: a tile's items may run at once). Nothing per
-fragment touches memory but the shadow map's taps. An unused item (the budget's slack)
-returns at once, and the divisors that a particle's or the frame's fragments share go in
-as reciprocals (1 / r, 1 / the fade distance, 1 / the softness, 1 / the light's tangents;
-one division a fragment is left for the light's depth): on an H100 at 512^2 the kernel
-2.58 -> 2.40 ms (one machine). Cutting further made it slower, on another 2.62 -> 3.23
-ms (one denominator for the 4 taps' soft weights, the light coordinates affine in the
-pixel's slopes with 9 coefficients a particle; 2.86 ms with 8 warps): more values live a
-thread, not fewer operations, set the kernel's pace.
+is one work item: it loads its tile's depths and loops over its chunk's particles, one
+particle's t^2 fragments a step (a thread a pixel, one warp for each 32 of the tile's
+pixels), forming their coverage and lit side in registers and summing them there; then it
+adds the t^2 sums into its tile's pixels (atomic adds: a tile's items may run at once).
+Nothing per fragment touches memory but the shadow map's taps. An unused item (the budget's
+slack) returns at once, and the loop stops after an item's live particles.
+
+A fragment's arithmetic sets the kernel's pace, so what fragments share is formed once:
+per pixel, outside the loop, the ray and its light-space slopes (the fragment's world point
+lies on the pixel's ray at the particle's depth, so each light-space coordinate is one
+multiply-add a fragment); per particle, once a step, 1 / r and the blend point's offset;
+the frame's divisors go in as reciprocals, and the shadow map comes scaled by log2(e) / s
+with the bias added, so that a tap's soft weight is one subtraction, one exp2 and one
+division. On an H100 this loop took the kernel 24.9 -> 18.6 ms at 1024^2 with 259k
+particles and 1.79 -> 1.36 ms at 512^2 with 65k, against the earlier form, a [chunk, t^2]
+block of fragments a program (16 particles, 4 warps) with its formulas written per
+fragment; the loop with those per-fragment formulas was 24.0-24.4 ms, so the shared terms,
+not the loop, are the gain. Items of 32 to 128 particles ran alike (18.5-18.6 ms; 64
+kept), one warp for 64 pixels took 20.4 ms; on an H200, 256 particles ran alike too, and
+skipping a particle whose disc misses the tile (the binning cuts its box of pixels, corners
+too, into tiles) gained nothing, 18.68 against 18.63 ms; skipping a particle's lit side
+where its coverage is 0 over the whole tile (a max over the tile a step) cost more than it
+saved (27.0 against 24.2 ms, the earlier formulas;
+`docs/bench/loop/profile_gpu_kernel_loop_h100.log`).
 
 The lit side is the uncached additive rung's, `_falloff.lit_and_falloff` at the point the
 shadow mode looks up (`_shadow.shadow_point`): the soft weight of the 4 bilinear taps of the
@@ -30,9 +43,8 @@ side the loop forms otherwise), the caller sums by `tile_sums`. `interpret=True`
 kernel in Pallas's interpreter (the tests, on a CPU).
 
 Shapes: the budget's work items [items] and candidates [items, chunk]; chunk and t^2 powers
-of two (Triton's blocks); float32 throughout. A GPU's layout cuts the items at 16 particles
-(`Layout.kernel_chunk`; the scan's hold 32): on an H100 the kernel 2.37 -> 1.92 ms at 512^2
-against 32.
+of two (Triton's blocks); float32 throughout. A GPU's layout cuts the items at 64 particles
+(`Layout.kernel_chunk`; the scan's hold 32).
 """
 
 from __future__ import annotations
@@ -50,11 +62,13 @@ from ._falloff import DIST2_FLOOR, LightFactor, lit_and_falloff
 from ._shadow import SOFTNESS_FLOOR, per_fragment
 from ._tile_splat import TileSplatBudget, binned, pad_empty, tile_grid, to_tiles, untile
 
+LOG2E = 1.4426950408889634
+
 #: the scalars' slots in the kernel's one float32 vector
 _CAM, _LIGHT = 0, 16
 _S = dict(tx=12, ty=13, inv_fade=14, beta=15,
-          l_inv_t=28, l_inv_ta=29, l_near=30, l_far=31, bias=32, inv_soft=33, d02=34)
-_NSCAL = 36
+          l_inv_t=28, l_inv_ta=29, l_near=30, l_far=31, l2_inv_soft=32, d02=33)
+_NSCAL = 34
 
 
 def supports(target, dtype) -> bool:
@@ -64,7 +78,7 @@ def supports(target, dtype) -> bool:
     return cone is None and jnp.dtype(dtype) == jnp.float32
 
 
-def _scalars(view: View, light: View | None, fade_distance, beta, bias, softness, target):
+def _scalars(view: View, light: View | None, fade_distance, beta, softness, target):
     f = lambda v: jnp.asarray(v, jnp.float32).reshape(-1)
     # the divisors the fragments share go in as reciprocals: a division is a slow
     # special-function op on a GPU, a product is not
@@ -81,26 +95,18 @@ def _scalars(view: View, light: View | None, fade_distance, beta, bias, softness
             d02 = jnp.sum(d0 * d0)
         lit = [f(light.eye), f(light.right), f(light.up), f(light.forward),
                f(1.0 / light.tan_half_fov), f(1.0 / (light.tan_half_fov * light.aspect)),
-               f(light.near), f(light.far), f(bias),
-               f(1.0 / jnp.maximum(softness, SOFTNESS_FLOOR)), f(d02), f(0.0)]
+               f(light.near), f(light.far), f(LOG2E / jnp.maximum(softness, SOFTNESS_FLOOR)),
+               f(d02)]
     out = jnp.concatenate(cam + lit)
     assert out.shape == (_NSCAL,), out.shape
     return out
 
 
-def _soft(margin, inv_s, one_sided: bool):
-    """`_shadow.soft_step` written out: sigma(margin / s), one-sided 2 sigma(min(m, 0) / s),
-    with inv_s = 1 / s."""
-    if one_sided:
-        return 2.0 / (1.0 + jnp.exp(-jnp.minimum(margin, 0.0) * inv_s))
-    return 1.0 / (1.0 + jnp.exp(-margin * inv_s))
-
-
 def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, depth_ref,
             *refs, width: int, height: int, tile: int, chunk: int, lit: str, falloff: bool,
             one_sided: bool, map_size: int):
-    # refs: [centre x, y, z (blend) | lit per particle (center)], [shadow map], then the
-    # outputs' aliased inputs and the outputs (cov, [lit])
+    # refs: [centre x, y, z (blend) | lit per particle (center)], [scaled shadow map], then
+    # the outputs' aliased inputs and the outputs (cov, [lit])
     n_out = 1 if lit == "none" else 2
     outs = refs[len(refs) - n_out:]
     refs = refs[:len(refs) - 2 * n_out]
@@ -111,86 +117,124 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
     # an unused item (the budget's slack) adds nothing: its program returns at once
     @pl.when(it < ntx * nty)
     def _():
-        _item(i, it, scal_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, depth_ref, refs,
-              outs, width=width, height=height, tile=tile, chunk=chunk, lit=lit,
-              falloff=falloff, one_sided=one_sided, map_size=map_size)
+        sc = lambda k: scal_ref[k]
+        npx = tile * tile
+        lane = lax.broadcasted_iota(jnp.int32, (npx,), 0)
+        col = (it % ntx) * tile + lane % tile
+        row = (it // ntx) * tile + lane // tile
+        sx = ((col.astype(jnp.float32) + 0.5) / width * 2.0 - 1.0) * sc(_S["tx"])
+        sy = (1.0 - (row.astype(jnp.float32) + 0.5) / height * 2.0) * sc(_S["ty"])
+        zscene = depth_ref[pl.ds(it * npx, npx)]
+        sums = _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs,
+                          sx, sy, zscene, lit=lit, falloff=falloff, one_sided=one_sided,
+                          map_size=map_size)
+        on = (col < width) & (row < height)               # the tile's pixels on screen
+        for ref, v in zip(outs, sums):
+            _add(ref, it * npx + lane, jnp.where(on, v, 0.0))
 
 
-def _item(i, it, scal_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, depth_ref, refs, outs,
-          *, width, height, tile, chunk, lit, falloff, one_sided, map_size):
-    """One work item's sums added into its tile (the body of `_kernel`)."""
-    sc = lambda k: scal_ref[k]
-    ntx, _ = tile_grid(width, height, tile)
-    npx = tile * tile
-    cd = cand_ref[pl.ds(i * chunk, chunk)]                # [C] its particles (M: none)
-    lane = lax.broadcasted_iota(jnp.int32, (npx,), 0)
-    col = (it % ntx) * tile + lane % tile
-    row = (it // ntx) * tile + lane // tile
-    on = (col < width) & (row < height)
-    sx = ((col.astype(jnp.float32) + 0.5) / width * 2.0 - 1.0) * sc(_S["tx"])
-    sy = (1.0 - (row.astype(jnp.float32) + 0.5) / height * 2.0) * sc(_S["ty"])
-    zscene = depth_ref[pl.ds(it * npx, npx)]
-
-    zz = z_ref[cd][:, None]                               # [C, 1]
-    ir = 1.0 / r_ref[cd][:, None]                         # [C, 1] one division a particle
-    qx = (zz * sx[None, :] - x_ref[cd][:, None]) * ir     # [C, P]
-    qy = (zz * sy[None, :] - y_ref[cd][:, None]) * ir
-    k1 = jnp.maximum(1.0 - (qx * qx + qy * qy), 0.0)
-    kap = jnp.where(on[None, :], k1 * k1, 0.0)
-    # Lorach's contrast curve of `_splat.soft_particle` (p = 2)
-    u = jnp.clip((zscene[None, :] - zz) * sc(_S["inv_fade"]), 0.0, 1.0)
-    lo, hi = 2.0 * u, 2.0 * (1.0 - u)
-    phi = jnp.where(u <= 0.5, 0.5 * lo * lo, 1.0 - 0.5 * hi * hi)
-    cov = kap * f_ref[cd][:, None] * phi
-    at = it * npx + lane
-    _add(outs[0], at, jnp.sum(cov, axis=0))
-    if lit == "none":
-        return
-    if lit == "center":
-        w = refs[0][cd][:, None]
-        _add(outs[1], at, jnp.sum(cov * w, axis=0))
-        return
-
-    # the fragment's world point on the pixel's ray at the particle's depth
+def _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs, sx, sy,
+               zscene, *, lit, falloff, one_sided, map_size):
+    """Item i's sums over its tile's pixels [P] (coverage, [lit]), a loop over its
+    particles, one particle's P fragments a step; sx, sy, zscene [P] the pixels' slopes and
+    the opaque scene's depth. What a fragment's formulas share with its pixel (its ray and
+    the ray's light-space slopes) is formed once, outside the loop, and what they share with
+    its particle once a step: the fragment's world point, on the pixel's ray at the
+    particle's depth, is affine in that depth, so each light-space coordinate is one
+    multiply-add a fragment; the shadow map comes scaled, (depth + bias) log2(e) / s, so
+    that a tap's soft weight is one subtraction, one exp2 and one division."""
     e = [sc(_CAM + k) for k in range(3)]
     rt = [sc(_CAM + 3 + k) for k in range(3)]
     up = [sc(_CAM + 6 + k) for k in range(3)]
     fw = [sc(_CAM + 9 + k) for k in range(3)]
-    world = [e[k] + zz * (fw[k] + sx[None, :] * rt[k] + sy[None, :] * up[k]) for k in range(3)]
-    if lit == "blend":                                    # w (1 - b) + c b
-        b = sc(_S["beta"])
-        world = [world[k] * (1.0 - b) + refs[k][cd][:, None] * b for k in range(3)]
-    le = [sc(_LIGHT + k) for k in range(3)]
-    d = [world[k] - le[k] for k in range(3)]
-    val = jnp.ones_like(cov)
-    if map_size:
-        smap = refs[-1]
-        dot = lambda o: d[0] * sc(_LIGHT + o) + d[1] * sc(_LIGHT + o + 1) + \
-            d[2] * sc(_LIGHT + o + 2)
-        lx, ly, lz = dot(3), dot(6), dot(9)
-        iz = 1.0 / jnp.where(jnp.abs(lz) > 1e-12, lz, 1e-12)
-        s_ = 0.5 * (lx * iz * sc(_S["l_inv_ta"]) + 1.0)
-        t_ = 0.5 * (ly * iz * sc(_S["l_inv_t"]) + 1.0)
-        inside = (lz > sc(_S["l_near"])) & (lz < sc(_S["l_far"])) & (s_ >= 0) & (s_ <= 1) & \
-            (t_ >= 0) & (t_ <= 1)
-        s_ = jnp.where(inside, s_, 0.5)
-        t_ = jnp.where(inside, t_, 0.5)
-        uu = s_ * map_size - 0.5
-        vv = t_ * map_size - 0.5
-        i0, j0 = jnp.floor(uu), jnp.floor(vv)
-        fu, fv = uu - i0, vv - j0
-        i0, j0 = i0.astype(jnp.int32), j0.astype(jnp.int32)
-        ci = lambda q: jnp.clip(q, 0, map_size - 1)
-        ia, ib, ja, jb = ci(i0), ci(i0 + 1), ci(j0), ci(j0 + 1)
-        bias, inv_s = sc(_S["bias"]), sc(_S["inv_soft"])
-        tap = lambda jj, ii: _soft(smap[jj * map_size + ii] + bias - lz, inv_s, one_sided)
-        lit_v = ((1 - fu) * (1 - fv) * tap(ja, ia) + fu * (1 - fv) * tap(ja, ib)) + \
-            ((1 - fu) * fv * tap(jb, ia) + fu * fv * tap(jb, ib))
-        val = jnp.where(inside, lit_v, 1.0)
-    if falloff:
-        dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-        val = val * (sc(_S["d02"]) / jnp.maximum(dd, DIST2_FLOOR))
-    _add(outs[1], at, jnp.sum(cov * val, axis=0))
+    inv_fade = sc(_S["inv_fade"])
+    zsf = zscene * inv_fade                               # [P] the scene's depth / fade
+    dot3 = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    if lit in ("pixel", "blend"):
+        le = [sc(_LIGHT + k) for k in range(3)]
+        lrt, lup, lfw = ([sc(_LIGHT + o + k) for k in range(3)] for o in (3, 6, 9))
+        dirn = [fw[k] + sx * rt[k] + sy * up[k] for k in range(3)]   # [P] the ray a unit depth
+        d_eye = [e[k] - le[k] for k in range(3)]
+        ms = float(map_size)
+        # texel coordinates u = s n - 1/2 = (l_x / l_z) (n / 2) / tan_a + (n - 1) / 2
+        cu = 0.5 * ms * sc(_S["l_inv_ta"])
+        cv = 0.5 * ms * sc(_S["l_inv_t"])
+        bx, by, bz = dot3(dirn, lrt) * cu, dot3(dirn, lup) * cv, dot3(dirn, lfw)
+        g1, g2 = dot3(d_eye, dirn), dot3(dirn, dirn)      # [P], for the falloff's distance
+        beta = sc(_S["beta"])
+
+    m = f_ref.shape[0] - 1
+    # the item's live candidates come first (the rest are M, the empty one): the loop stops
+    # after them, a padded item's slack costing nothing
+    n = jnp.sum((cand_ref[pl.ds(i * chunk, chunk)] < m).astype(jnp.int32))
+
+    def step(j, acc):
+        c = cand_ref[i * chunk + j]
+        zz = z_ref[c]
+        ir = 1.0 / r_ref[c]                               # one division a particle
+        qx = (zz * ir) * sx - x_ref[c] * ir
+        qy = (zz * ir) * sy - y_ref[c] * ir
+        k1 = jnp.maximum(1.0 - (qx * qx + qy * qy), 0.0)
+        # Lorach's contrast curve of `_splat.soft_particle` (p = 2)
+        u = jnp.clip(zsf - zz * inv_fade, 0.0, 1.0)
+        lo, hi = 2.0 * u, 2.0 * (1.0 - u)
+        phi = jnp.where(u <= 0.5, 0.5 * lo * lo, 1.0 - 0.5 * hi * hi)
+        cov = (k1 * k1) * f_ref[c] * phi
+        if lit == "none":
+            return (acc[0] + cov,)
+        if lit == "center":
+            return acc[0] + cov, acc[1] + cov * refs[0][c]
+        # the fragment's offset from the light, d = d0 + zp dirn: the eye's offset and the
+        # particle's depth, or blended toward its centre p, (1 - b)(e - l) + b (p - l) and
+        # (1 - b) z (`_shadow.shadow_point`'s w (1 - b) + p b)
+        if lit == "blend":
+            d0 = [(1.0 - beta) * d_eye[k] + beta * (refs[k][c] - le[k]) for k in range(3)]
+            zp, gd = (1.0 - beta) * zz, dot3(d0, dirn)
+        else:
+            d0, zp, gd = d_eye, zz, g1
+        val = 1.0
+        if map_size:
+            val = _shadow_taps(refs[-1], dot3(d0, lrt) * cu + zp * bx,
+                               dot3(d0, lup) * cv + zp * by, dot3(d0, lfw) + zp * bz, sc,
+                               map_size, one_sided)
+        if falloff:
+            dist2 = dot3(d0, d0) + zp * (2.0 * gd + zp * g2)
+            val = val * (sc(_S["d02"]) / jnp.maximum(dist2, DIST2_FLOOR))
+        return acc[0] + cov, acc[1] + cov * val
+
+    zero = jnp.zeros_like(sx)
+    return lax.fori_loop(0, n, step, (zero,) * (1 if lit == "none" else 2))
+
+
+def _shadow_taps(smap, lu, lv, lz, sc, map_size: int, one_sided: bool):
+    """`_shadow.shadow_factor` written out for fragments [P]: the soft weights of the 4
+    bilinear taps of the shadow map around light-space point (x, y, z), given as lu = x (n /
+    2) / tan_a, lv = y (n / 2) / tan, lz = z (n the map's side); 1 outside the light's
+    frustum. smap the map scaled as `_item_sums` says, [n * n]."""
+    ms = float(map_size)
+    off = 0.5 * ms - 0.5
+    iz = 1.0 / jnp.where(jnp.abs(lz) > 1e-12, lz, 1e-12)
+    uu, vv = lu * iz + off, lv * iz + off                 # texel coordinates
+    inside = (lz > sc(_S["l_near"])) & (lz < sc(_S["l_far"])) & (uu >= -0.5) & \
+        (uu <= ms - 0.5) & (vv >= -0.5) & (vv <= ms - 0.5)
+    uu, vv = jnp.where(inside, uu, 0.0), jnp.where(inside, vv, 0.0)
+    i0, j0 = jnp.floor(uu), jnp.floor(vv)
+    fu, fv = uu - i0, vv - j0
+    i0, j0 = i0.astype(jnp.int32), j0.astype(jnp.int32)   # in [-1, n - 1] inside
+    ia, ib = jnp.maximum(i0, 0), jnp.minimum(i0 + 1, map_size - 1)
+    ra, rb = jnp.maximum(j0, 0) * map_size, jnp.minimum(j0 + 1, map_size - 1) * map_size
+    # sigma(m / s) = 1 / (1 + 2^(-m log2(e) / s)), m = depth + bias - z; one-sided
+    # 2 sigma(min(m, 0) / s) (`_shadow.soft_step`)
+    lz2 = lz * sc(_S["l2_inv_soft"])
+    if one_sided:
+        tap = lambda at: 2.0 / (1.0 + jnp.exp2(jnp.maximum(lz2 - smap[at], 0.0)))
+    else:
+        tap = lambda at: 1.0 / (1.0 + jnp.exp2(lz2 - smap[at]))
+    ta = tap(ra + ia)
+    ta = ta + fu * (tap(ra + ib) - ta)
+    tb = tap(rb + ia)
+    tb = tb + fu * (tap(rb + ib) - tb)
+    return jnp.where(inside, ta + fv * (tb - ta), 1.0)
 
 
 def _add(ref, at, v):
@@ -236,10 +280,12 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
                     raise ValueError("blend mode needs beta (render.shadow_blend)")
                 extra = [pad_empty(pos[:, k], 0.0) for k in range(3)]
             if shadow_map is not None:
-                extra.append(shadow_map.reshape(-1).astype(jnp.float32))
+                smap = shadow_map.reshape(-1).astype(jnp.float32)
+                # (depth + bias) log2(e) / s: a tap's exponent is one subtraction
+                extra.append((smap + bias) * (LOG2E / jnp.maximum(softness, SOFTNESS_FLOOR)))
     map_size = int(shadow_map.shape[0]) if (lit in ("pixel", "blend")
                                             and shadow_map is not None) else 0
-    scal = _scalars(view, light if with_lit else None, fade_distance, beta, bias, softness,
+    scal = _scalars(view, light if with_lit else None, fade_distance, beta, softness,
                     target if with_lit else None)
     n_out = 2 if with_lit else 1
     size = (nt + 1) * npx
@@ -253,8 +299,9 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
         grid=(budget.items,),
         input_output_aliases={len(ins) + k: k for k in range(n_out)},
         interpret=interpret,
-        compiler_params=None if interpret else plgpu.CompilerParams(num_warps=4,
-                                                                    num_stages=1),
+        # one warp for each 32 of the tile's pixels: a thread holds one pixel's sums
+        compiler_params=None if interpret else plgpu.CompilerParams(
+            num_warps=max(1, npx // 32), num_stages=1),
         name="jsmoke_tile_splat",
     )
     acc = call(*ins, *([zeros] * n_out))

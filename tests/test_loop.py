@@ -69,8 +69,11 @@ def test_loop_frames_are_the_prepared_frames(case):
     assert loop.cfg.layout.uncached_splat == splat
     assert loop.tile_kernel == (splat == "kernel")     # the kernel ran, not the scan
     if splat == "kernel":       # and the layout's line says so, or where it did not
-        assert "loop splat by kernel" in loop.describe() and "not in this" not in loop.describe()
-        assert "not in this loop" in replace(loop, tile_kernel=False).describe()
+        assert "loop splat by kernel" in loop.describe() and "not the layout" not in \
+            loop.describe()
+        text = replace(loop, tile_kernel=False).describe()
+        assert "loop splat by tiles (2048 items a step)" in text and "particles an item" \
+            not in text and "not the layout's kernel" in text
     got = np.stack([np.asarray(im) for im in loop.run(params)])
     want = render_params(prepare(scene, frames=frames, views=(0,)), params.as_dict())
     assert got.shape == want.shape == (frames, 40, 40, 3)

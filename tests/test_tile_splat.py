@@ -120,7 +120,14 @@ def _kernel(fr, cfg, softness, budget, with_lit=True):
                          interpret=jax.default_backend() != "gpu")
 
 
-@pytest.mark.parametrize("case", sorted(CASES) + ["coverage alone"])
+#: the kernel's own cases beside CASES: its falloff's distance along the blended point's ray,
+#: and a falloff with no shadow map (no shadow caster)
+KERNEL_CASES = {"blend, falloff": ['render.shadow_mode="blend"', "render.shadow_blend=0.4",
+                                   'light.falloff="inverse_square"'],
+                "falloff, no shadow map": ['light.falloff="inverse_square"']}
+
+
+@pytest.mark.parametrize("case", sorted(CASES) + sorted(KERNEL_CASES) + ["coverage alone"])
 def test_kernel_sums_are_the_tile_sums(case):
     """The kernel writes out the lit side that `tile_sums` takes as a closure (the shadow
     map's 4 taps, the soft weight centred or one-sided, the blend point, the falloff): the
@@ -128,17 +135,21 @@ def test_kernel_sums_are_the_tile_sums(case):
     from jsmoke._frame import resolve_layout
 
     with_lit = case != "coverage alone"
-    fr, cfg, params = _frame(tuple(CASES.get(case, ())))
+    fr, cfg, params = _frame(tuple({**CASES, **KERNEL_CASES}.get(case, ())))
+    if case == "falloff, no shadow map":
+        fr = fr._replace(shadow_map=None)
     budget = _budget(fr, cfg, batch=64)
-    # the kernel's items as a GPU's layout cuts them (16 particles; the scan's hold 32)
+    # the kernel's items as a GPU's layout cuts them (64 particles; the scan's hold 32)
     chunk = resolve_layout("gpu").kernel_chunk
     assert chunk != budget.chunk
     kbudget = _budget(fr, cfg, chunk=chunk, batch=64)
     sm = fr.smoke
-    items = np.asarray(TS.binned(fr.view, cfg.width, cfg.height, kbudget, sm.pos, sm.radius,
-                                 sm.fade).item_tile)
+    kb = TS.binned(fr.view, cfg.width, cfg.height, kbudget, sm.pos, sm.radius, sm.fade)
+    items, live = np.asarray(kb.item_tile), np.asarray(kb.cand) < sm.pos.shape[0]
     nt = (-(-cfg.width // 8)) * (-(-cfg.height // 8))
-    assert np.bincount(items[items < nt]).max() >= 3
+    # a tile of two items (whose adds meet), and items whose loop stops short of the chunk
+    assert np.bincount(items[items < nt]).max() >= 2
+    assert (live[items < nt].sum(axis=1) < chunk).any()
     want = jax.jit(lambda f, s: _sums(f, cfg, s, budget))(fr, params.softness)
     got = jax.jit(lambda f, s: _kernel(f, cfg, s, kbudget, with_lit))(fr, params.softness)
     want = want if with_lit else want[:1]
