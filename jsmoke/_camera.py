@@ -115,10 +115,10 @@ def texel_rays(view: View, size: int):
 def to_view_space(view: View, points):
     """World points (..., 3) -> (x, y, z): z the view depth, x and y in units of z."""
     d = points - lead(view.eye, np.ndim(points))
-    return _dot3(d, view.right), _dot3(d, view.up), _dot3(d, view.forward)
+    return dot3(d, view.right), dot3(d, view.up), dot3(d, view.forward)
 
 
-def _dot3(d, v):
+def dot3(d, v):
     """d (..., 3) . v (3,). On a GPU as products and sums: there `d @ v` over many points
     compiles to a matrix product of inner size 3 (a Triton gemm) that fuses with nothing,
     so that its (N, 3) operand is written to memory and read back; the frame loop's
@@ -129,7 +129,7 @@ def _dot3(d, v):
 
 
 def _dot3_written(d, v):
-    """`_dot3` as products and sums (the GPU's form)."""
+    """`dot3` as products and sums (the GPU's form)."""
     return d[..., 0] * v[0] + d[..., 1] * v[1] + d[..., 2] * v[2]
 
 

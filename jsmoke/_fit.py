@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from jax import lax
 
 from . import _cache, _sharding
 from ._executables import compiled
@@ -277,13 +278,17 @@ def _jacobian(u, scale, targets, frames, *, cfg, fit_index, clip):
 
     jac, r = jax.jacfwd(f, has_aux=True)(u)
     uu, s, vt = jnp.linalg.svd(jac, full_matrices=False)
+    # the products in full float32 on every device (JAX's default lets a GPU round a float32
+    # matrix product's inputs to TF32, 10 bits, which the standard errors would carry)
+    dot = lambda a, b: jnp.matmul(a, b, precision=lax.Precision.HIGHEST)
+    ur = dot(uu.T, r)
     # share of the loss a Gauss-Newton step from u would remove: ~0 at a minimum
-    decrease = jnp.sum(jnp.square(uu.T @ r)) / jnp.maximum(jnp.sum(jnp.square(r)), 1e-30)
+    decrease = jnp.sum(jnp.square(ur)) / jnp.maximum(jnp.sum(jnp.square(r)), 1e-30)
     keep = s >= SINGULAR_RTOL * jnp.max(s)
-    step = -vt.T @ jnp.where(keep, (uu.T @ r) / jnp.where(keep, s, 1.0), 0.0)
+    step = -dot(vt.T, jnp.where(keep, ur / jnp.where(keep, s, 1.0), 0.0))
     # the sandwich's meat J^T diag(r^2) J [n, n]: how the residuals actually spread
     jr = jac * r[:, None]
-    return jnp.sqrt(jnp.sum(jnp.square(jac), 0)), s, vt, decrease, step, jr.T @ jr
+    return jnp.sqrt(jnp.sum(jnp.square(jac), 0)), s, vt, decrease, step, dot(jr.T, jr)
 
 
 # --- the entry point -----------------------------------------------------------------------

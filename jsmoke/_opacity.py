@@ -35,7 +35,7 @@ import numpy as np
 
 from . import _fragcache, _oit_weight, _over
 from ._buckets import assign_buckets, bucketed
-from ._camera import lead
+from ._camera import dot3, lead
 from ._falloff import falloff, lit_and_falloff, target_of
 from ._setup import deep_opacity_depths, opacity_depths
 from ._shadow import (
@@ -134,7 +134,9 @@ def depths_in_step(light, size: int, count: int, deep: bool, buckets: tuple, pos
         covered = back > 0
         thick = jnp.max(jnp.where(covered, back - front, 0.0))
         return front, jnp.where(jnp.any(covered), thick / count, 1.0)
-    z = (pos - light.eye[None]) @ light.forward
+    # products and sums on a GPU, not a matrix product (which XLA may round to TF32 there,
+    # and which fuses with nothing: `_camera.dot3`)
+    z = dot3(pos - light.eye[None], light.forward)
     live = (fade > 0) & (z > light.near) & (z < light.far)
     d0 = jnp.min(jnp.where(live, z - radius, jnp.inf))
     dk = jnp.max(jnp.where(live, z + radius, -jnp.inf))
