@@ -6,7 +6,8 @@ tile, or an 8 x 4 or 8 x 2 part of it (what a skip at that grain could leave out
 
     python benchmarks/tile_fill.py [--size 512:64]
 
-Runs on a CPU (NumPy over the binned pairs; prepare's simulation of frame 0).
+NumPy over the binned pairs of prepare's frame 0, on whatever device JAX has (a CPU does
+it in under a minute).
 """
 
 from __future__ import annotations

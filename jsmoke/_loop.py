@@ -99,12 +99,17 @@ class FrameLoop:
         """The layout's line (`Layout.describe`), saying where this scene's loop does not
         sum the tiles by the kernel that the layout names."""
         lay = self.cfg.layout
-        if lay.uncached_splat == "kernel" and not self.tile_kernel:
+        if lay.uncached_splat != "kernel" or self.tile_kernel:
+            return lay.describe()
+        if self.cfg.blend == "additive":
             # the loop sums by the scan: say so, with the scan's sizes, not the kernel's
             return (replace(lay, uncached_splat="tiles").describe() +
                     " (not the layout's kernel: it takes the additive rung's float32 sums "
                     "without a spot cone or opacity maps)")
-        return lay.describe()
+        # over and wboit draw their fragments their own way: no tile splat at all
+        head = lay.describe().split("; loop splat by", 1)[0]
+        return head + f"; loop splat by the {self.cfg.blend} blend's own sums (the tile " \
+            "splat is the additive rung's)"
 
     def check(self, state: LoopState):
         """Raise `LoopBudgetError` when some frame up to `state` outgrew a size measured

@@ -6,7 +6,7 @@ and scatters the [batch, 64] partial sums into the tiles (on an H200 at 512^2 wi
 particles and 8192 items a step, 3.4 of a frame's ~8 ms went to the lit sum's fused
 reduction and scatter, 1.2 ms to writing the fragment arrays, 1.5 ms to gaps between the
 scan's kernels; the loop frame there 7.44 ms with 2048 items a step, 5.67 ms with this
-kernel, which takes 2.56 ms of it, as on an H100: not bound by memory). Here one program
+kernel's first form, which took 2.56 ms of it, as on an H100: not bound by memory). Here one program
 is one work item: it loads its tile's depths and loops over its chunk's particles, one
 particle's t^2 fragments a step (a thread a pixel, one warp for each 32 of the tile's
 pixels), forming their coverage and lit side in registers and summing them there; then it
@@ -20,7 +20,7 @@ lies on the pixel's ray at the particle's depth, so each light-space coordinate 
 multiply-add a fragment); per particle, once a step, 1 / r and the blend point's offset;
 the frame's divisors go in as reciprocals, and the shadow map comes scaled by log2(e) / s
 with the bias added, so that a tap's soft weight is one subtraction, one exp2 and one
-division. On an H100 this loop took the kernel 24.9 -> 18.6 ms at 1024^2 with 259k
+division. On an H100 this loop took the kernel 24.8 -> 18.6 ms at 1024^2 with 259k
 particles and 1.79 -> 1.36 ms at 512^2 with 65k, against the earlier form, a [chunk, t^2]
 block of fragments a program (16 particles, 4 warps) with its formulas written per
 fragment; the loop with those per-fragment formulas was 24.0-24.4 ms, so the shared terms,
@@ -160,7 +160,6 @@ def _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs, 
         cu = 0.5 * ms * sc(_S["l_inv_ta"])
         cv = 0.5 * ms * sc(_S["l_inv_t"])
         bx, by, bz = dot3(dirn, lrt) * cu, dot3(dirn, lup) * cv, dot3(dirn, lfw)
-        g1, g2 = dot3(d_eye, dirn), dot3(dirn, dirn)      # [P], for the falloff's distance
         beta = sc(_S["beta"])
 
     m = f_ref.shape[0] - 1
@@ -189,17 +188,19 @@ def _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs, 
         # (1 - b) z (`_shadow.shadow_point`'s w (1 - b) + p b)
         if lit == "blend":
             d0 = [(1.0 - beta) * d_eye[k] + beta * (refs[k][c] - le[k]) for k in range(3)]
-            zp, gd = (1.0 - beta) * zz, dot3(d0, dirn)
+            zp = (1.0 - beta) * zz
         else:
-            d0, zp, gd = d_eye, zz, g1
+            d0, zp = d_eye, zz
         val = 1.0
         if map_size:
             val = _shadow_taps(refs[-1], dot3(d0, lrt) * cu + zp * bx,
                                dot3(d0, lup) * cv + zp * by, dot3(d0, lfw) + zp * bz, sc,
                                map_size, one_sided)
         if falloff:
-            dist2 = dot3(d0, d0) + zp * (2.0 * gd + zp * g2)
-            val = val * (sc(_S["d02"]) / jnp.maximum(dist2, DIST2_FLOOR))
+            # |d|^2 of d itself: expanded in zp it would be a difference of large terms
+            # where the light is near the smoke and the eye far from both
+            d = [d0[k] + zp * dirn[k] for k in range(3)]
+            val = val * (sc(_S["d02"]) / jnp.maximum(dot3(d, d), DIST2_FLOOR))
         return acc[0] + cov, acc[1] + cov * val
 
     zero = jnp.zeros_like(sx)

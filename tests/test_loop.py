@@ -74,6 +74,12 @@ def test_loop_frames_are_the_prepared_frames(case):
         text = replace(loop, tile_kernel=False).describe()
         assert "loop splat by tiles (2048 items a step)" in text and "particles an item" \
             not in text and "not the layout's kernel" in text
+    if loop.cfg.blend != "additive":    # over and wboit: no tile splat, kernel or scan
+        on_gpu = replace(loop, tile_kernel=False, cfg=replace(
+            loop.cfg, layout=replace(loop.cfg.layout, uncached_splat="kernel")))
+        text = on_gpu.describe()
+        assert f"loop splat by the {loop.cfg.blend} blend's own sums" in text
+        assert "particles an item" not in text and "items a step" not in text
     got = np.stack([np.asarray(im) for im in loop.run(params)])
     want = render_params(prepare(scene, frames=frames, views=(0,)), params.as_dict())
     assert got.shape == want.shape == (frames, 40, 40, 3)

@@ -160,6 +160,57 @@ def test_kernel_sums_are_the_tile_sums(case):
         np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5 * w.max())
 
 
+#: (shadow mode, one-sided, falloff, shadow map) for the kernel's synthetic scene below
+EDGE_CASES = [("pixel", True, True, True), ("blend", False, True, True),
+              ("blend", True, False, False), ("pixel", False, False, False)]
+
+
+@pytest.mark.parametrize("mode, one_sided, falloff, with_map", EDGE_CASES,
+                         ids=["-".join(map(str, c)) for c in EDGE_CASES])
+def test_kernel_lit_side_at_the_lights_edges(mode, one_sided, falloff, with_map):
+    """The kernel's lit side where the bundled scene's frames do not go: a light inside the
+    smoke, with a narrow frustum that many fragments fall outside of (lit 1) and a small
+    shadow map whose taps clamp at its edges, seen from a camera far away (the falloff's
+    distance then small beside the eye's), the sums equal to `tile_sums`'."""
+    from jsmoke import _tile_splat_gpu as K
+    from jsmoke._camera import make_view
+    from jsmoke._falloff import LightFactor
+    from jsmoke._shadow import texel_coords
+    rng = np.random.default_rng(3)
+    w, h, n = 44, 36, 16
+    view = make_view((0.0, 0.5, 20.0), (0.0, 0.3, 0.0), (0.0, 1.0, 0.0), 6.0, w / h, 0.1, 100.0)
+    light = make_view((0.3, 0.9, 0.2), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 40.0, 1.0, 0.1, 1.6)
+    m = 300
+    pos = jnp.asarray(rng.normal(size=(m, 3)) * 0.6, jnp.float32)
+    radius = jnp.asarray(rng.uniform(0.1, 0.4, size=m), jnp.float32)
+    fade = jnp.asarray(rng.uniform(0.2, 1.0, size=m), jnp.float32)
+    depth = jnp.full((h, w), 100.0, jnp.float32)
+    smap = jnp.asarray(rng.uniform(0.2, 1.5, size=(n, n)), jnp.float32) if with_map else None
+    target = LightFactor(jnp.zeros(3, jnp.float32)) if falloff else None
+    # the particles reach both sides of the frustum's walls, its far plane and the map's
+    # outer texels
+    tc = texel_coords(light, n, pos)
+    inside, i0, j0, z = (np.asarray(a) for a in (tc.inside, tc.i0, tc.j0, tc.z))
+    assert 0.1 < inside.mean() < 0.9 and (z > 1.6).sum() >= 3
+    assert (inside & ((i0 < 0) | (i0 >= n - 1) | (j0 < 0) | (j0 >= n - 1))).sum() >= 3
+    lit_at = lit_and_falloff(light, smap, 0.02, 0.05, one_sided, target)
+    args = (view, w, h)
+    rest = (pos, radius, fade, depth, 0.3)
+    want = TS.tile_sums(*args, TS.measure([(view, pos, radius, fade)], w, h, batch=64), *rest,
+                        at_points=lit_at, mode=mode, beta=0.4)
+    got = K.kernel_sums(*args, TS.measure([(view, pos, radius, fade)], w, h, chunk=64, batch=64),
+                        *rest, light=light, shadow_map=smap, bias=0.02, softness=0.05,
+                        one_sided=one_sided, target=target, mode=mode, beta=0.4, with_lit=True,
+                        interpret=jax.default_backend() != "gpu")
+    cov, lit = (np.asarray(a) for a in want)
+    assert cov.max() > 1.0
+    # a shadow or a falloff in the lit sum; neither: the lit side is 1 (the kernel's too)
+    assert (np.abs(lit - cov).max() > 0.1 * cov.max()) == (with_map or falloff)
+    for wv, g in zip(want, got):
+        wv, g = np.asarray(wv), np.asarray(g)
+        np.testing.assert_allclose(g, wv, rtol=1e-5, atol=1e-5 * np.abs(wv).max())
+
+
 def test_kernel_sums_the_last_tile_beside_unused_items():
     """Particles put on the frame's last tile (its bottom-right corner, a tile only partly
     on screen), in a budget with unused work items (whose programs return at once, the
