@@ -108,7 +108,9 @@ class Layout:
         out alike)."""
         return tile_budget(*counts, pairs=self.raster_pair_slots, group=self.raster_group)
 
-    def describe(self) -> str:
+    def describe(self, loop_splat: str | None = None) -> str:
+        """One line of the layout's choices; loop_splat, what the frame loop sums its smoke
+        by where that is not the layout's `uncached_splat` (a loop that has no tile splat)."""
         return (f"layout on {self.platform}: raster tile {self.raster_tile}, "
                 f"{self.raster_chunk} candidates a scan step, "
                 f"{'pair' if self.raster_pair_slots else 'tile x capacity'} binning slots"
@@ -118,12 +120,13 @@ class Layout:
                 + (" (run sums before scatters)" if self.scatter_runs else "")
                 + f"; splat chunks of {self.splat_chunk_pixels:,} patch pixels"
                 + f"; uncached over by {self.over_order}"
-                + f"; loop splat by {self.uncached_splat}"
-                + (f" ({self.tile_batch} items a step"
-                   + (", one scatter" if self.tile_one_scatter else "") + ")"
-                   if self.uncached_splat == "tiles" else
-                   f" ({self.kernel_chunk} particles an item)"
-                   if self.uncached_splat == "kernel" else ""))
+                + (f"; loop splat by {loop_splat}" if loop_splat is not None else
+                   f"; loop splat by {self.uncached_splat}"
+                   + (f" ({self.tile_batch} items a step"
+                      + (", one scatter" if self.tile_one_scatter else "") + ")"
+                      if self.uncached_splat == "tiles" else
+                      f" ({self.kernel_chunk} particles an item)"
+                      if self.uncached_splat == "kernel" else "")))
 
 
 def resolve_layout(platform: str | None = None) -> Layout:

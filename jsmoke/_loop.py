@@ -107,9 +107,8 @@ class FrameLoop:
                     " (not the layout's kernel: it takes the additive rung's float32 sums "
                     "without a spot cone or opacity maps)")
         # over and wboit draw their fragments their own way: no tile splat at all
-        head = lay.describe().split("; loop splat by", 1)[0]
-        return head + f"; loop splat by the {self.cfg.blend} blend's own sums (the tile " \
-            "splat is the additive rung's)"
+        return lay.describe(f"the {self.cfg.blend} blend's own sums (the tile splat is the "
+                            "additive rung's)")
 
     def check(self, state: LoopState):
         """Raise `LoopBudgetError` when some frame up to `state` outgrew a size measured
