@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import hashlib
 import importlib.metadata
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -138,15 +136,9 @@ def write(name: str | None, **arrays) -> None:
     where = folder()
     if name is None or where is None:
         return
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=where)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **{k: np.asarray(arrays[k], dtype)
-                                for k, (dtype, _) in ARRAYS.items()})
-            os.replace(tmp, where / f"{name}.npz")   # readers see the old file or the new
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+    from ._io import atomic_write  # here: a run that reads its meshes back writes none
+    arrays = {k: np.asarray(arrays[k], dtype) for k, (dtype, _) in ARRAYS.items()}
+    try:    # written whole and renamed: readers see the old file or the new
+        atomic_write(where / f"{name}.npz", lambda tmp: np.savez(tmp, **arrays))
     except OSError:
         return
