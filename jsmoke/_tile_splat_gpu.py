@@ -78,7 +78,7 @@ def supports(target, dtype) -> bool:
     return cone is None and jnp.dtype(dtype) == jnp.float32
 
 
-def _scalars(view: View, light: View | None, fade_distance, beta, softness, target):
+def _scalars(view: View, light: View | None, fade_distance, beta, log2e_over_s, target):
     f = lambda v: jnp.asarray(v, jnp.float32).reshape(-1)
     # the divisors the fragments share go in as reciprocals: a division is a slow
     # special-function op on a GPU, a product is not
@@ -95,7 +95,7 @@ def _scalars(view: View, light: View | None, fade_distance, beta, softness, targ
             d02 = jnp.sum(d0 * d0)
         lit = [f(light.eye), f(light.right), f(light.up), f(light.forward),
                f(1.0 / light.tan_half_fov), f(1.0 / (light.tan_half_fov * light.aspect)),
-               f(light.near), f(light.far), f(LOG2E / jnp.maximum(softness, SOFTNESS_FLOOR)),
+               f(light.near), f(light.far), f(log2e_over_s),
                f(d02)]
     out = jnp.concatenate(cam + lit)
     assert out.shape == (_NSCAL,), out.shape
@@ -143,14 +143,11 @@ def _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs, 
     particle's depth, is affine in that depth, so each light-space coordinate is one
     multiply-add a fragment; the shadow map comes scaled, (depth + bias) log2(e) / s, so
     that a tap's soft weight is one subtraction, one exp2 and one division."""
-    e = [sc(_CAM + k) for k in range(3)]
-    rt = [sc(_CAM + 3 + k) for k in range(3)]
-    up = [sc(_CAM + 6 + k) for k in range(3)]
-    fw = [sc(_CAM + 9 + k) for k in range(3)]
     inv_fade = sc(_S["inv_fade"])
     zsf = zscene * inv_fade                               # [P] the scene's depth / fade
     dot3 = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
     if lit in ("pixel", "blend"):
+        e, rt, up, fw = ([sc(_CAM + o + k) for k in range(3)] for o in (0, 3, 6, 9))
         le = [sc(_LIGHT + k) for k in range(3)]
         lrt, lup, lfw = ([sc(_LIGHT + o + k) for k in range(3)] for o in (3, 6, 9))
         dirn = [fw[k] + sx * rt[k] + sy * up[k] for k in range(3)]   # [P] the ray a unit depth
@@ -269,6 +266,8 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
     dp = pad_empty(to_tiles(depth, tile), 0.0).reshape(-1)
     lit = "none"
     extra = []
+    # log2(e) / s: the soft weight's exponent in base 2 (the map's scale and the kernel's)
+    log2e_over_s = LOG2E / jnp.maximum(softness, SOFTNESS_FLOOR)
     if with_lit:
         if not per_fragment(mode):
             lit = "center"
@@ -283,10 +282,10 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
             if shadow_map is not None:
                 smap = shadow_map.reshape(-1).astype(jnp.float32)
                 # (depth + bias) log2(e) / s: a tap's exponent is one subtraction
-                extra.append((smap + bias) * (LOG2E / jnp.maximum(softness, SOFTNESS_FLOOR)))
+                extra.append((smap + bias) * log2e_over_s)
     map_size = int(shadow_map.shape[0]) if (lit in ("pixel", "blend")
                                             and shadow_map is not None) else 0
-    scal = _scalars(view, light if with_lit else None, fade_distance, beta, softness,
+    scal = _scalars(view, light if with_lit else None, fade_distance, beta, log2e_over_s,
                     target if with_lit else None)
     n_out = 2 if with_lit else 1
     size = (nt + 1) * npx
