@@ -14,22 +14,27 @@ adds the t^2 sums into its tile's pixels (atomic adds: a tile's items may run at
 Nothing per fragment touches memory but the shadow map's taps. An unused item (the budget's
 slack) returns at once, and the loop stops after an item's live particles.
 
-A fragment's arithmetic sets the kernel's pace, so what fragments share is formed once:
-per pixel, outside the loop, the ray and its light-space slopes (the fragment's world point
-lies on the pixel's ray at the particle's depth, so each light-space coordinate is one
-multiply-add a fragment); per particle, once a step, 1 / r and the blend point's offset;
-the frame's divisors go in as reciprocals, and the shadow map comes scaled by log2(e) / s
-with the bias added, so that a tap's soft weight is one subtraction, one exp2 and one
-division. On an H100 this loop took the kernel 24.8 -> 18.6 ms at 1024^2 with 259k
-particles and 1.79 -> 1.36 ms at 512^2 with 65k, against the earlier form, a [chunk, t^2]
-block of fragments a program (16 particles, 4 warps) with its formulas written per
-fragment; the loop with those per-fragment formulas was 24.0-24.4 ms, so the shared terms,
-not the loop, are the gain. Items of 32 to 128 particles ran alike (18.5-18.6 ms; 64
-kept), one warp for 64 pixels took 20.4 ms; on an H200, 256 particles ran alike too, and
-skipping a particle whose disc misses the tile (the binning cuts its box of pixels, corners
-too, into tiles) gained nothing, 18.68 against 18.63 ms; skipping a particle's lit side
-where its coverage is 0 over the whole tile (a max over the tile a step) cost more than it
-saved (27.0 against 24.2 ms, the earlier formulas;
+A fragment's arithmetic sets the kernel's pace (its time has followed the loop step's
+instruction count), so what fragments share is formed once: per pixel, outside the loop, the
+ray and its light-space slopes (the fragment's world point lies on the pixel's ray at the
+particle's depth, so each light-space coordinate is one multiply-add a fragment); per
+particle, the centre divided by the radius (by XLA, before the kernel) and the blend point's
+offset; the frame's divisors go in as reciprocals, and the shadow map comes scaled by
+log2(e) / s, negated, with the bias added, so that a tap's soft weight is one multiply-add,
+one exp2 and one reciprocal. A reciprocal and a floor-to-int are single PTX instructions
+(`_rcp`, `_floor_int`: Triton's division adds 7 of range checks and scalings). These and the
+rest above took the pixel mode's loop step from 155 to 113 SASS instructions and the kernel
+at 1024^2 with 259k particles from 18.7 to 14.2 ms on an H100 (the binning's corner-tile
+cut, `_tile_splat._disc_meets_tile`, then 11.2 ms). Before that, this loop had taken the
+kernel 24.8 -> 18.6 ms at 1024^2 and 1.79 -> 1.36 ms at 512^2 with 65k, against the earlier
+form, a [chunk, t^2] block of fragments a program (16 particles, 4 warps) with its formulas
+written per fragment; the loop with those per-fragment formulas was 24.0-24.4 ms, so the
+shared terms, not the loop, were the gain. Items of 32 to 128 particles ran alike (18.5-18.6
+ms; 64 kept), one warp for 64 pixels took 20.4 ms; on an H200, 256 particles ran alike too,
+and skipping a particle whose disc misses the tile inside the loop (a branch around the
+step) gained nothing, 18.68 against 18.63 ms, where leaving those pairs out of the binning
+gains 21%; skipping a particle's lit side where its coverage is 0 over the whole tile (a max
+over the tile a step) cost more than it saved (27.0 against 24.2 ms, the earlier formulas;
 `docs/bench/loop/profile_gpu_kernel_loop_h100.log`).
 
 The lit side is the uncached additive rung's, `_falloff.lit_and_falloff` at the point the
@@ -102,9 +107,9 @@ def _scalars(view: View, light: View | None, fade_distance, beta, log2e_over_s, 
     return out
 
 
-def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, depth_ref,
+def _kernel(scal_ref, item_ref, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, depth_ref,
             *refs, width: int, height: int, tile: int, chunk: int, lit: str, falloff: bool,
-            one_sided: bool, map_size: int):
+            one_sided: bool, map_size: int, approx: bool):
     # refs: [centre x, y, z (blend) | lit per particle (center)], [scaled shadow map], then
     # the outputs' aliased inputs and the outputs (cov, [lit])
     n_out = 1 if lit == "none" else 2
@@ -125,24 +130,27 @@ def _kernel(scal_ref, item_ref, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, dep
         sx = ((col.astype(jnp.float32) + 0.5) / width * 2.0 - 1.0) * sc(_S["tx"])
         sy = (1.0 - (row.astype(jnp.float32) + 0.5) / height * 2.0) * sc(_S["ty"])
         zscene = depth_ref[pl.ds(it * npx, npx)]
-        sums = _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs,
+        sums = _item_sums(i, chunk, sc, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, refs,
                           sx, sy, zscene, lit=lit, falloff=falloff, one_sided=one_sided,
-                          map_size=map_size)
+                          map_size=map_size, approx=approx)
         on = (col < width) & (row < height)               # the tile's pixels on screen
         for ref, v in zip(outs, sums):
             _add(ref, it * npx + lane, jnp.where(on, v, 0.0))
 
 
-def _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs, sx, sy,
-               zscene, *, lit, falloff, one_sided, map_size):
-    """Item i's sums over its tile's pixels [P] (coverage, [lit]), a loop over its
-    particles, one particle's P fragments a step; sx, sy, zscene [P] the pixels' slopes and
-    the opaque scene's depth. What a fragment's formulas share with its pixel (its ray and
-    the ray's light-space slopes) is formed once, outside the loop, and what they share with
-    its particle once a step: the fragment's world point, on the pixel's ray at the
+def _item_sums(i, chunk, sc, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, refs, sx, sy,
+               zscene, *, lit, falloff, one_sided, map_size, approx):
+    """Item i's sums over its tile's pixels [P] (coverage, [lit]), a loop over its particles,
+    one particle's P fragments a step; sx, sy, zscene [P] the pixels' slopes and the opaque
+    scene's depth; a particle's x, y and z come divided by its radius (xr, yr, zr: q = zr s
+    - (xr, yr)), its depth z too. What a fragment's formulas share with its pixel (its ray
+    and the ray's light-space slopes) is formed once, outside the loop, and what they share
+    with its particle once a step: the fragment's world point, on the pixel's ray at the
     particle's depth, is affine in that depth, so each light-space coordinate is one
-    multiply-add a fragment; the shadow map comes scaled, (depth + bias) log2(e) / s, so
-    that a tap's soft weight is one subtraction, one exp2 and one division."""
+    multiply-add a fragment; the shadow map comes scaled and negated, -(depth + bias)
+    log2(e) / s, so that a tap's soft weight is one multiply-add, one exp2 and one
+    reciprocal.
+"""
     inv_fade = sc(_S["inv_fade"])
     zsf = zscene * inv_fade                               # [P] the scene's depth / fade
     dot3 = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -166,15 +174,15 @@ def _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs, 
 
     def step(j, acc):
         c = cand_ref[i * chunk + j]
-        zz = z_ref[c]
-        ir = 1.0 / r_ref[c]                               # one division a particle
-        qx = (zz * ir) * sx - x_ref[c] * ir
-        qy = (zz * ir) * sy - y_ref[c] * ir
+        zz, zr = z_ref[c], zr_ref[c]
+        qx = zr * sx - xr_ref[c]
+        qy = zr * sy - yr_ref[c]
         k1 = jnp.maximum(1.0 - (qx * qx + qy * qy), 0.0)
-        # Lorach's contrast curve of `_splat.soft_particle` (p = 2)
+        # Lorach's contrast curve of `_splat.soft_particle` (p = 2): 2 u^2 up to u = 1/2,
+        # then 1 - 2 (1 - u)^2, written 4 u - 1 - 2 u^2 so that both share u^2
         u = jnp.clip(zsf - zz * inv_fade, 0.0, 1.0)
-        lo, hi = 2.0 * u, 2.0 * (1.0 - u)
-        phi = jnp.where(u <= 0.5, 0.5 * lo * lo, 1.0 - 0.5 * hi * hi)
+        a = 2.0 * (u * u)
+        phi = jnp.where(u <= 0.5, a, 4.0 * u - 1.0 - a)
         cov = (k1 * k1) * f_ref[c] * phi
         if lit == "none":
             return (acc[0] + cov,)
@@ -192,7 +200,7 @@ def _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs, 
         if map_size:
             val = _shadow_taps(refs[-1], dot3(d0, lrt) * cu + zp * bx,
                                dot3(d0, lup) * cv + zp * by, dot3(d0, lfw) + zp * bz, sc,
-                               map_size, one_sided)
+                               map_size, one_sided, approx)
         if falloff:
             # |d|^2 of d itself: expanded in zp it would be a difference of large terms
             # where the light is near the smoke and the eye far from both
@@ -204,35 +212,64 @@ def _item_sums(i, chunk, sc, cand_ref, x_ref, y_ref, z_ref, r_ref, f_ref, refs, 
     return lax.fori_loop(0, n, step, (zero,) * (1 if lit == "none" else 2))
 
 
-def _shadow_taps(smap, lu, lv, lz, sc, map_size: int, one_sided: bool):
+def _shadow_taps(nmap, lu, lv, lz, sc, map_size: int, one_sided: bool, approx: bool):
     """`_shadow.shadow_factor` written out for fragments [P]: the soft weights of the 4
     bilinear taps of the shadow map around light-space point (x, y, z), given as lu = x (n /
     2) / tan_a, lv = y (n / 2) / tan, lz = z (n the map's side); 1 outside the light's
-    frustum. smap the map scaled as `_item_sums` says, [n * n]."""
+    frustum. nmap the map scaled and negated as `_item_sums` says, [n * n]."""
     ms = float(map_size)
     off = 0.5 * ms - 0.5
-    iz = 1.0 / jnp.where(jnp.abs(lz) > 1e-12, lz, 1e-12)
+    # lz = 0 gives inf or nan below, but lies outside (lz > near > 0), where uu, vv are 0
+    iz = _rcp(lz, approx)
     uu, vv = lu * iz + off, lv * iz + off                 # texel coordinates
     inside = (lz > sc(_S["l_near"])) & (lz < sc(_S["l_far"])) & (uu >= -0.5) & \
         (uu <= ms - 0.5) & (vv >= -0.5) & (vv <= ms - 0.5)
     uu, vv = jnp.where(inside, uu, 0.0), jnp.where(inside, vv, 0.0)
-    i0, j0 = jnp.floor(uu), jnp.floor(vv)
-    fu, fv = uu - i0, vv - j0
-    i0, j0 = i0.astype(jnp.int32), j0.astype(jnp.int32)   # in [-1, n - 1] inside
+    i0, j0 = _floor_int(uu, approx), _floor_int(vv, approx)   # in [-1, n - 1] inside
+    fu, fv = uu - i0.astype(jnp.float32), vv - j0.astype(jnp.float32)
     ia, ib = jnp.maximum(i0, 0), jnp.minimum(i0 + 1, map_size - 1)
     ra, rb = jnp.maximum(j0, 0) * map_size, jnp.minimum(j0 + 1, map_size - 1) * map_size
     # sigma(m / s) = 1 / (1 + 2^(-m log2(e) / s)), m = depth + bias - z; one-sided
-    # 2 sigma(min(m, 0) / s) (`_shadow.soft_step`)
+    # 2 sigma(min(m, 0) / s) (`_shadow.soft_step`), its factor 2 taken once after the taps'
+    # bilinear blend
     lz2 = lz * sc(_S["l2_inv_soft"])
     if one_sided:
-        tap = lambda at: 2.0 / (1.0 + jnp.exp2(jnp.maximum(lz2 - smap[at], 0.0)))
+        tap = lambda at: _rcp(1.0 + jnp.exp2(jnp.maximum(lz2 + nmap[at], 0.0)), approx)
     else:
-        tap = lambda at: 1.0 / (1.0 + jnp.exp2(lz2 - smap[at]))
+        tap = lambda at: _rcp(1.0 + jnp.exp2(lz2 + nmap[at]), approx)
     ta = tap(ra + ia)
     ta = ta + fu * (tap(ra + ib) - ta)
     tb = tap(rb + ia)
     tb = tb + fu * (tap(rb + ib) - tb)
-    return jnp.where(inside, ta + fv * (tb - ta), 1.0)
+    blend = ta + fv * (tb - ta)
+    return jnp.where(inside, 2.0 * blend if one_sided else blend, 1.0)
+
+
+def _rcp(x, approx: bool):
+    """1 / x. Compiled, PTX's rcp.approx.ftz.f32 (one special-function op, within 1 ulp):
+    Triton writes a float32 division as div.full.f32, which adds range checks and scalings,
+    8 instructions of a loop step's ~155 for each of a fragment's 5 divisions. The divisors
+    here are a tap's 1 + 2^x >= 1 and the light-space depth (0 only outside the light's
+    frustum, where the result is not used), so flushing subnormals changes nothing. In
+    Pallas's interpreter (`interpret=True`, a CPU, which runs no PTX) a plain division."""
+    if not approx:
+        return 1.0 / x
+    [y] = plgpu.elementwise_inline_asm("rcp.approx.ftz.f32 $0, $1;", args=[x],
+                                       constraints="=f,f", pack=1,
+                                       result_shape_dtypes=[jax.ShapeDtypeStruct.like(x)])
+    return y
+
+
+def _floor_int(x, approx: bool):
+    """floor(x) as int32 for |x| well inside int32's range (texel coordinates). Compiled, one
+    PTX cvt.rmi.s32.f32 instead of a floor and a conversion that clamps to int32's range
+    first (4 instructions); in the interpreter, floor and convert."""
+    if not approx:
+        return jnp.floor(x).astype(jnp.int32)
+    [y] = plgpu.elementwise_inline_asm(
+        "cvt.rmi.s32.f32 $0, $1;", args=[x], constraints="=r,f", pack=1,
+        result_shape_dtypes=[jax.ShapeDtypeStruct(x.shape, jnp.int32)])
+    return y
 
 
 def _add(ref, at, v):
@@ -281,20 +318,22 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
                 extra = [pad_empty(pos[:, k], 0.0) for k in range(3)]
             if shadow_map is not None:
                 smap = shadow_map.reshape(-1).astype(jnp.float32)
-                # (depth + bias) log2(e) / s: a tap's exponent is one subtraction
-                extra.append((smap + bias) * log2e_over_s)
+                # -(depth + bias) log2(e) / s: a tap's exponent is one multiply-add
+                extra.append(-(smap + bias) * log2e_over_s)
     map_size = int(shadow_map.shape[0]) if (lit in ("pixel", "blend")
                                             and shadow_map is not None) else 0
     scal = _scalars(view, light if with_lit else None, fade_distance, beta, log2e_over_s,
                     target if with_lit else None)
     n_out = 2 if with_lit else 1
     size = (nt + 1) * npx
-    ins = [scal, b.item_tile, b.cand.reshape(-1), b.x, b.y, b.z, b.radius, b.fade, dp] + extra
+    # x, y, z over the radius: a fragment's q is then one multiply-add an axis
+    ins = [scal, b.item_tile, b.cand.reshape(-1), b.x / b.radius, b.y / b.radius, b.z,
+           b.z / b.radius, b.fade, dp] + extra
     zeros = jnp.zeros((size,), jnp.float32)
     call = pl.pallas_call(
         partial(_kernel, width=width, height=height, tile=tile, chunk=chunk, lit=lit,
                 falloff=with_lit and target is not None, one_sided=one_sided,
-                map_size=map_size),
+                map_size=map_size, approx=not interpret),
         out_shape=[jax.ShapeDtypeStruct((size,), jnp.float32)] * n_out,
         grid=(budget.items,),
         input_output_aliases={len(ins) + k: k for k in range(n_out)},

@@ -206,9 +206,14 @@ def test_kernel_lit_side_at_the_lights_edges(mode, one_sided, falloff, with_map)
     assert cov.max() > 1.0
     # a shadow or a falloff in the lit sum; neither: the lit side is 1 (the kernel's too)
     assert (np.abs(lit - cov).max() > 0.1 * cov.max()) == (with_map or falloff)
+    # the falloff's distance |d0 + z dirn| to a light inside the smoke is a difference of
+    # terms ~20 long (the eye's distance) that leaves ~0.1: float32 keeps it to ~20/0.1
+    # ulps, and the two sides round it apart (on a GPU by 2e-5 of a sum where the nearest
+    # fragments dominate it)
+    rtol = 5e-5 if falloff else 1e-5
     for wv, g in zip(want, got):
         wv, g = np.asarray(wv), np.asarray(g)
-        np.testing.assert_allclose(g, wv, rtol=1e-5, atol=1e-5 * np.abs(wv).max())
+        np.testing.assert_allclose(g, wv, rtol=rtol, atol=rtol * np.abs(wv).max())
 
 
 def test_kernel_sums_the_last_tile_beside_unused_items():
