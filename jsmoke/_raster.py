@@ -374,20 +374,25 @@ def slot_owners(counts, slots: int):
 
 
 def sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, slots: int,
-                     one_key: bool | None = None):
+                     one_key: bool | None = None, keep=None):
     """(tile [slots], item [slots]) int32: every (tile, item) pair of N items' inclusive
     tile boxes (tx0..tx1, ty0..ty1, int32 [N], where live [N]), sorted by tile and then
     item; unused slots (tile NT, item N) at the end, pairs past `slots` dropped. The pairs
     are enumerated item-major into the slots, then sorted: by one uint32 key tile * (N + 1)
     + item where it fits 32 bits (one_key None; a CPU sorts one array ~3x faster than a
-    key and a value), else by a stable sort on the tile carrying the item."""
+    key and a value), else by a stable sort on the tile carrying the item. keep, if given,
+    (item, tile x, tile y) int32 [slots] -> bool [slots], drops the pairs it is False for
+    (they sort with the unused slots): a box's tiles that its item cannot reach."""
     n_items = tx0.shape[0]
     nt = ntx * nty
     wx = tx1 - tx0 + 1
     # each slot's item and its pair's place in the item's box (row-major)
     owner, local, used = slot_owners(jnp.where(live, wx * (ty1 - ty0 + 1), 0), slots)
     w = jnp.maximum(wx[owner], 1)
-    key = jnp.where(used, (ty0[owner] + local // w) * ntx + tx0[owner] + local % w, nt)
+    tx, ty = tx0[owner] + local % w, ty0[owner] + local // w
+    if keep is not None:
+        used = used & keep(owner, tx, ty)
+    key = jnp.where(used, ty * ntx + tx, nt)
     item = jnp.where(used, owner, n_items)
     if one_key is None:
         one_key = (nt + 1) * (n_items + 1) < 2**32

@@ -7,7 +7,9 @@ thousands of them (at 512^2 with 65k particles, 2.3e8 patch pixels a frame, up t
 particles over one 8 x 8 tile). Here, as tile rasterisers of splats do:
 
 1. every live particle's pixel box (the pixel centres its disc can reach) is cut into the
-   tiles it meets: (tile, particle) pairs, sorted by tile and, within a tile, by particle;
+   tiles it meets, less the box's corner tiles whose pixel centres the disc misses
+   (`_disc_meets_tile`): (tile, particle) pairs, sorted by tile and, within a tile, by
+   particle;
 2. each tile's list is cut into work items of `chunk` particles (the last one padded);
 3. a `lax.scan` over batches of items forms, for each item, the chunk x t^2 fragments'
    values, sums them over the chunk in registers (one fused loop), and adds the item's
@@ -70,6 +72,31 @@ def _boxes(view: View, width: int, height: int, pos, radius, fade, tile: int):
     r0, r1 = jnp.maximum(lo_r, 0), jnp.minimum(hi_r, height - 1)
     live = visible & (fade > 0) & (c0 <= c1) & (r0 <= r1)
     return (xv, yv, zs, visible), (c0 // tile, c1 // tile, r0 // tile, r1 // tile, live)
+
+
+def _disc_meets_tile(view: View, width: int, height: int, tile: int, xv, yv, zs, radius):
+    """keep(particle, tile x, tile y) -> bool [S] for `sorted_box_pairs`: whether the
+    particle's disc can reach a pixel centre of the tile, for xv, yv, zs [M] (`_boxes`) and
+    radius [M]. A fragment's kernel is > 0 only where q = (z s - (x, y)) / r, s the pixel's
+    ray slopes, has |q| < 1, so the test is the distance from (x, y) to the nearest point of
+    the tile's slope rectangle scaled by z, against r (1/1000 more, for float rounding): a
+    box's corner tiles that the disc misses (about a fifth of a frame's pairs at 512^2)
+    carry no fragment and are left out of the work items."""
+    tx, ty = view.tan_half_fov * view.aspect, view.tan_half_fov
+    slope_x = lambda c: ((c + 0.5) / width * 2.0 - 1.0) * tx
+    slope_y = lambda r: (1.0 - (r + 0.5) / height * 2.0) * ty
+
+    def keep(owner, ix, iy):
+        # the tile's first and last pixel centres on screen (the last tiles are partial)
+        c0, r0 = ix * tile, iy * tile
+        c1, r1 = jnp.minimum(c0 + tile - 1, width - 1), jnp.minimum(r0 + tile - 1, height - 1)
+        c0, c1, r0, r1 = (a.astype(xv.dtype) for a in (c0, c1, r0, r1))
+        z, x, y = zs[owner], xv[owner], yv[owner]
+        dx = jnp.clip(x, z * slope_x(c0), z * slope_x(c1)) - x
+        dy = jnp.clip(y, z * slope_y(r1), z * slope_y(r0)) - y
+        reach = radius[owner] * 1.001
+        return dx * dx + dy * dy < reach * reach
+    return keep
 
 
 def _pair_counts(view, pos, radius, fade, width, height, tile):
@@ -250,7 +277,8 @@ def binned(view: View, width: int, height: int, budget: TileSplatBudget, pos, ra
     ntx, nty = tile_grid(width, height, budget.tile)
     m = pos.shape[0]
     (xv, yv, zs, visible), boxes = _boxes(view, width, height, pos, radius, fade, budget.tile)
-    key, part = sorted_box_pairs(*boxes, ntx, nty, budget.pairs)
+    meets = _disc_meets_tile(view, width, height, budget.tile, xv, yv, zs, radius)
+    key, part = sorted_box_pairs(*boxes, ntx, nty, budget.pairs, keep=meets)
     item_tile, cand, items_needed = _work_items(key, part, ntx * nty, m, budget.chunk,
                                                 budget.items)
     tx0, tx1, ty0, ty1, live = boxes

@@ -335,6 +335,47 @@ def test_layout_names_the_loop_splat():
         Layout("cpu", 16, 4, True, 16, "slabs", False, kernel_chunk=24)
 
 
+def test_binned_pairs_are_the_tiles_the_discs_reach():
+    """The binning keeps every (tile, particle) pair where the particle's kernel is > 0 at
+    one of the tile's pixel centres (q = (z s - (x, y)) / r of `_splat`, in float64 here),
+    and leaves out a box's tiles that its disc misses: fewer pairs than the boxes hold, and
+    none kept that the disc misses by more than the test's 1/1000 of a radius."""
+    fr, cfg, _ = _frame(())
+    sm, view, w, h = fr.smoke, fr.view, cfg.width, cfg.height
+    budget = _budget(fr, cfg)
+    (xv, yv, zs, _), boxes = TS._boxes(view, w, h, sm.pos, sm.radius, sm.fade, 8)
+    ntx, nty = TS.tile_grid(w, h, 8)
+    b = TS.binned(view, w, h, budget, sm.pos, sm.radius, sm.fade)
+    it, cand = np.asarray(b.item_tile), np.asarray(b.cand)
+    m = sm.pos.shape[0]
+    kept = {(int(t), int(c)) for t, row in zip(it, cand) if t < ntx * nty
+            for c in row if c < m}
+    tx0, tx1, ty0, ty1, live = (np.asarray(a) for a in boxes)
+    x, y, z = (np.asarray(a, np.float64) for a in (xv, yv, zs))
+    r = np.asarray(sm.radius, np.float64)
+    tx = float(view.tan_half_fov) * float(view.aspect)
+    ty = float(view.tan_half_fov)
+    sx = ((np.arange(w) + 0.5) / w * 2.0 - 1.0) * tx
+    sy = (1.0 - (np.arange(h) + 0.5) / h * 2.0) * ty
+    boxed, reached, near = set(), set(), set()
+    for i in np.flatnonzero(live):
+        qx = (z[i] * sx - x[i]) / r[i]
+        qy = (z[i] * sy - y[i]) / r[i]
+        q2 = qx[None, :] ** 2 + qy[:, None] ** 2              # [H, W]
+        for jy in range(ty0[i], ty1[i] + 1):
+            for jx in range(tx0[i], tx1[i] + 1):
+                t = (jy * ntx + jx, int(i))
+                boxed.add(t)
+                q2t = q2[jy * 8:(jy + 1) * 8, jx * 8:(jx + 1) * 8].min()
+                if q2t < 1.0:
+                    reached.add(t)
+                if q2t < 1.002 ** 2:
+                    near.add(t)
+    assert reached <= kept <= boxed
+    assert kept <= near
+    assert len(kept) < 0.95 * len(boxed), (len(kept), len(boxed))
+
+
 def test_pairs_sorted_by_one_key_or_by_tile_alike():
     """The binning's two sorts (one uint32 key where tile x particle fits it, a stable
     sort by tile carrying the particle where it does not) give the same pairs, every
