@@ -205,7 +205,7 @@ def _item_sums(i, chunk, sc, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, ref
             # |d|^2 of d itself: expanded in zp it would be a difference of large terms
             # where the light is near the smoke and the eye far from both
             d = [d0[k] + zp * dirn[k] for k in range(3)]
-            val = val * (sc(_S["d02"]) / jnp.maximum(dot3(d, d), DIST2_FLOOR))
+            val = val * sc(_S["d02"]) * _rcp(jnp.maximum(dot3(d, d), DIST2_FLOOR), approx)
         return acc[0] + cov, acc[1] + cov * val
 
     zero = jnp.zeros_like(sx)
@@ -249,8 +249,9 @@ def _rcp(x, approx: bool):
     """1 / x. Compiled, PTX's rcp.approx.ftz.f32 (one special-function op, within 1 ulp):
     Triton writes a float32 division as div.full.f32, which adds range checks and scalings,
     8 instructions of a loop step's ~155 for each of a fragment's 5 divisions. The divisors
-    here are a tap's 1 + 2^x >= 1 and the light-space depth (0 only outside the light's
-    frustum, where the result is not used), so flushing subnormals changes nothing. In
+    here are a tap's 1 + 2^x >= 1, the light-space depth (0 only outside the light's
+    frustum, where the result is not used) and the falloff's squared distance (floored at
+    `DIST2_FLOOR`), so flushing subnormals changes nothing. In
     Pallas's interpreter (`interpret=True`, a CPU, which runs no PTX) a plain division."""
     if not approx:
         return 1.0 / x
