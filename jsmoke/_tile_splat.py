@@ -118,7 +118,9 @@ _pair_counts_jit = stored_jit(_pair_counts, static_argnames=("width", "height", 
 def measure(frames, width: int, height: int, *, tile: int = TILE, chunk: int = CHUNK,
             batch: int = BATCH, one_scatter: bool = False) -> TileSplatBudget:
     """The budget that holds every frame of `frames`, an iterable of (view, pos [M, 3],
-    radius [M], fade [M]): the most pairs and work items of any one frame, with 1/64 more
+    radius [M], fade [M]): the most pairs and work items of any one frame (counted over the
+    particles' whole boxes: the pairs are enumerated so before the corner-tile cut, and the
+    items the cut leaves are fewer, about a fifth at 512^2), with 1/64 more
     (the frame loop's particles are these to float rounding, which can move a box's edge
     across a tile's), rounded up (pairs to 1024, items to a whole batch). Host side."""
     most_pairs, most_items = 1, 1

@@ -23,7 +23,7 @@ offset; the frame's divisors go in as reciprocals, and the shadow map comes scal
 log2(e) / s, negated, with the bias added, so that a tap's soft weight is one multiply-add,
 one exp2 and one reciprocal. A reciprocal and a floor-to-int are single PTX instructions
 (`_rcp`, `_floor_int`: Triton's division adds 7 of range checks and scalings). These and the
-rest above took the pixel mode's loop step from 155 to 113 SASS instructions and the kernel
+rest above took the pixel mode's loop step from 156 to 113 SASS instructions and the kernel
 at 1024^2 with 259k particles from 18.7 to 14.2 ms on an H100 (the binning's corner-tile
 cut, `_tile_splat._disc_meets_tile`, then 11.2 ms). Before that, this loop had taken the
 kernel 24.8 -> 18.6 ms at 1024^2 and 1.79 -> 1.36 ms at 512^2 with 65k, against the earlier
@@ -110,8 +110,8 @@ def _scalars(view: View, light: View | None, fade_distance, beta, log2e_over_s, 
 def _kernel(scal_ref, item_ref, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, depth_ref,
             *refs, width: int, height: int, tile: int, chunk: int, lit: str, falloff: bool,
             one_sided: bool, map_size: int, approx: bool):
-    # refs: [centre x, y, z (blend) | lit per particle (center)], [scaled shadow map], then
-    # the outputs' aliased inputs and the outputs (cov, [lit])
+    # refs: [centre x, y, z (blend) | lit per particle (center)], [scaled, negated shadow
+    # map], then the outputs' aliased inputs and the outputs (cov, [lit])
     n_out = 1 if lit == "none" else 2
     outs = refs[len(refs) - n_out:]
     refs = refs[:len(refs) - 2 * n_out]
@@ -149,8 +149,7 @@ def _item_sums(i, chunk, sc, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, ref
     particle's depth, is affine in that depth, so each light-space coordinate is one
     multiply-add a fragment; the shadow map comes scaled and negated, -(depth + bias)
     log2(e) / s, so that a tap's soft weight is one multiply-add, one exp2 and one
-    reciprocal.
-"""
+    reciprocal."""
     inv_fade = sc(_S["inv_fade"])
     zsf = zscene * inv_fade                               # [P] the scene's depth / fade
     dot3 = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -248,7 +247,8 @@ def _shadow_taps(nmap, lu, lv, lz, sc, map_size: int, one_sided: bool, approx: b
 def _rcp(x, approx: bool):
     """1 / x. Compiled, PTX's rcp.approx.ftz.f32 (one special-function op, within 1 ulp):
     Triton writes a float32 division as div.full.f32, which adds range checks and scalings,
-    8 instructions of a loop step's ~155 for each of a fragment's 5 divisions. The divisors
+    8 instructions of the pixel mode's loop step (156 of them with its 6 divisions: 1 / r,
+    the light-space depth's and the 4 taps'; 1 / r now comes from XLA). The divisors
     here are a tap's 1 + 2^x >= 1, the light-space depth (0 only outside the light's
     frustum, where the result is not used) and the falloff's squared distance (floored at
     `DIST2_FLOOR`), so flushing subnormals changes nothing. In

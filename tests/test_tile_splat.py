@@ -162,7 +162,8 @@ def test_kernel_sums_are_the_tile_sums(case):
 
 #: (shadow mode, one-sided, falloff, shadow map) for the kernel's synthetic scene below
 EDGE_CASES = [("pixel", True, True, True), ("blend", False, True, True),
-              ("blend", True, False, False), ("pixel", False, False, False)]
+              ("pixel", True, False, True), ("blend", True, False, False),
+              ("pixel", False, False, False)]
 
 
 @pytest.mark.parametrize("mode, one_sided, falloff, with_map", EDGE_CASES,
@@ -210,7 +211,7 @@ def test_kernel_lit_side_at_the_lights_edges(mode, one_sided, falloff, with_map)
     # terms ~20 long (the eye's distance) that leaves ~0.1: float32 keeps it to ~20/0.1
     # ulps, and the two sides round it apart (on a GPU by 2e-5 of a sum where the nearest
     # fragments dominate it)
-    rtol = 5e-5 if falloff else 1e-5
+    rtol = 5e-5 if falloff and jax.default_backend() == "gpu" else 1e-5
     for wv, g in zip(want, got):
         wv, g = np.asarray(wv), np.asarray(g)
         np.testing.assert_allclose(g, wv, rtol=rtol, atol=rtol * np.abs(wv).max())
@@ -339,7 +340,9 @@ def test_binned_pairs_are_the_tiles_the_discs_reach():
     """The binning keeps every (tile, particle) pair where the particle's kernel is > 0 at
     one of the tile's pixel centres (q = (z s - (x, y)) / r of `_splat`, in float64 here),
     and leaves out a box's tiles that its disc misses: fewer pairs than the boxes hold, and
-    none kept that the disc misses by more than the test's 1/1000 of a radius."""
+    none whose disc misses the rectangle of the tile's pixel centres (the test's grain,
+    which holds the pixel centres on its edges and the segments between them) by more than
+    1/500 of its radius."""
     fr, cfg, _ = _frame(())
     sm, view, w, h = fr.smoke, fr.view, cfg.width, cfg.height
     budget = _budget(fr, cfg)
@@ -366,10 +369,13 @@ def test_binned_pairs_are_the_tiles_the_discs_reach():
             for jx in range(tx0[i], tx1[i] + 1):
                 t = (jy * ntx + jx, int(i))
                 boxed.add(t)
-                q2t = q2[jy * 8:(jy + 1) * 8, jx * 8:(jx + 1) * 8].min()
-                if q2t < 1.0:
+                if q2[jy * 8:(jy + 1) * 8, jx * 8:(jx + 1) * 8].min() < 1.0:
                     reached.add(t)
-                if q2t < 1.002 ** 2:
+                # q at the nearest point of the rectangle of the tile's pixel centres
+                cx, cy = sx[jx * 8:(jx + 1) * 8], sy[jy * 8:(jy + 1) * 8]
+                dx = np.clip(x[i], z[i] * cx.min(), z[i] * cx.max()) - x[i]
+                dy = np.clip(y[i], z[i] * cy.min(), z[i] * cy.max()) - y[i]
+                if dx * dx + dy * dy < (1.002 * r[i]) ** 2:
                     near.add(t)
     assert reached <= kept <= boxed
     assert kept <= near
@@ -382,11 +388,14 @@ def test_pairs_sorted_by_one_key_or_by_tile_alike():
     particle's tiles in particle order within a tile."""
     fr, cfg, _ = _frame(())
     sm = fr.smoke
-    _, boxes = TS._boxes(fr.view, cfg.width, cfg.height, sm.pos, sm.radius, sm.fade, 8)
+    (xv, yv, zs, _), boxes = TS._boxes(fr.view, cfg.width, cfg.height, sm.pos, sm.radius,
+                                       sm.fade, 8)
     ntx, nty = TS.tile_grid(cfg.width, cfg.height, 8)
     slots = _budget(fr, cfg).pairs
-    one = [np.asarray(a) for a in sorted_box_pairs(*boxes, ntx, nty, slots, one_key=True)]
-    two = [np.asarray(a) for a in sorted_box_pairs(*boxes, ntx, nty, slots, one_key=False)]
+    # with the binning's corner-tile cut, whose dropped pairs sort with the unused slots
+    keep = TS._disc_meets_tile(fr.view, cfg.width, cfg.height, 8, xv, yv, zs, sm.radius)
+    one, two = ([np.asarray(a) for a in sorted_box_pairs(*boxes, ntx, nty, slots, one_key=k,
+                                                         keep=keep)] for k in (True, False))
     for a, b in zip(one, two):
         np.testing.assert_array_equal(a, b)
     key, part = one
