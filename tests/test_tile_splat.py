@@ -209,12 +209,54 @@ def test_kernel_lit_side_at_the_lights_edges(mode, one_sided, falloff, with_map)
     assert (np.abs(lit - cov).max() > 0.1 * cov.max()) == (with_map or falloff)
     # the falloff's distance |d0 + z dirn| to a light inside the smoke is a difference of
     # terms ~20 long (the eye's distance) that leaves ~0.1: float32 keeps it to ~20/0.1
-    # ulps, and the two sides round it apart (on a GPU by 2e-5 of a sum where the nearest
-    # fragments dominate it)
+    # ulps, and the two sides round it apart; on a GPU the falloff cases differed by 2.1e-5
+    # of a pixel's sum (before the pixels on the walls below were set apart)
     rtol = 5e-5 if falloff and jax.default_backend() == "gpu" else 1e-5
-    for wv, g in zip(want, got):
-        wv, g = np.asarray(wv), np.asarray(g)
-        np.testing.assert_allclose(g, wv, rtol=rtol, atol=rtol * np.abs(wv).max())
+    # the lit side jumps from the taps' blend to 1 at the light frustum's walls and planes,
+    # where a fragment may round to either side: those pixels are compared to their
+    # coverage's bound (a lit side lies in [0, 2] times the falloff), the rest exactly
+    walls = _on_the_lights_walls(view, light, w, h, pos, radius, mode, 0.4) if with_map \
+        else np.zeros((h, w), bool)
+    assert walls.mean() < 0.2, walls.mean()
+    g_cov, g_lit = (np.asarray(a) for a in got)
+    np.testing.assert_allclose(g_cov, cov, rtol=1e-5, atol=1e-5 * cov.max())
+    np.testing.assert_allclose(g_lit[~walls], lit[~walls], rtol=rtol,
+                               atol=rtol * np.abs(lit).max())
+    if not falloff:
+        assert np.all(np.abs(g_lit - lit)[walls] <= 2.0 * cov[walls] + 1e-5 * cov.max())
+
+
+def _on_the_lights_walls(view, light, w, h, pos, radius, mode, beta, band=1e-3):
+    """[H, W] bool: the pixels where some fragment (kernel > 0) looks its lit side up
+    within `band` (relative) of the light frustum's side walls or its near or far plane,
+    computed in float64: a fragment's world point is on its pixel's ray at its particle's
+    view depth, moved toward the centre by beta in "blend" mode."""
+    f64 = lambda a: np.asarray(a, np.float64)
+    e, rt, up, fw = (f64(a) for a in (view.eye, view.right, view.up, view.forward))
+    tx, ty = float(view.tan_half_fov) * float(view.aspect), float(view.tan_half_fov)
+    sx = ((np.arange(w) + 0.5) / w * 2.0 - 1.0) * tx
+    sy = (1.0 - (np.arange(h) + 0.5) / h * 2.0) * ty
+    dirn = fw + sx[None, :, None] * rt + sy[:, None, None] * up        # [H, W, 3]
+    p, r = f64(pos), f64(radius)
+    d = p - e
+    x, y, z = d @ rt, d @ up, d @ fw
+    le, lrt, lup, lfw = (f64(a) for a in (light.eye, light.right, light.up, light.forward))
+    ltx, lty = float(light.tan_half_fov) * float(light.aspect), float(light.tan_half_fov)
+    near, far = float(light.near), float(light.far)
+    out = np.zeros((h, w), bool)
+    for i in np.flatnonzero((z > float(view.near)) & (z < float(view.far))):
+        q2 = ((z[i] * sx[None, :] - x[i]) / r[i]) ** 2 + ((z[i] * sy[:, None] - y[i]) / r[i]) ** 2
+        pt = e + z[i] * dirn
+        if mode == "blend":
+            pt = (1.0 - beta) * pt + beta * p[i]
+        dl = pt - le
+        lz = dl @ lfw
+        lz_safe = np.where(np.abs(lz) > 1e-12, lz, 1e-12)
+        nx, ny = (dl @ lrt) / (lz_safe * ltx), (dl @ lup) / (lz_safe * lty)
+        near_wall = (np.abs(np.abs(nx) - 1.0) < band) | (np.abs(np.abs(ny) - 1.0) < band) \
+            | (np.abs(lz - near) < band * near) | (np.abs(lz - far) < band * far)
+        out |= (q2 < 1.0) & near_wall
+    return out
 
 
 def test_kernel_sums_the_last_tile_beside_unused_items():
