@@ -9,7 +9,9 @@ a kernel bound by issuing instructions the count sets its time.
     python benchmarks/kernel_sass.py [--mode pixel|blend|center] [--two-sided]
                                      [--falloff] [--no-map] [--out DIR]
 
---out writes the Triton IR, PTX and SASS there. The Triton that compiles here is not
+The Triton IR, PTX and SASS are written to --out (a new temporary folder by default). A
+loop whose step is small (the no-map and centre modes) is unrolled 4x by LLVM, and its
+count is then of 4 steps, with a remainder loop of one. The Triton that compiles here is not
 jaxlib's own (its version and passes may differ), so the count is a guide to what a change
 does to the step, to be checked against the kernel's time on a GPU
 (`benchmarks/profile_loop.py`).
@@ -22,15 +24,17 @@ import collections
 import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
 
-def lowered_ir(mode: str, one_sided: bool, falloff: bool, with_map: bool) -> bytes:
-    """The kernel's Triton IR (MLIR bytecode) for frame 0 of the frame loop's scene at 64²
-    (`benchmarks/loop.py`'s rows); the lit side's options as given."""
+def lowered_ir(mode: str, one_sided: bool, falloff: bool, with_map: bool):
+    """(the kernel's Triton IR as MLIR bytecode, its warps a program) for frame 0 of the
+    frame loop's scene at 64² (`benchmarks/loop.py`'s rows); the lit side's options as
+    given."""
     from jsmoke import _bench_frames as BF
     from jsmoke import _tile_splat as TS
     from jsmoke import _tile_splat_gpu as K
@@ -58,7 +62,9 @@ def lowered_ir(mode: str, one_sided: bool, falloff: bool, with_map: bool) -> byt
                 for o in block.operations:
                     if o.name == "stablehlo.custom_call" and \
                             "triton" in str(o.attributes["call_target_name"]):
-                        found.append(bytes(o.attributes["mhlo.backend_config"]["ir"].value_bytes))
+                        cfg = o.attributes["mhlo.backend_config"]
+                        found.append((bytes(cfg["ir"].value_bytes),
+                                      int(str(cfg["num_warps"]).split(":")[0])))
                     walk(o)
     walk(low.compiler_ir("stablehlo").operation)
     if len(found) != 1:
@@ -108,13 +114,13 @@ def main(argv=None) -> int:
     except ImportError:
         print("kernel_sass: needs Triton (pip install triton)", file=sys.stderr)
         return 2
-    out = Path(args.out or "kernel-sass")
+    out = Path(args.out or tempfile.mkdtemp(prefix="kernel-sass-"))
     out.mkdir(parents=True, exist_ok=True)
     ttir = out / "kernel.ttir"
-    ttir.write_text(as_text(lowered_ir(args.mode, not args.two_sided, args.falloff,
-                                       not args.no_map)))
+    ir, warps = lowered_ir(args.mode, not args.two_sided, args.falloff, not args.no_map)
+    ttir.write_text(as_text(ir))
     k = triton.compile(str(ttir), target=GPUTarget("cuda", 90, 32),
-                       options={"num_warps": 2, "num_stages": 1})
+                       options={"num_warps": warps, "num_stages": 1})
     (out / "kernel.ptx").write_text(k.asm["ptx"])
     (out / "kernel.cubin").write_bytes(k.asm["cubin"])
     tool = Path(triton.__file__).parent / "backends/nvidia/bin/cuobjdump"
@@ -126,10 +132,13 @@ def main(argv=None) -> int:
     regs = re.search(r"REG:(\d+)", res)
     print(f"triton {triton.__version__}, sm_90; mode {args.mode}, "
           f"{'two' if args.two_sided else 'one'}-sided, falloff {args.falloff}, "
-          f"map {not args.no_map}; registers {regs.group(1) if regs else '?'}")
+          f"map {not args.no_map}; {warps} warps, registers {regs.group(1) if regs else '?'};"
+          f" files in {out}")
     for t, a, n, ops in loops(sass):
         mix = ", ".join(f"{o} {c}" for o, c in ops.most_common(12))
-        print(f"loop {t:#06x}-{a:#06x}: {n} instructions a step ({mix})")
+        # a loop of a small step is unrolled by LLVM (4 steps and a remainder loop of one):
+        # the count is then of the loop's body, forward-branched parts included
+        print(f"loop {t:#06x}-{a:#06x}: {n} instructions ({mix})")
     return 0
 
 

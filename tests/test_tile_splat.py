@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from jsmoke import _tile_splat as TS
-from jsmoke._falloff import lit_and_falloff, target_of
+from jsmoke._falloff import DIST2_FLOOR, lit_and_falloff, target_of
 from jsmoke._params import Params
 from jsmoke._prepare import prepare
 from jsmoke._raster import sorted_box_pairs
@@ -213,37 +213,40 @@ def test_kernel_lit_side_at_the_lights_edges(mode, one_sided, falloff, with_map)
     # of a pixel's sum (before the pixels on the walls below were set apart)
     rtol = 5e-5 if falloff and jax.default_backend() == "gpu" else 1e-5
     # the lit side jumps from the taps' blend to 1 at the light frustum's walls and planes,
-    # where a fragment may round to either side: those pixels are compared to their
-    # coverage's bound (a lit side lies in [0, 2] times the falloff), the rest exactly
-    walls = _on_the_lights_walls(view, light, w, h, pos, radius, mode, 0.4) if with_map \
-        else np.zeros((h, w), bool)
-    assert walls.mean() < 0.2, walls.mean()
+    # where a fragment may round to either side: a pixel with such a fragment may differ by
+    # that fragment's coverage times its falloff (a lit side lies in [0, 1]), the rest not
+    walls, wall_cov = _on_the_lights_walls(view, light, w, h, pos, radius, fade, mode, 0.4,
+                                           falloff) if with_map else \
+        (np.zeros((h, w), bool), np.zeros((h, w)))
+    assert walls.mean() < 0.02, walls.mean()
     g_cov, g_lit = (np.asarray(a) for a in got)
     np.testing.assert_allclose(g_cov, cov, rtol=1e-5, atol=1e-5 * cov.max())
-    np.testing.assert_allclose(g_lit[~walls], lit[~walls], rtol=rtol,
-                               atol=rtol * np.abs(lit).max())
-    if not falloff:
-        assert np.all(np.abs(g_lit - lit)[walls] <= 2.0 * cov[walls] + 1e-5 * cov.max())
+    atol = rtol * np.abs(lit).max()
+    np.testing.assert_allclose(g_lit[~walls], lit[~walls], rtol=rtol, atol=atol)
+    assert np.all(np.abs(g_lit - lit)[walls] <= wall_cov[walls] + atol)
 
 
-def _on_the_lights_walls(view, light, w, h, pos, radius, mode, beta, band=1e-3):
-    """[H, W] bool: the pixels where some fragment (kernel > 0) looks its lit side up
-    within `band` (relative) of the light frustum's side walls or its near or far plane,
-    computed in float64: a fragment's world point is on its pixel's ray at its particle's
-    view depth, moved toward the centre by beta in "blend" mode."""
+def _on_the_lights_walls(view, light, w, h, pos, radius, fade, mode, beta, falloff,
+                         band=2e-4):
+    """([H, W] bool, [H, W]): the pixels where some fragment (kernel > 0) looks its lit side
+    up within `band` (relative) of the light frustum's surface (a side wall, the near or
+    the far plane, where the lit side jumps from the taps to 1), and the sum of those
+    fragments' coverage there (times the falloff with `falloff`), in float64: a fragment's
+    world point is on its pixel's ray at its particle's view depth, moved toward the centre
+    by beta in "blend" mode; the scene's depth is far behind the smoke (no soft fade)."""
     f64 = lambda a: np.asarray(a, np.float64)
     e, rt, up, fw = (f64(a) for a in (view.eye, view.right, view.up, view.forward))
     tx, ty = float(view.tan_half_fov) * float(view.aspect), float(view.tan_half_fov)
     sx = ((np.arange(w) + 0.5) / w * 2.0 - 1.0) * tx
     sy = (1.0 - (np.arange(h) + 0.5) / h * 2.0) * ty
     dirn = fw + sx[None, :, None] * rt + sy[:, None, None] * up        # [H, W, 3]
-    p, r = f64(pos), f64(radius)
+    p, r, fd = f64(pos), f64(radius), f64(fade)
     d = p - e
     x, y, z = d @ rt, d @ up, d @ fw
     le, lrt, lup, lfw = (f64(a) for a in (light.eye, light.right, light.up, light.forward))
     ltx, lty = float(light.tan_half_fov) * float(light.aspect), float(light.tan_half_fov)
     near, far = float(light.near), float(light.far)
-    out = np.zeros((h, w), bool)
+    hit, wall_cov = np.zeros((h, w), bool), np.zeros((h, w))
     for i in np.flatnonzero((z > float(view.near)) & (z < float(view.far))):
         q2 = ((z[i] * sx[None, :] - x[i]) / r[i]) ** 2 + ((z[i] * sy[:, None] - y[i]) / r[i]) ** 2
         pt = e + z[i] * dirn
@@ -252,11 +255,21 @@ def _on_the_lights_walls(view, light, w, h, pos, radius, mode, beta, band=1e-3):
         dl = pt - le
         lz = dl @ lfw
         lz_safe = np.where(np.abs(lz) > 1e-12, lz, 1e-12)
-        nx, ny = (dl @ lrt) / (lz_safe * ltx), (dl @ lup) / (lz_safe * lty)
-        near_wall = (np.abs(np.abs(nx) - 1.0) < band) | (np.abs(np.abs(ny) - 1.0) < band) \
-            | (np.abs(lz - near) < band * near) | (np.abs(lz - far) < band * far)
-        out |= (q2 < 1.0) & near_wall
-    return out
+        ax = np.abs((dl @ lrt) / (lz_safe * ltx))
+        ay = np.abs((dl @ lup) / (lz_safe * lty))
+        # within the band of the frustum's surface: of a side wall between the planes, or
+        # of a plane within the walls
+        walls_in = (lz > near * (1 - band)) & (lz < far * (1 + band)) & \
+            (ax < 1 + band) & (ay < 1 + band)
+        on_side = walls_in & ((np.abs(ax - 1) < band) | (np.abs(ay - 1) < band))
+        on_plane = walls_in & ((np.abs(lz - near) < band * near) | (np.abs(lz - far) < band * far))
+        at = (q2 < 1.0) & (on_side | on_plane)
+        c = np.maximum(1.0 - q2, 0.0) ** 2 * fd[i]
+        if falloff:                           # the light's target at the origin
+            c = c * float(le @ le) / np.maximum(np.sum(dl * dl, axis=-1), DIST2_FLOOR)
+        hit |= at
+        wall_cov += np.where(at, c, 0.0)
+    return hit, wall_cov
 
 
 def test_kernel_sums_the_last_tile_beside_unused_items():
