@@ -303,6 +303,24 @@ def test_kernel_sums_the_last_tile_beside_unused_items():
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * want.max())
 
 
+@pytest.mark.parametrize("mode", ["pixel", "blend", "center"])
+def test_kernel_lit_side_is_one_without_a_light(mode):
+    """With the lit sum asked for and no light view (nothing casts a shadow, no falloff),
+    the kernel's lit side is 1: its lit sum is its coverage sum, bit for bit, and that the
+    coverage alone."""
+    from jsmoke import _tile_splat_gpu as K
+    fr, cfg, _ = _frame(())
+    sm = fr.smoke
+    call = lambda **kw: K.kernel_sums(
+        fr.view, cfg.width, cfg.height, _budget(fr, cfg, chunk=64), sm.pos, sm.radius,
+        sm.fade, fr.mesh.depth, cfg.soft_fade_distance, mode=mode, beta=0.4,
+        interpret=True, **kw)
+    cov, lit = (np.asarray(a) for a in call(with_lit=True))
+    assert cov.max() > 1.0
+    np.testing.assert_array_equal(lit, cov)
+    np.testing.assert_array_equal(np.asarray(call(with_lit=False)), cov)
+
+
 def test_kernel_refuses_what_it_does_not_compute():
     from jsmoke import _tile_splat_gpu as K
     from jsmoke._falloff import Cone, LightFactor
