@@ -314,7 +314,7 @@ def test_kernel_lit_side_is_one_without_a_light(mode):
     call = lambda **kw: K.kernel_sums(
         fr.view, cfg.width, cfg.height, _budget(fr, cfg, chunk=64), sm.pos, sm.radius,
         sm.fade, fr.mesh.depth, cfg.soft_fade_distance, mode=mode, beta=0.4,
-        interpret=True, **kw)
+        interpret=jax.default_backend() != "gpu", **kw)
     cov, lit = (np.asarray(a) for a in call(with_lit=True))
     assert cov.max() > 1.0
     np.testing.assert_array_equal(lit, cov)
