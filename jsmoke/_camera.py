@@ -90,6 +90,16 @@ def projection_matrix(view: View) -> np.ndarray:
     return m
 
 
+def pixel_slopes(col, row, width: int, height: int, tan_x, tan_y):
+    """The slopes (sx, sy) of the ray through the centre of pixel (col, row) (floats, any
+    shape; row 0 the top row), for the view's tan_x = tan_half_fov * aspect and tan_y =
+    tan_half_fov: the point at view depth z on it is eye + z (forward + sx right + sy up).
+    Pure arithmetic, so that the splats, the tile sums and the GPU kernel form it alike."""
+    sx = ((col + 0.5) / width * 2.0 - 1.0) * tan_x
+    sy = (1.0 - (row + 0.5) / height * 2.0) * tan_y
+    return sx, sy
+
+
 def pixel_rays(view: View, width: int, height: int):
     """Unnormalised ray directions through pixel centres, (H, W, 3), scaled so that
     dot(d, forward) == 1: a point at view depth z on the ray is eye + z * d.

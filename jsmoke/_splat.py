@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._camera import View, focal_px, lead, to_view_space
+from ._camera import View, focal_px, lead, pixel_slopes, to_view_space
 from ._stored_jit import stored_jit
 from ._types import DepthImage, PerParticle, Positions
 
@@ -127,8 +127,7 @@ def window_patches(view: View, width: int, height: int, bound, pos: Positions,
     rows = row0[:, None, None] + offset(dv) + k[None, :, None]         # [N, size, 1]
     # the pixel-centre ray eye + z d (dot(d, forward) = 1) meets the billboard's plane,
     # which faces the camera, at view depth z: lateral offsets scale linearly with z
-    sx = ((cols.astype(dtype) + 0.5) / width * 2.0 - 1.0) * tx
-    sy = (1.0 - (rows.astype(dtype) + 0.5) / height * 2.0) * ty
+    sx, sy = pixel_slopes(cols.astype(dtype), rows.astype(dtype), width, height, tx, ty)
     zz = zs[:, None, None]
     qx = (zz * sx - xv[:, None, None]) / radius[:, None, None]
     qy = (zz * sy - yv[:, None, None]) / radius[:, None, None]

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._camera import View, focal_px, lead
+from ._camera import View, focal_px, lead, pixel_slopes
 from ._raster import first_of_keys, slot_owners, sorted_box_pairs, tile_grid
 from ._shadow import per_fragment, shadow_point
 from ._splat import kernel, screen_centres, soft_particle
@@ -83,8 +83,6 @@ def _disc_meets_tile(view: View, width: int, height: int, tile: int, xv, yv, zs,
     box's corner tiles that the disc misses (about a fifth of a frame's pairs at 512^2)
     carry no fragment and are left out of the work items."""
     tx, ty = view.tan_half_fov * view.aspect, view.tan_half_fov
-    slope_x = lambda c: ((c + 0.5) / width * 2.0 - 1.0) * tx
-    slope_y = lambda r: (1.0 - (r + 0.5) / height * 2.0) * ty
 
     def keep(owner, ix, iy):
         # the tile's first and last pixel centres on screen (the last tiles are partial)
@@ -92,8 +90,10 @@ def _disc_meets_tile(view: View, width: int, height: int, tile: int, xv, yv, zs,
         c1, r1 = jnp.minimum(c0 + tile - 1, width - 1), jnp.minimum(r0 + tile - 1, height - 1)
         c0, c1, r0, r1 = (a.astype(xv.dtype) for a in (c0, c1, r0, r1))
         z, x, y = zs[owner], xv[owner], yv[owner]
-        dx = jnp.clip(x, z * slope_x(c0), z * slope_x(c1)) - x
-        dy = jnp.clip(y, z * slope_y(r1), z * slope_y(r0)) - y
+        (sx0, sy0), (sx1, sy1) = (pixel_slopes(c, r, width, height, tx, ty)
+                                  for c, r in ((c0, r0), (c1, r1)))
+        dx = jnp.clip(x, z * sx0, z * sx1) - x
+        dy = jnp.clip(y, z * sy1, z * sy0) - y
         reach = radius[owner] * 1.001
         return dx * dx + dy * dy < reach * reach
     return keep
@@ -183,8 +183,7 @@ def tile_sums(view: View, width: int, height: int, budget: TileSplatBudget, pos,
     on = (cols < width) & (rows < height)
     tx = view.tan_half_fov * view.aspect
     ty = view.tan_half_fov
-    sx = ((cols.astype(dtype) + 0.5) / width * 2.0 - 1.0) * tx
-    sy = (1.0 - (rows.astype(dtype) + 0.5) / height * 2.0) * ty
+    sx, sy = pixel_slopes(cols.astype(dtype), rows.astype(dtype), width, height, tx, ty)
     zscene = to_tiles(depth, tile)
     t_sx, t_sy = pad_empty(sx, 0.0), pad_empty(sy, 0.0)
     t_z, t_on = pad_empty(zscene, 0.0), pad_empty(on, False)

@@ -62,7 +62,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from ._camera import View
+from ._camera import View, pixel_slopes
 from ._falloff import DIST2_FLOOR, LightFactor, lit_and_falloff
 from ._shadow import SOFTNESS_FLOOR, per_fragment
 from ._tile_splat import TileSplatBudget, binned, pad_empty, tile_grid, to_tiles, untile
@@ -127,8 +127,8 @@ def _kernel(scal_ref, item_ref, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, 
         lane = lax.broadcasted_iota(jnp.int32, (npx,), 0)
         col = (it % ntx) * tile + lane % tile
         row = (it // ntx) * tile + lane // tile
-        sx = ((col.astype(jnp.float32) + 0.5) / width * 2.0 - 1.0) * sc(_S["tx"])
-        sy = (1.0 - (row.astype(jnp.float32) + 0.5) / height * 2.0) * sc(_S["ty"])
+        sx, sy = pixel_slopes(col.astype(jnp.float32), row.astype(jnp.float32), width, height,
+                              sc(_S["tx"]), sc(_S["ty"]))
         zscene = depth_ref[pl.ds(it * npx, npx)]
         sums = _item_sums(i, chunk, sc, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, refs,
                           sx, sy, zscene, lit=lit, falloff=falloff, one_sided=one_sided,
@@ -247,29 +247,29 @@ def _shadow_taps(nmap, lu, lv, lz, sc, map_size: int, one_sided: bool, approx: b
 def _rcp(x, approx: bool):
     """1 / x. Compiled, PTX's rcp.approx.ftz.f32 (one special-function op, within 1 ulp):
     Triton writes a float32 division as div.full.f32, which adds range checks and scalings,
-    8 instructions of the pixel mode's loop step (156 of them with its 6 divisions: 1 / r,
-    the light-space depth's and the 4 taps'; 1 / r now comes from XLA). The divisors
-    here are a tap's 1 + 2^x >= 1, the light-space depth (0 only outside the light's
-    frustum, where the result is not used) and the falloff's squared distance (floored at
-    `DIST2_FLOOR`), so flushing subnormals changes nothing. In
-    Pallas's interpreter (`interpret=True`, a CPU, which runs no PTX) a plain division."""
-    if not approx:
-        return 1.0 / x
-    [y] = plgpu.elementwise_inline_asm("rcp.approx.ftz.f32 $0, $1;", args=[x],
-                                       constraints="=f,f", pack=1,
-                                       result_shape_dtypes=[jax.ShapeDtypeStruct.like(x)])
-    return y
+    8 instructions of the pixel mode's loop step (156 of them with its 6 divisions, 1 / r,
+    the light-space depth's and the 4 taps'; 1 / r now comes from XLA). The divisors here
+    are a tap's 1 + 2^x >= 1, the light-space depth (0 only outside the light's frustum,
+    where the result is not used) and the falloff's squared distance (floored at
+    `DIST2_FLOOR`), so flushing subnormals changes nothing. In Pallas's interpreter
+    (`interpret=True`, a CPU, which runs no PTX) a plain division."""
+    return _ptx("rcp.approx.ftz.f32", x, jnp.float32) if approx else 1.0 / x
 
 
 def _floor_int(x, approx: bool):
     """floor(x) as int32 for |x| well inside int32's range (texel coordinates). Compiled, one
     PTX cvt.rmi.s32.f32 instead of a floor and a conversion that clamps to int32's range
     first (4 instructions); in the interpreter, floor and convert."""
-    if not approx:
-        return jnp.floor(x).astype(jnp.int32)
-    [y] = plgpu.elementwise_inline_asm(
-        "cvt.rmi.s32.f32 $0, $1;", args=[x], constraints="=r,f", pack=1,
-        result_shape_dtypes=[jax.ShapeDtypeStruct(x.shape, jnp.int32)])
+    return _ptx("cvt.rmi.s32.f32", x, jnp.int32) if approx else jnp.floor(x).astype(jnp.int32)
+
+
+def _ptx(instruction: str, x, dtype):
+    """One PTX instruction `instruction out, x;` applied to float32 x elementwise, its
+    result of dtype (float32 or int32)."""
+    out = "f" if dtype == jnp.float32 else "r"
+    [y] = plgpu.elementwise_inline_asm(f"{instruction} $0, $1;", args=[x],
+                                       constraints=f"={out},f", pack=1,
+                                       result_shape_dtypes=[jax.ShapeDtypeStruct(x.shape, dtype)])
     return y
 
 

@@ -226,6 +226,14 @@ def test_kernel_lit_side_at_the_lights_edges(mode, one_sided, falloff, with_map)
     assert np.all(np.abs(g_lit - lit)[walls] <= wall_cov[walls] + atol)
 
 
+def _slopes64(view, w: int, h: int):
+    """The pixel centres' ray slopes in float64, written out here apart from the library's
+    `_camera.pixel_slopes`: columns sx [W] and rows sy [H] (row 0 at the top)."""
+    tx, ty = float(view.tan_half_fov) * float(view.aspect), float(view.tan_half_fov)
+    return (((np.arange(w) + 0.5) / w * 2.0 - 1.0) * tx,
+            (1.0 - (np.arange(h) + 0.5) / h * 2.0) * ty)
+
+
 def _on_the_lights_walls(view, light, w, h, pos, radius, fade, mode, beta, falloff,
                          band=2e-4):
     """([H, W] bool, [H, W]): the pixels where some fragment (kernel > 0) looks its lit side
@@ -236,9 +244,7 @@ def _on_the_lights_walls(view, light, w, h, pos, radius, fade, mode, beta, fallo
     by beta in "blend" mode; the scene's depth is far behind the smoke (no soft fade)."""
     f64 = lambda a: np.asarray(a, np.float64)
     e, rt, up, fw = (f64(a) for a in (view.eye, view.right, view.up, view.forward))
-    tx, ty = float(view.tan_half_fov) * float(view.aspect), float(view.tan_half_fov)
-    sx = ((np.arange(w) + 0.5) / w * 2.0 - 1.0) * tx
-    sy = (1.0 - (np.arange(h) + 0.5) / h * 2.0) * ty
+    sx, sy = _slopes64(view, w, h)
     dirn = fw + sx[None, :, None] * rt + sy[:, None, None] * up        # [H, W, 3]
     p, r, fd = f64(pos), f64(radius), f64(fade)
     d = p - e
@@ -429,10 +435,7 @@ def test_binned_pairs_are_the_tiles_the_discs_reach():
     tx0, tx1, ty0, ty1, live = (np.asarray(a) for a in boxes)
     x, y, z = (np.asarray(a, np.float64) for a in (xv, yv, zs))
     r = np.asarray(sm.radius, np.float64)
-    tx = float(view.tan_half_fov) * float(view.aspect)
-    ty = float(view.tan_half_fov)
-    sx = ((np.arange(w) + 0.5) / w * 2.0 - 1.0) * tx
-    sy = (1.0 - (np.arange(h) + 0.5) / h * 2.0) * ty
+    sx, sy = _slopes64(view, w, h)
     boxed, reached, near = set(), set(), set()
     for i in np.flatnonzero(live):
         qx = (z[i] * sx - x[i]) / r[i]
