@@ -25,17 +25,20 @@ one exp2 and one reciprocal. A reciprocal and a floor-to-int are single PTX inst
 (`_rcp`, `_floor_int`: Triton's division adds 7 of range checks and scalings). These and the
 rest above took the pixel mode's loop step from 156 to 113 SASS instructions and the kernel
 at 1024^2 with 259k particles from 18.7 to 14.2 ms on an H100 (the binning's corner-tile
-cut, `_tile_splat._disc_meets_tile`, then 11.2 ms). Before that, this loop had taken the
-kernel 24.8 -> 18.6 ms at 1024^2 and 1.79 -> 1.36 ms at 512^2 with 65k, against the earlier
-form, a [chunk, t^2] block of fragments a program (16 particles, 4 warps) with its formulas
-written per fragment; the loop with those per-fragment formulas was 24.0-24.4 ms, so the
-shared terms, not the loop, were the gain. Items of 32 to 128 particles ran alike (18.5-18.6
-ms; 64 kept), one warp for 64 pixels took 20.4 ms; on an H200, 256 particles ran alike too,
-and skipping a particle whose disc misses the tile inside the loop (a branch around the
-step) gained nothing, 18.68 against 18.63 ms, where leaving those pairs out of the binning
-gains 21%; skipping a particle's lit side where its coverage is 0 over the whole tile (a max
-over the tile a step) cost more than it saved (27.0 against 24.2 ms, the earlier formulas;
-`docs/bench/loop/profile_gpu_kernel_loop_h100.log`).
+cut, `_tile_splat._disc_meets_tile`, then 11.2 ms). The map then came with a border of its
+edge texels, so that the 4 taps are one index and constant offsets without clamps, and x/r,
+y/r negated (the subtraction compiled to a sign flip and a multiply-add): 113 -> 107, the
+kernel 11.19 -> 10.88 ms on an H200 (`docs/bench/loop/profile_gpu_kernel_pad_h200.log`).
+Before that, this loop had taken the kernel 24.8 -> 18.6 ms at 1024^2 and 1.79 -> 1.36 ms at
+512^2 with 65k, against the earlier form, a [chunk, t^2] block of fragments a program (16
+particles, 4 warps) with its formulas written per fragment; the loop with those per-fragment
+formulas was 24.0-24.4 ms, so the shared terms, not the loop, were the gain. Items of 32 to
+128 particles ran alike (18.5-18.6 ms; 64 kept), one warp for 64 pixels took 20.4 ms; on an
+H200, 256 particles ran alike too, and skipping a particle whose disc misses the tile inside
+the loop (a branch around the step) gained nothing, 18.68 against 18.63 ms, where leaving
+those pairs out of the binning gains 21%; skipping a particle's lit side where its coverage
+is 0 over the whole tile (a max over the tile a step) cost more than it saved (27.0 against
+24.2 ms, the earlier formulas; `docs/bench/loop/profile_gpu_kernel_loop_h100.log`).
 
 The lit side is the uncached additive rung's, `_falloff.lit_and_falloff` at the point the
 shadow mode looks up (`_shadow.shadow_point`): the soft weight of the 4 bilinear taps of the
@@ -140,16 +143,16 @@ def _kernel(scal_ref, item_ref, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, 
 
 def _item_sums(i, chunk, sc, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, refs, sx, sy,
                zscene, *, lit, falloff, one_sided, map_size, approx):
-    """Item i's sums over its tile's pixels [P] (coverage, [lit]), a loop over its particles,
-    one particle's P fragments a step; sx, sy, zscene [P] the pixels' slopes and the opaque
-    scene's depth; a particle's x, y and z come divided by its radius (xr, yr, zr: q = zr s
-    - (xr, yr)), its depth z too. What a fragment's formulas share with its pixel (its ray
-    and the ray's light-space slopes) is formed once, outside the loop, and what they share
-    with its particle once a step: the fragment's world point, on the pixel's ray at the
-    particle's depth, is affine in that depth, so each light-space coordinate is one
-    multiply-add a fragment; the shadow map comes scaled and negated, -(depth + bias)
-    log2(e) / s, so that a tap's soft weight is one multiply-add, one exp2 and one
-    reciprocal."""
+    """Item i's sums over its tile's pixels [P] (coverage, [lit]), a loop over its
+    particles, one particle's P fragments a step; sx, sy, zscene [P] the pixels' slopes and
+    the opaque scene's depth; a particle's x, y and z come divided by its radius, x and y
+    negated (xr = -x/r, yr = -y/r, zr = z/r: q = zr s + (xr, yr)), its depth z too. What a
+    fragment's formulas share with its pixel (its ray and the ray's light-space slopes) is
+    formed once, outside the loop, and what they share with its particle once a step: the
+    fragment's world point, on the pixel's ray at the particle's depth, is affine in that
+    depth, so each light-space coordinate is one multiply-add a fragment; the shadow map
+    comes scaled and negated, -(depth + bias) log2(e) / s, so that a tap's soft weight is
+    one multiply-add, one exp2 and one reciprocal."""
     inv_fade = sc(_S["inv_fade"])
     zsf = zscene * inv_fade                               # [P] the scene's depth / fade
     dot3 = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -174,8 +177,8 @@ def _item_sums(i, chunk, sc, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, ref
     def step(j, acc):
         c = cand_ref[i * chunk + j]
         zz, zr = z_ref[c], zr_ref[c]
-        qx = zr * sx - xr_ref[c]
-        qy = zr * sy - yr_ref[c]
+        qx = zr * sx + xr_ref[c]
+        qy = zr * sy + yr_ref[c]
         k1 = jnp.maximum(1.0 - (qx * qx + qy * qy), 0.0)
         # Lorach's contrast curve of `_splat.soft_particle` (p = 2): 2 u^2 up to u = 1/2,
         # then 1 - 2 (1 - u)^2, written 4 u - 1 - 2 u^2 so that both share u^2
@@ -215,7 +218,8 @@ def _shadow_taps(nmap, lu, lv, lz, sc, map_size: int, one_sided: bool, approx: b
     """`_shadow.shadow_factor` written out for fragments [P]: the soft weights of the 4
     bilinear taps of the shadow map around light-space point (x, y, z), given as lu = x (n /
     2) / tan_a, lv = y (n / 2) / tan, lz = z (n the map's side); 1 outside the light's
-    frustum. nmap the map scaled and negated as `_item_sums` says, [n * n]."""
+    frustum. nmap the map scaled and negated as `_item_sums` says, with a border of its edge
+    texels, [(n + 2) * (n + 2)]."""
     ms = float(map_size)
     off = 0.5 * ms - 0.5
     # lz = 0 gives inf or nan below, but lies outside (lz > near > 0), where uu, vv are 0
@@ -226,8 +230,11 @@ def _shadow_taps(nmap, lu, lv, lz, sc, map_size: int, one_sided: bool, approx: b
     uu, vv = jnp.where(inside, uu, 0.0), jnp.where(inside, vv, 0.0)
     i0, j0 = _floor_int(uu, approx), _floor_int(vv, approx)   # in [-1, n - 1] inside
     fu, fv = uu - i0.astype(jnp.float32), vv - j0.astype(jnp.float32)
-    ia, ib = jnp.maximum(i0, 0), jnp.minimum(i0 + 1, map_size - 1)
-    ra, rb = jnp.maximum(j0, 0) * map_size, jnp.minimum(j0 + 1, map_size - 1) * map_size
+    # the map comes with a border of its edge texels, [(n + 2) * (n + 2)]: the taps (i0, j0)
+    # to (i0 + 1, j0 + 1) are then padded texels (i0 + 1, j0 + 1) to (i0 + 2, j0 + 2), one
+    # index and three constant offsets, no clamps
+    n2 = map_size + 2
+    at = j0 * n2 + i0 + (n2 + 1)
     # sigma(m / s) = 1 / (1 + 2^(-m log2(e) / s)), m = depth + bias - z; one-sided
     # 2 sigma(min(m, 0) / s) (`_shadow.soft_step`), its factor 2 taken once after the taps'
     # bilinear blend
@@ -236,10 +243,10 @@ def _shadow_taps(nmap, lu, lv, lz, sc, map_size: int, one_sided: bool, approx: b
         tap = lambda at: _rcp(1.0 + jnp.exp2(jnp.maximum(lz2 + nmap[at], 0.0)), approx)
     else:
         tap = lambda at: _rcp(1.0 + jnp.exp2(lz2 + nmap[at]), approx)
-    ta = tap(ra + ia)
-    ta = ta + fu * (tap(ra + ib) - ta)
-    tb = tap(rb + ia)
-    tb = tb + fu * (tap(rb + ib) - tb)
+    ta = tap(at)
+    ta = ta + fu * (tap(at + 1) - ta)
+    tb = tap(at + n2)
+    tb = tb + fu * (tap(at + n2 + 1) - tb)
     blend = ta + fv * (tb - ta)
     return jnp.where(inside, 2.0 * blend if one_sided else blend, 1.0)
 
@@ -318,7 +325,7 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
                     raise ValueError("blend mode needs beta (render.shadow_blend)")
                 extra = [pad_empty(pos[:, k], 0.0) for k in range(3)]
             if shadow_map is not None:
-                smap = shadow_map.reshape(-1).astype(jnp.float32)
+                smap = jnp.pad(shadow_map.astype(jnp.float32), 1, mode="edge").reshape(-1)
                 # -(depth + bias) log2(e) / s: a tap's exponent is one multiply-add
                 extra.append(-(smap + bias) * log2e_over_s)
     map_size = int(shadow_map.shape[0]) if (lit in ("pixel", "blend")
@@ -327,8 +334,9 @@ def kernel_sums(view: View, width: int, height: int, budget: TileSplatBudget, po
                     target if with_lit else None)
     n_out = 2 if with_lit else 1
     size = (nt + 1) * npx
-    # x, y, z over the radius: a fragment's q is then one multiply-add an axis
-    ins = [scal, b.item_tile, b.cand.reshape(-1), b.x / b.radius, b.y / b.radius, b.z,
+    # x, y, z over the radius, x and y negated: a fragment's q is then one multiply-add an
+    # axis, q = z/r s + (-x/r)
+    ins = [scal, b.item_tile, b.cand.reshape(-1), -b.x / b.radius, -b.y / b.radius, b.z,
            b.z / b.radius, b.fade, dp] + extra
     zeros = jnp.zeros((size,), jnp.float32)
     call = pl.pallas_call(

@@ -207,11 +207,17 @@ def test_kernel_lit_side_at_the_lights_edges(mode, one_sided, falloff, with_map)
     assert cov.max() > 1.0
     # a shadow or a falloff in the lit sum; neither: the lit side is 1 (the kernel's too)
     assert (np.abs(lit - cov).max() > 0.1 * cov.max()) == (with_map or falloff)
-    # the falloff's distance |d0 + z dirn| to a light inside the smoke is a difference of
-    # terms ~20 long (the eye's distance) that leaves ~0.1: float32 keeps it to ~20/0.1
-    # ulps, and the two sides round it apart; on a GPU the falloff cases differed by 2.1e-5
-    # of a pixel's sum (before the pixels on the walls below were set apart)
-    rtol = 5e-5 if falloff and jax.default_backend() == "gpu" else 1e-5
+    # the fragment's offset from the light, d0 + z dirn, and with it the falloff's distance
+    # and the light-space point, is a difference of terms ~20 long (the eye's distance) that
+    # leaves ~0.5: float32 keeps it to ~40 ulps, and the two sides round it apart (a GPU
+    # contracts other products into fused multiply-adds than a CPU does); the map's texels
+    # are random depths 0.2-1.5 under softness 0.05, so a tap's weight changes by up to ~1 a
+    # texel and a position's rounding shows whole. Against tile_sums in float64, on an H200
+    # the kernel's worst pixel is off by 1.3e-4 of its value (of a tenth of the largest
+    # where less) with the map, XLA's float32 sums by 3.7e-5, and with the falloff by 8e-5
+    # and 5.7e-5, the kernel's reciprocals and floors exact or approximate alike; on a CPU
+    # by 3.6e-5 and 6e-6 (XLA 1.8e-5 and 3e-5)
+    rtol = 2e-4 if (falloff or with_map) and jax.default_backend() == "gpu" else 1e-5
     # the lit side jumps from the taps' blend to 1 at the light frustum's walls and planes,
     # where a fragment may round to either side: a pixel with such a fragment may differ by
     # that fragment's coverage times its falloff (a lit side lies in [0, 1]), the rest not
@@ -221,7 +227,7 @@ def test_kernel_lit_side_at_the_lights_edges(mode, one_sided, falloff, with_map)
     assert walls.mean() < 0.02, walls.mean()
     g_cov, g_lit = (np.asarray(a) for a in got)
     np.testing.assert_allclose(g_cov, cov, rtol=1e-5, atol=1e-5 * cov.max())
-    atol = rtol * np.abs(lit).max()
+    atol = 1e-5 * np.abs(lit).max()
     np.testing.assert_allclose(g_lit[~walls], lit[~walls], rtol=rtol, atol=atol)
     assert np.all(np.abs(g_lit - lit)[walls] <= wall_cov[walls] + atol)
 
