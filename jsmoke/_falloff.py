@@ -151,4 +151,4 @@ def falloff_sum(view, light_view, target, width, height, buckets, pos, radius, f
 
 
 falloff_sum_jit = stored_jit(falloff_sum, static_argnames=("width", "height", "buckets", "mode",
-                             "beta", "chunk_pixels"))
+                             "beta", "chunk_pixels"), keep=True)

@@ -225,8 +225,9 @@ def fragment_args(fr, cfg, mode: str | None = None, depth=None) -> tuple:
             cfg.soft_fade_distance, cfg.shadow_mode if mode is None else mode)
 
 
-count_jit = stored_jit(count, static_argnames=_STATIC + ("chunk_pixels",))
-build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"))
+count_jit = stored_jit(count, static_argnames=_STATIC + ("chunk_pixels",), keep=True)
+build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"),
+                       keep=True)
 
 
 def _fragment_values(cache: FragmentCache, softness):

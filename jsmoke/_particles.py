@@ -115,4 +115,5 @@ def simulate(c: ParticleConsts, noise, warmup: int, steps_per_frame: int,
     return jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state, states)
 
 
-simulate_jit = stored_jit(simulate, static_argnames=("warmup", "steps_per_frame", "frames"))
+simulate_jit = stored_jit(simulate, static_argnames=("warmup", "steps_per_frame", "frames"),
+                          keep=True)

@@ -28,7 +28,7 @@ from ._frame import (
     resolve_layout,
 )
 from ._mesh import SceneMesh, load_meshes
-from ._raster import rasterize_jit, shadow_map_jit, tile_counts
+from ._raster import rasterize_jit, shadow_map_jit, shadow_map_once_jit, tile_counts
 from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
 from ._shading import mesh_layer
@@ -36,10 +36,11 @@ from ._shadow import per_fragment
 from ._splat import auto_bound, check_footprint, footprint_px_jit, splat_sum_jit
 from ._stored_jit import stored_jit
 
-_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=("width", "height", "split_direct"))
+_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=("width", "height", "split_direct"),
+                             keep=True)
 
 
-@stored_jit(static_argnums=2, one_shot=True)
+@stored_jit(static_argnums=2, one_shot=True, keep=True)
 def _radius_fade(states, consts, smoke):
     """Billboard half-size and life fade [F, N] of the stacked states, from their ages."""
     ages = jax.vmap(particles.age, in_axes=(0, None))(states, consts)
@@ -82,8 +83,11 @@ def shadow_maps(scene: Scene, mesh: SceneMesh, light_views: list, cfg: RenderCon
     uniq = [0] if scene.light.orbit is None else list(range(n))
     budget = lay.tile_budget(*(tile_counts(light_views[f], occ, size, size, bottom_up=True,
                                            tile=lay.raster_tile) for f in uniq))
-    maps = {f: shadow_map_jit(light_views[f], occ, size, max_per_tile=budget,
-                              tile=lay.raster_tile, chunk=lay.raster_chunk) for f in uniq}
+    # a still light's one map is drawn once a prepare: a one-shot stage (its compile costs
+    # more than its run, and a later run reads the map back)
+    draw = shadow_map_once_jit if len(uniq) == 1 else shadow_map_jit
+    maps = {f: draw(light_views[f], occ, size, max_per_tile=budget, tile=lay.raster_tile,
+                    chunk=lay.raster_chunk) for f in uniq}
     return [maps[f if f in maps else 0] for f in range(n)]
 
 

@@ -150,7 +150,7 @@ def _tile_ranges(view: View, tri, width: int, height: int, bottom_up: bool, tile
     return j0 // tile, j1 // tile, i0 // tile, i1 // tile, live
 
 
-@stored_jit(static_argnames=("width", "height", "bottom_up", "tile"), one_shot=True)
+@stored_jit(static_argnames=("width", "height", "bottom_up", "tile"), one_shot=True, keep=True)
 def _tile_counts(view, tri, width, height, bottom_up, tile):
     """(NT,) int32: the number of (near-clipped) triangle boxes meeting each tile."""
     ntx, nty = tile_grid(width, height, tile)
@@ -597,7 +597,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
 
 
 rasterize_jit = stored_jit(rasterize, static_argnames=("width", "height", "max_per_tile",
-                           "bottom_up", "tile", "chunk"), one_shot=True)
+                           "bottom_up", "tile", "chunk"), one_shot=True, keep=True)
 
 
 def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_tile,
@@ -609,4 +609,8 @@ def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_til
                      bottom_up=True, tile=tile, chunk=chunk).depth
 
 
-shadow_map_jit = stored_jit(shadow_map, static_argnames=("size", "max_per_tile", "tile", "chunk"))
+_SHADOW_STATICS = ("size", "max_per_tile", "tile", "chunk")
+# a moving light's maps, one a frame: optimised; a still light's one map: a one-shot stage
+shadow_map_jit = stored_jit(shadow_map, static_argnames=_SHADOW_STATICS, keep=True)
+shadow_map_once_jit = stored_jit(shadow_map, static_argnames=_SHADOW_STATICS, one_shot=True,
+                                 keep=True)

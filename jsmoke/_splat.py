@@ -240,5 +240,6 @@ def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Position
 
 
 splat_sum_jit = stored_jit(splat_sum, static_argnames=("width", "height", "buckets",
-                           "chunk_pixels"))
-footprint_px_jit = stored_jit(footprint_px, static_argnames=("height",), one_shot=True)
+                           "chunk_pixels"), keep=True)
+footprint_px_jit = stored_jit(footprint_px, static_argnames=("height",), one_shot=True,
+                              keep=True)

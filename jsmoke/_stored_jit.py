@@ -34,6 +34,15 @@ that cannot be read back is deleted and the program compiled again; so is one th
 back but fails at its first run (`FirstRunChecked`). A program that cannot be serialized
 leaves a marker, and later runs compile it through JAX's cache.
 
+A stage whose outputs depend on its inputs alone and are computed once a prepare (`keep=True`:
+the G-buffer's and the shadow map's rasters, their tile counts, the mesh layer, ...) keeps its
+outputs too, under `results/` there: keyed by the program's file key and the bytes, dtypes and
+shapes of its dynamic inputs, so that a later call with the same inputs reads the outputs back
+and neither reads the executable nor runs it (the rasters were ~0.4 s of a ~2 s warm `jsmoke
+render`). Outputs over `RESULT_MAX_BYTES`, weakly typed ones (their type is not kept) and
+non-array ones are not kept; the folder is held to `RESULTS_MAX_BYTES`, the files read least
+lately deleted first; a file that cannot be read back is deleted and the stage run again.
+
 Reading an executable back is XLA's linking of its code, ~0.25 ms a kB on a 2-core CPU:
 0.8 s of a warm `jsmoke render`'s ~1 s prepare. XLA does it without Python's lock, so a
 command wrapped in `read_ahead` (render, fit) has the files its last run with the same scene
@@ -71,6 +80,11 @@ MEMORY_MAX = 32   # executables a function keeps in the process (each may hold a
 # one-shot stages on a CPU (stored_jit's one_shot)
 ONE_SHOT_OPTIONS = {"xla_backend_optimization_level": 0}
 stats = {"loaded": 0, "stored": 0, "compiled": 0, "failed": 0}
+# kept outputs of `keep` stages: read back, written
+result_stats = {"read": 0, "written": 0}
+RESULTS_SUBDIR = "results"
+RESULT_MAX_BYTES = 64 * 2**20      # one call's outputs
+RESULTS_MAX_BYTES = 1024 * 2**20   # the folder's, pruned past it
 
 
 def folder() -> Path | None:
@@ -396,6 +410,91 @@ def load_or_compile(name: str, lower, statics: str, leaves, treedef, fresh=None)
     return exe, True
 
 
+def result_path(name: str, statics: str, treedef, leaves) -> Path | None:
+    """Where the outputs of one call of a `keep` stage are kept: its program's file key and
+    the bytes, dtypes and shapes of its dynamic argument leaves, hashed; None where nothing
+    is kept (the store off, a key that is not stable, a leaf that is not an array)."""
+    import numpy as np
+    base = folder()
+    key = None if base is None else file_key(name, statics, treedef,
+                                             tuple(_aval(x) for x in leaves))
+    if key is None:
+        return None
+    h = hashlib.sha256(key.encode())
+    for x in leaves:
+        a = np.ascontiguousarray(jax.device_get(x))
+        if a.dtype.hasobject:
+            return None
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(memoryview(a).cast("B"))
+    return base / RESULTS_SUBDIR / f"{h.hexdigest()}.pkl"
+
+
+def read_result(path: Path):
+    """The outputs kept at path (a tree of arrays on the default device), or None: missing,
+    or unreadable (then deleted)."""
+    import numpy as np
+    try:
+        blob = path.read_bytes()
+    except OSError:
+        return None
+    try:
+        treedef, leaves = _Unpickler(io.BytesIO(blob)).load()
+        if not all(isinstance(a, np.ndarray) for a in leaves):
+            raise ValueError("not arrays")
+        out = jax.tree.unflatten(treedef, [jax.device_put(a) for a in leaves])
+    except Exception:   # a half-written or foreign file: run the stage again
+        path.unlink(missing_ok=True)
+        return None
+    try:
+        os.utime(path)      # read lately: pruned last
+    except OSError:
+        pass
+    result_stats["read"] += 1
+    return out
+
+
+def write_result(path: Path, out) -> bool:
+    """Keep one call's outputs (arrays, none weakly typed, RESULT_MAX_BYTES at most in
+    all); returns whether they were written."""
+    import numpy as np
+    leaves, treedef = jax.tree.flatten(out)
+    if not all(isinstance(x, jax.Array) and not getattr(x, "weak_type", False)
+               for x in leaves):
+        return False
+    arrays = [np.asarray(x) for x in jax.device_get(leaves)]
+    if sum(a.nbytes for a in arrays) > RESULT_MAX_BYTES:
+        return False
+    buf = io.BytesIO()
+    try:
+        _Pickler(buf, protocol=5).dump((treedef, arrays))
+    except Exception:
+        return False
+    if not _write_atomic(path, buf.getvalue()):
+        return False
+    result_stats["written"] += 1
+    _prune_results(path.parent)
+    return True
+
+
+def _prune_results(where: Path) -> None:
+    # the folder held to RESULTS_MAX_BYTES: the files read or written least lately go first
+    try:
+        files = [(e.stat().st_mtime, e.stat().st_size, e.path) for e in os.scandir(where)
+                 if e.is_file() and e.name.endswith(".pkl")]
+    except OSError:
+        return
+    total = sum(size for _, size, _ in files)
+    for _, size, name in sorted(files):
+        if total <= RESULTS_MAX_BYTES:
+            break
+        try:
+            os.unlink(name)
+            total -= size
+        except OSError:
+            pass
+
+
 class FirstRunChecked:
     """A read-back executable whose first run is waited for: one that fails there (XLA:CPU
     can write an executable that reads back but lacks a kernel, 'Function ... not found')
@@ -454,12 +553,13 @@ class StoredJit:
     """`jax.jit(fun, static_argnames=..., static_argnums=...)` whose programs are kept on
     disk (module docstring). Calls take the same arguments as the jitted function."""
 
-    def __init__(self, fun, static_argnames=(), static_argnums=(), one_shot=False):
+    def __init__(self, fun, static_argnames=(), static_argnums=(), one_shot=False,
+                 keep=False):
         if isinstance(static_argnames, str):
             static_argnames = (static_argnames,)
         if isinstance(static_argnums, int):
             static_argnums = (static_argnums,)
-        self._fun, self._one_shot = fun, one_shot
+        self._fun, self._one_shot, self._keep = fun, one_shot, keep
         # None, not (), where unset: jax.jit then infers each from the other by the signature
         self._jit_args = dict(static_argnames=static_argnames or None,
                               static_argnums=static_argnums or None)
@@ -530,6 +630,12 @@ class StoredJit:
                         for i, a in enumerate(args) if i in self._static_pos})
         statics.update({k: v for k, v in kwargs.items() if k in self._static_names})
         statics = tuple(sorted(statics.items()))
+        kept = result_path(self._name, repr(statics), treedef, leaves) if self._keep \
+            else None
+        if kept is not None:
+            out = read_result(kept)
+            if out is not None:
+                return out
         avals = tuple(_aval(x) for x in leaves)
         mem_key = (treedef, avals, statics, _settings())
         exe = self._mem.get(mem_key)
@@ -540,15 +646,24 @@ class StoredJit:
             while len(self._mem) >= MEMORY_MAX:
                 self._mem.pop(next(iter(self._mem)))
             self._mem[mem_key] = exe
-        return exe(*dyn_args, **dyn_kw)
+        out = exe(*dyn_args, **dyn_kw)
+        if kept is not None and write_result(kept, out):
+            # the next run reads the outputs, not the program: not on its read-ahead list
+            name = file_key(self._name, repr(statics), treedef, avals)
+            if _ahead.used is not None and f"{name}.bin" in _ahead.used:
+                _ahead.used.remove(f"{name}.bin")
+        return out
 
 
-def stored_jit(fun=None, *, static_argnames=(), static_argnums=(), one_shot=False):
+def stored_jit(fun=None, *, static_argnames=(), static_argnums=(), one_shot=False,
+               keep=False):
     """Decorator or call, as `jax.jit`: `stored_jit(f, static_argnames=("cfg",))`.
     one_shot: a stage that runs once per prepare, whose compile costs more than its run: on a
-    CPU it compiles at XLA's backend optimisation level 0 (ONE_SHOT_OPTIONS)."""
+    CPU it compiles at XLA's backend optimisation level 0 (ONE_SHOT_OPTIONS). keep: a stage
+    whose outputs are kept on disk by its inputs and read back by a later call with the same
+    inputs (module docstring): for stages of a prepare, whose inputs are the scene's."""
     if fun is None:
         return functools.partial(stored_jit, static_argnames=static_argnames,
-                                 static_argnums=static_argnums, one_shot=one_shot)
+                                 static_argnums=static_argnums, one_shot=one_shot, keep=keep)
     return StoredJit(fun, static_argnames=static_argnames, static_argnums=static_argnums,
-                     one_shot=one_shot)
+                     one_shot=one_shot, keep=keep)

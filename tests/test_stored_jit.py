@@ -3,6 +3,7 @@ is the program the first compiled, each thing that changes a program changes its
 a file that cannot be read back costs a compile, never a wrong result or a crash."""
 
 import os
+import re
 import subprocess
 import sys
 
@@ -23,6 +24,7 @@ def store(tmp_path, monkeypatch):
     monkeypatch.setattr(_stored_jit, "folder", lambda: tmp_path)
     monkeypatch.setattr(_stored_jit, "stats", {"loaded": 0, "stored": 0, "compiled": 0,
                                                "failed": 0})
+    monkeypatch.setattr(_stored_jit, "result_stats", {"read": 0, "written": 0})
     return tmp_path
 
 
@@ -62,6 +64,77 @@ def test_each_change_of_the_program_is_a_new_file(store, call):
     assert _stored_jit.stats["compiled"] == 2 and _stored_jit.stats["loaded"] == 0
     assert len(list(store.glob("*.bin"))) == 2
     assert np.all(np.isfinite(np.asarray(jax.tree.leaves(out)[0])))
+
+
+def _stage(x, y, n):
+    return {"a": x * n + y, "b": jnp.cumsum(x).astype(jnp.int32)}
+
+
+def _kept():
+    return StoredJit(_stage, static_argnames=("n",), keep=True)
+
+
+def test_a_kept_stage_reads_its_outputs_back_by_its_inputs(store):
+    x, y = np.arange(5, dtype=np.float32), np.float32(0.25)
+    first = _kept()(x, y, n=3)
+    assert _stored_jit.result_stats == {"read": 0, "written": 1}
+    assert _stored_jit.stats["compiled"] == 1
+    again = _kept()(x, y, n=3)
+    # read back: the program neither compiled nor read back, the outputs bit for bit
+    assert _stored_jit.result_stats["read"] == 1
+    assert _stored_jit.stats["compiled"] == 1 and _stored_jit.stats["loaded"] == 0
+    assert jax.tree.structure(again) == jax.tree.structure(first)
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(again)):
+        assert isinstance(b, jax.Array) and b.dtype == a.dtype and b.shape == a.shape
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(again["a"]), x * 3 + y)
+    # other bytes of one input, or another static: computed, not read
+    other = _kept()(x.copy() + np.float32(1e-6), y, n=3)
+    np.testing.assert_array_equal(np.asarray(other["a"]), (x + np.float32(1e-6)) * 3 + y)
+    _kept()(x, y, n=4)
+    assert _stored_jit.result_stats == {"read": 1, "written": 3}
+    assert len(list((store / _stored_jit.RESULTS_SUBDIR).glob("*.pkl"))) == 3
+
+
+def _weak(x):
+    return x + 1.0, 3.0
+
+
+def test_outputs_not_kept_whole_are_not_kept(store, monkeypatch):
+    # a weakly typed output (its type is not in the file) ...
+    x = np.arange(3, dtype=np.float32)
+    StoredJit(_weak, keep=True)(x)
+    out = StoredJit(_weak, keep=True)(x)
+    assert _stored_jit.result_stats == {"read": 0, "written": 0}
+    assert _stored_jit.stats["loaded"] == 1 and out[1].weak_type
+    # ... and outputs over the size limit
+    monkeypatch.setattr(_stored_jit, "RESULT_MAX_BYTES", 16)
+    _kept()(x, np.float32(1.0), n=2)
+    assert _stored_jit.result_stats["written"] == 0
+    assert not list(store.glob(f"{_stored_jit.RESULTS_SUBDIR}/*.pkl"))
+
+
+def test_an_unreadable_kept_output_is_computed_again(store):
+    x, y = np.arange(4, dtype=np.float32), np.float32(2.0)
+    _kept()(x, y, n=2)
+    [path] = (store / _stored_jit.RESULTS_SUBDIR).glob("*.pkl")
+    path.write_bytes(path.read_bytes()[:40])        # truncated
+    out = _kept()(x, y, n=2)
+    np.testing.assert_array_equal(np.asarray(out["a"]), x * 2 + y)
+    assert _stored_jit.result_stats == {"read": 0, "written": 2} and path.stat().st_size > 40
+
+
+def test_kept_outputs_are_pruned_least_lately_used_first(store, monkeypatch):
+    x, y = np.arange(4, dtype=np.float32), np.float32(2.0)
+    folder = store / _stored_jit.RESULTS_SUBDIR
+    _kept()(x, y, n=2)
+    [first] = folder.glob("*.pkl")
+    monkeypatch.setattr(_stored_jit, "RESULTS_MAX_BYTES", int(2.5 * first.stat().st_size))
+    _kept()(x, y, n=3)
+    os.utime(first, (1e9, 1e9))                 # read or written long ago
+    _kept()(x, y, n=4)
+    left = set(folder.glob("*.pkl"))
+    assert len(left) == 2 and first not in left
 
 
 def test_a_default_static_given_or_left_out_is_one_program(store):
@@ -384,6 +457,9 @@ def test_render_and_fit_read_back_in_a_new_process(tmp_path):
                    "--raw", str(tmp_path / f"r{i}.npy"), cache=cache)
         outs.append(out)
     assert "0 read back" in outs[0] and ", 0 compiled" in outs[1], outs
+    # the second render reads prepare's outputs back (the first wrote them) and writes none
+    assert re.search(r"kept stage outputs: 0 read back, [1-9]\d* written", outs[0]), outs
+    assert re.search(r"kept stage outputs: [1-9]\d* read back, 0 written", outs[1]), outs
     np.testing.assert_array_equal(np.load(tmp_path / "r0.npy"), np.load(tmp_path / "r1.npy"))
     # and what jax.jit alone renders
     np.testing.assert_array_equal(np.load(tmp_path / "r0.npy"), np.load(tmp_path / "plain.npy"))
@@ -397,10 +473,13 @@ def test_render_and_fit_read_back_in_a_new_process(tmp_path):
     assert reports[0]["num_steps"] == reports[1]["num_steps"] > 0
     assert reports[0]["stored_executables"]["compiled"] > 0
     assert reports[1]["stored_executables"]["compiled"] == 0
-    # the second reads back the solve and the Jacobian the first compiled, and prepare's
-    # programs, which the renders wrote
-    assert reports[1]["stored_executables"]["loaded"] > reports[0]["stored_executables"][
-        "compiled"]
+    # the second reads back the solve and the Jacobian the first compiled, and the outputs
+    # of prepare's stages, which the renders and the first fit kept
+    kept = [r["kept_stage_outputs"] for r in reports]
+    assert kept[0]["written"] > 0 and kept[1]["written"] == 0
+    assert kept[1]["read"] >= kept[0]["written"]
+    assert reports[1]["stored_executables"]["loaded"] + kept[1]["read"] > \
+        reports[0]["stored_executables"]["compiled"]
 
 
 def test_only_a_program_that_calls_lapack_needs_it_bound():

@@ -391,9 +391,12 @@ def cmd_fit(args) -> int:
         rep.update(scene=str(scene.path), frames=frames, views=views,
                    size=[r.width, r.height], targets=source, mask=args.mask,
                    noise_floor=floor or None)
+        from .._stored_jit import result_stats as kept
         from .._stored_jit import stats as stored
-        # this process's compiled programs: read back from disk, or compiled (and written)
+        # this process's compiled programs: read back from disk, or compiled (and written);
+        # and the outputs of prepare's stages read back or written (`stored_jit(keep=True)`)
         rep["stored_executables"] = dict(stored)
+        rep["kept_stage_outputs"] = dict(kept)
         write_report(report_path, rep)
         print(f"wrote {report_path}")
     if out_dir is not None:

@@ -64,9 +64,11 @@ def cmd_render(args) -> int:
         if args.verbose and "layout" in stats:
             print(stats["layout"])
         if args.verbose and args.backend == "jax":
+            from .._stored_jit import result_stats as kept
             from .._stored_jit import stats as stored
             print(f"stored executables: {stored['loaded']} read back, {stored['compiled']} "
-                  f"compiled ({stored['stored']} written)")
+                  f"compiled ({stored['stored']} written); kept stage outputs: "
+                  f"{kept['read']} read back, {kept['written']} written")
         write_frames(out, imgs, fps=fps, color=scene.color())
         if args.raw:
             write_raw(args.raw, imgs[0] if frames == 1 else imgs)
