@@ -84,7 +84,7 @@ stats = {"loaded": 0, "stored": 0, "compiled": 0, "failed": 0}
 result_stats = {"read": 0, "written": 0}
 RESULTS_SUBDIR = "results"
 RESULT_MAX_BYTES = 64 * 2**20      # one call's outputs
-RESULTS_MAX_BYTES = 1024 * 2**20   # the folder's, pruned past it
+RESULTS_MAX_BYTES = 512 * 2**20    # the folder's, pruned past it
 
 
 def folder() -> Path | None:
@@ -426,7 +426,7 @@ def result_path(name: str, statics: str, treedef, leaves) -> Path | None:
         if a.dtype.hasobject:
             return None
         h.update(f"{a.dtype.str}{a.shape}".encode())
-        h.update(memoryview(a).cast("B"))
+        h.update(a.data if a.size else b"")     # a C-contiguous buffer, or nothing
     return base / RESULTS_SUBDIR / f"{h.hexdigest()}.pkl"
 
 

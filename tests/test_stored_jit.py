@@ -94,6 +94,11 @@ def test_a_kept_stage_reads_its_outputs_back_by_its_inputs(store):
     _kept()(x, y, n=4)
     assert _stored_jit.result_stats == {"read": 1, "written": 3}
     assert len(list((store / _stored_jit.RESULTS_SUBDIR).glob("*.pkl"))) == 3
+    # an empty input (no particles in front of the camera, say) and a scalar one
+    empty = np.zeros((0, 3), np.float32)
+    for _ in range(2):
+        out = _kept()(empty, y, n=3)
+    assert out["a"].shape == (0, 3) and _stored_jit.result_stats == {"read": 2, "written": 4}
 
 
 def _weak(x):
