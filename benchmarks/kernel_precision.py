@@ -8,8 +8,11 @@ with the map alone and with the falloff too.
 Prints, for `tile_sums` in float32 and the kernel (compiled on a GPU, Pallas's interpreter
 elsewhere), the largest error against `tile_sums` in float64 over the frame's largest lit
 sum, and the largest relative error (relative to a pixel's value, or to a tenth of the
-largest where less). --exact compiles the kernel with plain divisions and floors in place of
-its single-instruction reciprocal and floor.
+largest where less); and for the kernel the test's own measure against `tile_sums` in
+float32, max |kernel - tile_sums| / (1e-5 max + rtol |tile_sums|) at rtol 1e-5 and 2e-4
+(over every pixel: the test sets apart those on the light frustum's walls; <= 1 passes).
+--exact compiles the kernel with plain divisions and floors in place of its
+single-instruction reciprocal and floor.
 """
 
 from __future__ import annotations
@@ -67,13 +70,17 @@ def main(argv=None) -> int:
     for falloff in (False, True):
         truth = sums(jnp.float64, falloff, False)
         scale = np.abs(truth).max()
-        for name, got in (("tile_sums float32", sums(jnp.float32, falloff, False)),
-                          ("kernel" + (" (exact)" if args.exact else ""),
-                           sums(jnp.float32, falloff, True))):
+        x32, kern = sums(jnp.float32, falloff, False), sums(jnp.float32, falloff, True)
+        for name, got in (("tile_sums float32", x32),
+                          ("kernel" + (" (exact)" if args.exact else ""), kern)):
             e = np.abs(got - truth)
             print(f"{'map + falloff' if falloff else 'map':14s} {name:18s} "
                   f"max error / max lit {e.max() / scale:.2e}, max relative "
                   f"{(e / np.maximum(np.abs(truth), 0.1 * scale)).max():.2e}")
+        d, top = np.abs(kern - x32), np.abs(x32).max()
+        ratio = lambda rtol: (d / (1e-5 * top + rtol * np.abs(x32))).max()
+        print(f"{'':14s} the test's measure, kernel against tile_sums float32: "
+              f"{ratio(1e-5):.2f} at rtol 1e-5, {ratio(2e-4):.2f} at rtol 2e-4")
     return 0
 
 

@@ -75,7 +75,14 @@ def loop_row(width: int, kparticles: int, frames: int, sets=(), with_gl: bool = 
     """One row: the loop's setup, first frame and median frame (in `layout`, a
     `_frame.Layout`, default this device's); prepare's time for all the frames and the
     prepared render's first and median frame (when with_prepared); the GL frame (when
-    with_gl and GL starts)."""
+    with_gl and GL starts). No stage's kept outputs are read or written (what is timed is
+    the stages' work)."""
+    from ._stored_jit import outputs_not_kept
+    with outputs_not_kept():
+        return _loop_row(width, kparticles, frames, sets, with_gl, layout, with_prepared)
+
+
+def _loop_row(width, kparticles, frames, sets, with_gl, layout, with_prepared) -> dict:
     import jax
     import numpy as np
 

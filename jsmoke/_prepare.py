@@ -33,11 +33,21 @@ from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
 from ._shading import mesh_layer
 from ._shadow import per_fragment
-from ._splat import auto_bound, check_footprint, footprint_px_jit, splat_sum_jit
-from ._stored_jit import stored_jit
+from ._splat import auto_bound, check_footprint, footprint_px_jit, splat_sum, splat_sum_jit
+from ._stored_jit import keeps_outputs, stored_jit
 
-_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=("width", "height", "split_direct"),
-                             keep=True)
+_LAYER_STATICS = ("width", "height", "split_direct")
+_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, keep=True)
+# for a prepare of few items: compiled at level 0 (a CPU), which costs ~16 ms more a run
+# (the default scene at 256^2) and ~0.3 s less to compile
+_mesh_layer_once_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, one_shot=True,
+                                  keep=True)
+_SPLAT_STATICS = ("width", "height", "buckets", "chunk_pixels")
+_splat_sum_once_jit = stored_jit(splat_sum, static_argnames=_SPLAT_STATICS, one_shot=True,
+                                 keep=True)
+#: the most (frame, view) items a prepare draws with the one-shot mesh layer and coverage
+#: sum: their level-0 runs cost ~35 ms more an item at 256^2 and save ~0.8 s of compiling
+ONE_SHOT_ITEMS = 4
 
 
 @stored_jit(static_argnums=2, one_shot=True, keep=True)
@@ -83,9 +93,10 @@ def shadow_maps(scene: Scene, mesh: SceneMesh, light_views: list, cfg: RenderCon
     uniq = [0] if scene.light.orbit is None else list(range(n))
     budget = lay.tile_budget(*(tile_counts(light_views[f], occ, size, size, bottom_up=True,
                                            tile=lay.raster_tile) for f in uniq))
-    # a still light's one map is drawn once a prepare: a one-shot stage (its compile costs
-    # more than its run, and a later run reads the map back)
-    draw = shadow_map_once_jit if len(uniq) == 1 else shadow_map_jit
+    # a still light's one map is drawn once a prepare: a one-shot stage where a later run
+    # reads the map back (its compile costs more than its run; unkept, its slower run at
+    # level 0 would be paid by every run, 0.1-0.2 s -> 0.4-0.6 s)
+    draw = shadow_map_once_jit if len(uniq) == 1 and keeps_outputs() else shadow_map_jit
     maps = {f: draw(light_views[f], occ, size, max_per_tile=budget, tile=lay.raster_tile,
                     chunk=lay.raster_chunk) for f in uniq}
     return [maps[f if f in maps else 0] for f in range(n)]
@@ -154,14 +165,17 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
     intensity = jnp.asarray(scene.light.intensity, jnp.float32)
     target = target_of(cfg)
     items = []
+    few = len(pairs) <= ONE_SHOT_ITEMS
+    layer_jit = _mesh_layer_once_jit if few else _mesh_layer_jit
+    cov_jit = _splat_sum_once_jit if few else splat_sum_jit
     for k, (f, v) in enumerate(pairs):
         cv = cams[v]
         layer = None
         if mesh is not None:
-            layer = _mesh_layer_jit(cv, r.width, r.height, gbuf[v], marr,
-                                    jnp.asarray(light_pos[f], jnp.float32), intensity,
-                                    light_views[f], maps[f], cfg.bias, cfg.background,
-                                    target, split_direct=cfg.has_opacity)
+            layer = layer_jit(cv, r.width, r.height, gbuf[v], marr,
+                              jnp.asarray(light_pos[f], jnp.float32), intensity,
+                              light_views[f], maps[f], cfg.bias, cfg.background, target,
+                              split_direct=cfg.has_opacity)
             if cfg.has_opacity:
                 layer = _opacity.mesh_opacity(layer, gbuf[v], marr["triangles"],
                                               light_views[f], opacity[f])
@@ -171,9 +185,8 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
                                              cv.eye)
             depth = layer.depth if layer is not None else \
                 jnp.full((r.height, r.width), cv.far, jnp.float32)
-            cov = splat_sum_jit(cv, r.width, r.height, cfg.buckets, pos, rad, fade, depth,
-                                cfg.soft_fade_distance,
-                                chunk_pixels=cfg.layout.splat_chunk_pixels)
+            cov = cov_jit(cv, r.width, r.height, cfg.buckets, pos, rad, fade, depth,
+                          cfg.soft_fade_distance, chunk_pixels=cfg.layout.splat_chunk_pixels)
             lit = None
             if target is not None and cfg.blend == "additive" and not cfg.has_shadow \
                     and not cfg.has_opacity:

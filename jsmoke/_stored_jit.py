@@ -39,9 +39,10 @@ the G-buffer's and the shadow map's rasters, their tile counts, the mesh layer, 
 outputs too, under `results/` there: keyed by the program's file key and the bytes, dtypes and
 shapes of its dynamic inputs, so that a later call with the same inputs reads the outputs back
 and neither reads the executable nor runs it (the rasters were ~0.4 s of a ~2 s warm `jsmoke
-render`). Outputs over `RESULT_MAX_BYTES`, weakly typed ones (their type is not kept) and
-non-array ones are not kept; the folder is held to `RESULTS_MAX_BYTES`, the files read least
-lately deleted first; a file that cannot be read back is deleted and the stage run again.
+render`). Outputs over `CALL_MAX_BYTES`, weakly typed ones (their type is not kept) and
+non-array ones are not kept; the folder is held to `FOLDER_MAX_BYTES`, the files read least
+lately deleted first (never one this process read or wrote, and a process stops writing
+past half of it); a file that cannot be read back is deleted and the stage run again.
 
 Reading an executable back is XLA's linking of its code, ~0.25 ms a kB on a 2-core CPU:
 0.8 s of a warm `jsmoke render`'s ~1 s prepare. XLA does it without Python's lock, so a
@@ -83,8 +84,10 @@ stats = {"loaded": 0, "stored": 0, "compiled": 0, "failed": 0}
 # kept outputs of `keep` stages: read back, written
 result_stats = {"read": 0, "written": 0}
 RESULTS_SUBDIR = "results"
-RESULT_MAX_BYTES = 64 * 2**20      # one call's outputs
-RESULTS_MAX_BYTES = 512 * 2**20    # the folder's, pruned past it
+KEEP_ENV = "JSMOKE_KEEP_OUTPUTS"   # off: no stage's outputs kept or read (the rest stays)
+CALL_MAX_BYTES = 64 * 2**20        # one call's outputs, kept whole or not at all
+FOLDER_MAX_BYTES = 512 * 2**20     # a folder's kept outputs, pruned past it
+_kept = {"off": 0, "touched": set(), "written_bytes": 0}
 
 
 def folder() -> Path | None:
@@ -410,24 +413,47 @@ def load_or_compile(name: str, lower, statics: str, leaves, treedef, fresh=None)
     return exe, True
 
 
+def keeps_outputs() -> bool:
+    """Whether `keep` stages keep and read their outputs: the stored level on (`folder`),
+    $JSMOKE_KEEP_OUTPUTS not off, and not inside `outputs_not_kept`."""
+    return not _kept["off"] and os.environ.get(KEEP_ENV, "").strip().lower() not in (
+        "0", "off", "none", "false") and folder() is not None
+
+
+@contextlib.contextmanager
+def outputs_not_kept():
+    """Within: `keep` stages run as plain stored programs, reading and writing no outputs
+    (what the benchmarks time is the stage's work, not a read of an earlier run's)."""
+    _kept["off"] += 1
+    try:
+        yield
+    finally:
+        _kept["off"] -= 1
+
+
 def result_path(name: str, statics: str, treedef, leaves) -> Path | None:
     """Where the outputs of one call of a `keep` stage are kept: its program's file key and
-    the bytes, dtypes and shapes of its dynamic argument leaves, hashed; None where nothing
-    is kept (the store off, a key that is not stable, a leaf that is not an array)."""
+    the bytes, dtypes and shapes of its dynamic argument leaves (arrays, NumPy values or
+    Python scalars), hashed; None where nothing is kept (`keeps_outputs` false, a key that
+    is not stable, a leaf whose bytes cannot be read: a PRNG key, an object)."""
     import numpy as np
-    base = folder()
-    key = None if base is None else file_key(name, statics, treedef,
-                                             tuple(_aval(x) for x in leaves))
+    if not keeps_outputs():
+        return None
+    key = file_key(name, statics, treedef, tuple(_aval(x) for x in leaves))
     if key is None:
         return None
     h = hashlib.sha256(key.encode())
-    for x in leaves:
-        a = np.ascontiguousarray(jax.device_get(x))
-        if a.dtype.hasobject:
-            return None
-        h.update(f"{a.dtype.str}{a.shape}".encode())
-        h.update(a.data if a.size else b"")     # a C-contiguous buffer, or nothing
-    return base / RESULTS_SUBDIR / f"{h.hexdigest()}.pkl"
+    try:
+        for x in leaves:
+            a = np.ascontiguousarray(jax.device_get(x))
+            if a.dtype.hasobject:
+                return None
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            # as bytes (a bfloat16 buffer has no format the hash reads); a 0-d array flat
+            h.update(a.reshape(-1).view(np.uint8))
+    except (TypeError, ValueError, BufferError):
+        return None
+    return folder() / RESULTS_SUBDIR / f"{h.hexdigest()}.pkl"
 
 
 def read_result(path: Path):
@@ -450,46 +476,63 @@ def read_result(path: Path):
         os.utime(path)      # read lately: pruned last
     except OSError:
         pass
+    _kept["touched"].add(path.name)
     result_stats["read"] += 1
     return out
 
 
 def write_result(path: Path, out) -> bool:
-    """Keep one call's outputs (arrays, none weakly typed, RESULT_MAX_BYTES at most in
-    all); returns whether they were written."""
+    """Keep one call's outputs (arrays, none weakly typed, CALL_MAX_BYTES at most in all;
+    none once this process wrote half of FOLDER_MAX_BYTES, which a run that kept more
+    would prune under itself); returns whether they were written."""
     import numpy as np
     leaves, treedef = jax.tree.flatten(out)
     if not all(isinstance(x, jax.Array) and not getattr(x, "weak_type", False)
                for x in leaves):
         return False
-    arrays = [np.asarray(x) for x in jax.device_get(leaves)]
-    if sum(a.nbytes for a in arrays) > RESULT_MAX_BYTES:
+    size = sum(x.nbytes for x in leaves)
+    if size > CALL_MAX_BYTES or _kept["written_bytes"] + size > FOLDER_MAX_BYTES // 2:
         return False
     buf = io.BytesIO()
     try:
+        arrays = [np.asarray(x) for x in jax.device_get(leaves)]
         _Pickler(buf, protocol=5).dump((treedef, arrays))
     except Exception:
         return False
     if not _write_atomic(path, buf.getvalue()):
         return False
+    _kept["touched"].add(path.name)
+    _kept["written_bytes"] += size
     result_stats["written"] += 1
     _prune_results(path.parent)
     return True
 
 
 def _prune_results(where: Path) -> None:
-    # the folder held to RESULTS_MAX_BYTES: the files read or written least lately go first
+    # the folder held to FOLDER_MAX_BYTES: the files read or written least lately go first,
+    # never one this process used (its next run reads it); other processes' temporary files
+    # (`_io.atomic_write`'s .tmp-*) are not kept outputs
+    files = []
     try:
-        files = [(e.stat().st_mtime, e.stat().st_size, e.path) for e in os.scandir(where)
-                 if e.is_file() and e.name.endswith(".pkl")]
+        entries = list(os.scandir(where))
     except OSError:
         return
+    for e in entries:
+        if not re.fullmatch(r"[0-9a-f]{64}\.pkl", e.name):
+            continue
+        try:
+            st = e.stat()
+        except OSError:         # removed meanwhile
+            continue
+        files.append((st.st_mtime, st.st_size, e.name))
     total = sum(size for _, size, _ in files)
     for _, size, name in sorted(files):
-        if total <= RESULTS_MAX_BYTES:
+        if total <= FOLDER_MAX_BYTES:
             break
+        if name in _kept["touched"]:
+            continue
         try:
-            os.unlink(name)
+            os.unlink(os.path.join(where, name))
             total -= size
         except OSError:
             pass

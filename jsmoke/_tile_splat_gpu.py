@@ -113,8 +113,8 @@ def _scalars(view: View, light: View | None, fade_distance, beta, log2e_over_s, 
 def _kernel(scal_ref, item_ref, cand_ref, xr_ref, yr_ref, z_ref, zr_ref, f_ref, depth_ref,
             *refs, width: int, height: int, tile: int, chunk: int, lit: str, falloff: bool,
             one_sided: bool, map_size: int, approx: bool):
-    # refs: [centre x, y, z (blend) | lit per particle (center)], [scaled, negated shadow
-    # map], then the outputs' aliased inputs and the outputs (cov, [lit])
+    # refs: [centre x, y, z (blend) | lit per particle (center)], [scaled, negated, padded
+    # shadow map, [(n + 2)^2]], then the outputs' aliased inputs and the outputs (cov, [lit])
     n_out = 1 if lit == "none" else 2
     outs = refs[len(refs) - n_out:]
     refs = refs[:len(refs) - 2 * n_out]

@@ -25,7 +25,14 @@ def store(tmp_path, monkeypatch):
     monkeypatch.setattr(_stored_jit, "stats", {"loaded": 0, "stored": 0, "compiled": 0,
                                                "failed": 0})
     monkeypatch.setattr(_stored_jit, "result_stats", {"read": 0, "written": 0})
+    monkeypatch.delenv(_stored_jit.KEEP_ENV, raising=False)
+    _new_process(monkeypatch)
     return tmp_path
+
+
+def _new_process(monkeypatch):
+    # what a process remembers of the kept outputs it used (a new run starts with none)
+    monkeypatch.setattr(_stored_jit, "_kept", {"off": 0, "touched": set(), "written_bytes": 0})
 
 
 def _affine(x, y, n, k=2):
@@ -99,6 +106,26 @@ def test_a_kept_stage_reads_its_outputs_back_by_its_inputs(store):
     for _ in range(2):
         out = _kept()(empty, y, n=3)
     assert out["a"].shape == (0, 3) and _stored_jit.result_stats == {"read": 2, "written": 4}
+    # the same bytes as another dtype, and a bfloat16 input (no buffer format of its own)
+    _kept()(x.view(np.int32), y, n=3)
+    half = x.astype(jnp.bfloat16)
+    for _ in range(2):
+        out = _kept()(half, y, n=3)
+    np.testing.assert_array_equal(np.asarray(out["a"]), half.astype(np.float32) * 3 + y)
+    assert _stored_jit.result_stats == {"read": 3, "written": 6}
+
+
+def test_outputs_not_kept_on_request(store, monkeypatch):
+    x, y = np.arange(4, dtype=np.float32), np.float32(2.0)
+    with _stored_jit.outputs_not_kept():
+        _kept()(x, y, n=2)
+    monkeypatch.setenv(_stored_jit.KEEP_ENV, "off")
+    _kept()(x, y, n=2)
+    assert _stored_jit.result_stats == {"read": 0, "written": 0}
+    assert _stored_jit.stats["loaded"] == 1       # the program itself is still kept
+    monkeypatch.delenv(_stored_jit.KEEP_ENV)
+    _kept()(x, y, n=2)
+    assert _stored_jit.result_stats == {"read": 0, "written": 1}
 
 
 def _weak(x):
@@ -113,7 +140,7 @@ def test_outputs_not_kept_whole_are_not_kept(store, monkeypatch):
     assert _stored_jit.result_stats == {"read": 0, "written": 0}
     assert _stored_jit.stats["loaded"] == 1 and out[1].weak_type
     # ... and outputs over the size limit
-    monkeypatch.setattr(_stored_jit, "RESULT_MAX_BYTES", 16)
+    monkeypatch.setattr(_stored_jit, "CALL_MAX_BYTES", 16)
     _kept()(x, np.float32(1.0), n=2)
     assert _stored_jit.result_stats["written"] == 0
     assert not list(store.glob(f"{_stored_jit.RESULTS_SUBDIR}/*.pkl"))
@@ -133,13 +160,35 @@ def test_kept_outputs_are_pruned_least_lately_used_first(store, monkeypatch):
     x, y = np.arange(4, dtype=np.float32), np.float32(2.0)
     folder = store / _stored_jit.RESULTS_SUBDIR
     _kept()(x, y, n=2)
-    [first] = folder.glob("*.pkl")
-    monkeypatch.setattr(_stored_jit, "RESULTS_MAX_BYTES", int(2.5 * first.stat().st_size))
+    [a] = folder.glob("*.pkl")
+    _new_process(monkeypatch)
     _kept()(x, y, n=3)
-    os.utime(first, (1e9, 1e9))                 # read or written long ago
+    [b] = set(folder.glob("*.pkl")) - {a}
+    os.utime(a, (1e9, 1e9))                     # written long ago, b less long ago
+    os.utime(b, (1e9 + 10, 1e9 + 10))
+    monkeypatch.setattr(_stored_jit, "FOLDER_MAX_BYTES", int(2.5 * a.stat().st_size))
+    _new_process(monkeypatch)
+    _kept()(x, y, n=2)                          # a read back: used lately
+    _new_process(monkeypatch)
     _kept()(x, y, n=4)
     left = set(folder.glob("*.pkl"))
-    assert len(left) == 2 and first not in left
+    assert len(left) == 2 and a in left and b not in left
+    assert _stored_jit.result_stats == {"read": 1, "written": 3}
+
+
+def test_a_process_prunes_nothing_it_used_and_stops_writing_past_half(store, monkeypatch):
+    x, y = np.arange(4, dtype=np.float32), np.float32(2.0)
+    _kept()(x, y, n=2)
+    [a] = (store / _stored_jit.RESULTS_SUBDIR).glob("*.pkl")
+    # a folder budget of 1.5 of these files, their outputs 32 bytes each
+    monkeypatch.setattr(_stored_jit, "FOLDER_MAX_BYTES", int(1.5 * a.stat().st_size))
+    _new_process(monkeypatch)
+    _kept()(x, y, n=2)                          # read back: this process uses it
+    monkeypatch.setattr(_stored_jit, "FOLDER_MAX_BYTES", 96)
+    _kept()(x, y, n=3)                          # 32 bytes, within half of 96: written
+    _kept()(x, y, n=4)                          # past half: not written
+    assert _stored_jit.result_stats == {"read": 1, "written": 2}
+    assert a.exists() and len(list(a.parent.glob("*.pkl"))) == 2
 
 
 def test_a_default_static_given_or_left_out_is_one_program(store):

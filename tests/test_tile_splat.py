@@ -212,11 +212,14 @@ def test_kernel_lit_side_at_the_lights_edges(mode, one_sided, falloff, with_map)
     # leaves ~0.5: float32 keeps it to ~40 ulps, and the two sides round it apart (a GPU
     # contracts other products into fused multiply-adds than a CPU does); the map's texels
     # are random depths 0.2-1.5 under softness 0.05, so a tap's weight changes by up to ~1 a
-    # texel and a position's rounding shows whole. Against tile_sums in float64, on an H200
-    # the kernel's worst pixel is off by 1.3e-4 of its value (of a tenth of the largest
-    # where less) with the map, XLA's float32 sums by 3.7e-5, and with the falloff by 8e-5
-    # and 5.7e-5, the kernel's reciprocals and floors exact or approximate alike; on a CPU
-    # by 3.6e-5 and 6e-6 (XLA 1.8e-5 and 3e-5)
+    # texel and a position's rounding shows whole. Against tile_sums in float64, on an H100
+    # and an H200 alike the kernel's worst pixel is off by 1.3e-4 of its value (of a tenth
+    # of the largest where less) with the map, XLA's float32 sums by 3.7e-5, and with the
+    # falloff by 8e-5 and 5.7e-5, the kernel's reciprocals and floors exact or approximate
+    # alike; on a CPU by 3.6e-5 and 6e-6 (XLA 1.8e-5 and 3e-5). This test's measure, the
+    # kernel against tile_sums over every pixel, is 1.40 at rtol 1e-5 and 0.36 at 2e-4 on
+    # an H200 with the map (benchmarks/kernel_precision.py; docs/bench/loop/
+    # kernel_precision_*.log)
     rtol = 2e-4 if (falloff or with_map) and jax.default_backend() == "gpu" else 1e-5
     # the lit side jumps from the taps' blend to 1 at the light frustum's walls and planes,
     # where a fragment may round to either side: a pixel with such a fragment may differ by

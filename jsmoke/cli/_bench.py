@@ -75,10 +75,17 @@ def cmd_frames(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from dataclasses import asdict
+    from .._stored_jit import outputs_not_kept
 
-    if args.loop or args.startup:
+    if args.startup:        # the commands run as a user runs them, kept outputs and all
         return cmd_frames(args)
+    # what the benchmarks time is the stages' work, not a read of an earlier run's outputs
+    with outputs_not_kept():
+        return cmd_frames(args) if args.loop else _cmd_sweep(args)
+
+
+def _cmd_sweep(args) -> int:
+    from dataclasses import asdict
 
     import jax
 
