@@ -33,7 +33,13 @@ from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
 from ._shading import mesh_layer
 from ._shadow import per_fragment
-from ._splat import auto_bound, check_footprint, footprint_px_jit, splat_sum, splat_sum_jit
+from ._splat import (
+    auto_bound,
+    check_footprint,
+    footprint_px_jit,
+    splat_sum_jit,
+    splat_sum_once_jit,
+)
 from ._stored_jit import keeps_outputs, stored_jit
 
 _LAYER_STATICS = ("width", "height", "split_direct")
@@ -42,9 +48,6 @@ _mesh_layer_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, keep=Tr
 # (the default scene at 256^2) and ~0.3 s less to compile
 _mesh_layer_once_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, one_shot=True,
                                   keep=True)
-_SPLAT_STATICS = ("width", "height", "buckets", "chunk_pixels")
-_splat_sum_once_jit = stored_jit(splat_sum, static_argnames=_SPLAT_STATICS, one_shot=True,
-                                 keep=True)
 #: the most (frame, view) items a prepare draws with the one-shot mesh layer and coverage
 #: sum: their level-0 runs cost ~35 ms more an item at 256^2 and save ~0.8 s of compiling
 ONE_SHOT_ITEMS = 4
@@ -167,7 +170,7 @@ def frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_v
     items = []
     few = len(pairs) <= ONE_SHOT_ITEMS
     layer_jit = _mesh_layer_once_jit if few else _mesh_layer_jit
-    cov_jit = _splat_sum_once_jit if few else splat_sum_jit
+    cov_jit = splat_sum_once_jit if few else splat_sum_jit
     for k, (f, v) in enumerate(pairs):
         cv = cams[v]
         layer = None

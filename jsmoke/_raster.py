@@ -610,7 +610,8 @@ def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_til
 
 
 _SHADOW_STATICS = ("size", "max_per_tile", "tile", "chunk")
-# a moving light's maps, one a frame: optimised; a still light's one map: a one-shot stage
+# a moving light's maps, one a frame: optimised; a still light's one map, where a later run
+# reads it back (`_prepare.shadow_maps`): a one-shot stage
 shadow_map_jit = stored_jit(shadow_map, static_argnames=_SHADOW_STATICS, keep=True)
 shadow_map_once_jit = stored_jit(shadow_map, static_argnames=_SHADOW_STATICS, one_shot=True,
                                  keep=True)
