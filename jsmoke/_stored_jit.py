@@ -431,16 +431,14 @@ def outputs_not_kept():
         _kept["off"] -= 1
 
 
-def result_path(name: str, statics: str, treedef, leaves) -> Path | None:
-    """Where the outputs of one call of a `keep` stage are kept: its program's file key and
-    the bytes, dtypes and shapes of its dynamic argument leaves (arrays, NumPy values or
-    Python scalars), hashed; None where nothing is kept (`keeps_outputs` false, a key that
-    is not stable, a leaf whose bytes cannot be read: a PRNG key, an object)."""
+def result_path(key: str | None, leaves) -> Path | None:
+    """Where the outputs of one call of a `keep` stage are kept: its program's file key
+    (`file_key`) and the bytes, dtypes and shapes of its dynamic argument leaves (arrays,
+    NumPy values or Python scalars), hashed; None where nothing is kept (`keeps_outputs`
+    false, a key that is not stable, a leaf whose bytes cannot be read: a PRNG key, an
+    object)."""
     import numpy as np
-    if not keeps_outputs():
-        return None
-    key = file_key(name, statics, treedef, tuple(_aval(x) for x in leaves))
-    if key is None:
+    if key is None or not keeps_outputs():
         return None
     h = hashlib.sha256(key.encode())
     try:
@@ -673,13 +671,13 @@ class StoredJit:
                         for i, a in enumerate(args) if i in self._static_pos})
         statics.update({k: v for k, v in kwargs.items() if k in self._static_names})
         statics = tuple(sorted(statics.items()))
-        kept = result_path(self._name, repr(statics), treedef, leaves) if self._keep \
-            else None
+        avals = tuple(_aval(x) for x in leaves)
+        program = file_key(self._name, repr(statics), treedef, avals) if self._keep else None
+        kept = result_path(program, leaves)
         if kept is not None:
             out = read_result(kept)
             if out is not None:
                 return out
-        avals = tuple(_aval(x) for x in leaves)
         mem_key = (treedef, avals, statics, _settings())
         exe = self._mem.get(mem_key)
         if exe is None:
@@ -692,9 +690,8 @@ class StoredJit:
         out = exe(*dyn_args, **dyn_kw)
         if kept is not None and write_result(kept, out):
             # the next run reads the outputs, not the program: not on its read-ahead list
-            name = file_key(self._name, repr(statics), treedef, avals)
-            if _ahead.used is not None and f"{name}.bin" in _ahead.used:
-                _ahead.used.remove(f"{name}.bin")
+            if _ahead.used is not None and f"{program}.bin" in _ahead.used:
+                _ahead.used.remove(f"{program}.bin")
         return out
 
 
