@@ -112,7 +112,7 @@ MUTANTS = (
       "np.tan(np.radians(fov_deg) / 2.0)", "np.tan(np.radians(fov_deg))",
       k(F, "billboard or footprint")),
     M("raster_ties_highest_face", "1", "jax", "jsmoke/_raster.py",
-      "(z <= view.far) & (z < best_z)", "(z <= view.far) & (z <= best_z)",
+      "(z <= far) & (z < best_z)", "(z <= far) & (z <= best_z)",
       k("tests/test_raster.py", "ties")),
     M("raster_no_tie_rule", "1", "jax", "jsmoke/_raster.py",
       "    o = owned.astype(dt)", "    o = jnp.zeros_like(owned).astype(dt)",
@@ -652,7 +652,7 @@ MUTANTS = (
       "tg.depth_fbo.clear(1.0, 0.0, 0.0, 0.0)",
       k(GL, "layers_and_parameters")),
     M("empty_pixels_inf", "7.6", "jax", "jsmoke/_raster.py",
-      "depth = jnp.where(empty, view.far, best_z)", "depth = jnp.where(empty, inf, best_z)",
+      "depth = jnp.where(empty, views[i].far, bz)", "depth = jnp.where(empty, inf, bz)",
       k("tests/test_raster.py", "linear_light_depth")),
     # --- §8 the rungs that absorb (beyond the thesis) ---------------------------------------
     M("over_front_includes_self", "8.1", "jax", "jsmoke/_over.py",

@@ -28,7 +28,15 @@ from ._frame import (
     resolve_layout,
 )
 from ._mesh import SceneMesh, load_meshes
-from ._raster import rasterize_jit, shadow_map_jit, shadow_map_once_jit, tile_counts
+from ._raster import (
+    RasterTarget,
+    rasterize_jit,
+    rasterize_many_once_jit,
+    shadow_map_jit,
+    shadow_map_once_jit,
+    tile_counts,
+    tile_counts_many,
+)
 from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
 from ._shading import mesh_layer
@@ -118,6 +126,28 @@ def gbuffers(mesh: SceneMesh | None, cams: dict, cfg: RenderConfig) -> dict:
         out[v] = rasterize_jit(cv, tris, width=cfg.width, height=cfg.height,
                                max_per_tile=budget, tile=lay.raster_tile, chunk=lay.raster_chunk)
     return out
+
+
+def rasters(scene: Scene, mesh: SceneMesh | None, light_views: list, cams: dict,
+            cfg: RenderConfig) -> tuple[list, dict]:
+    """(`shadow_maps`, `gbuffers`). Where a later run reads them back (`keeps_outputs`), a
+    still light's one map and the cameras' G-buffers are one stage: one program rasterises
+    them all (`rasterize_many`), so that a first run compiles the rasteriser once, not once
+    for the map and once for the camera (on a 2-core CPU each compile took ~1.2 s)."""
+    if not (cfg.has_shadow and scene.light.orbit is None and keeps_outputs() and cams):
+        return shadow_maps(scene, mesh, light_views, cfg), gbuffers(mesh, cams, cfg)
+    lay = cfg.layout
+    occ = jnp.asarray(mesh.triangles[mesh.casts_shadow])
+    tris = jnp.asarray(mesh.triangles)
+    size = scene.light.shadow_map_size
+    images = [(light_views[0], occ, size, size, True)] + [
+        (cv, tris, cfg.width, cfg.height, False) for cv in cams.values()]
+    counts = tile_counts_many(images, tile=lay.raster_tile)
+    targets = tuple(RasterTarget(w, h, up, lay.tile_budget(c))
+                    for (_, _, w, h, up), c in zip(images, counts))
+    out = rasterize_many_once_jit(tuple(im[0] for im in images), tuple(im[1] for im in images),
+                                  targets=targets, tile=lay.raster_tile, chunk=lay.raster_chunk)
+    return [out[0].depth] * len(light_views), dict(zip(cams, out[1:]))
 
 
 def measured_bound(scene: Scene, frames: int | None = None, views: tuple | None = None) -> int:
@@ -268,9 +298,8 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     cams = {v: camera_view(scene, v) for v in views}
 
     smoke = simulate_smoke(scene, nframes)
-    maps = shadow_maps(scene, mesh, light_views, cfg)
+    maps, gbuf = rasters(scene, mesh, light_views, cams, cfg)
     opacity, cfg = _opacity.opacity_maps(scene, smoke, light_views, cfg)
-    gbuf = gbuffers(mesh, cams, cfg)
     classes = None
     if smoke is not None:
         bound, buckets, classes = footprint_classes(scene, smoke, cams, pairs)

@@ -150,8 +150,16 @@ def _tile_ranges(view: View, tri, width: int, height: int, bottom_up: bool, tile
     return j0 // tile, j1 // tile, i0 // tile, i1 // tile, live
 
 
-@stored_jit(static_argnames=("width", "height", "bottom_up", "tile"), one_shot=True, keep=True)
-def _tile_counts(view, tri, width, height, bottom_up, tile):
+@stored_jit(static_argnames=("sizes", "tile"), one_shot=True, keep=True)
+def _tile_counts(views, tris, sizes, tile):
+    """(NT_i,) int32 for each image i: views[i] and tris[i] at sizes[i] (width, height,
+    bottom_up). One program for a prepare's images (its camera and its light), not one an
+    image size."""
+    return tuple(_counts_in_tiles(v, t, w, h, bu, tile)
+                 for v, t, (w, h, bu) in zip(views, tris, sizes))
+
+
+def _counts_in_tiles(view, tri, width, height, bottom_up, tile):
     """(NT,) int32: the number of (near-clipped) triangle boxes meeting each tile."""
     ntx, nty = tile_grid(width, height, tile)
     tx0, tx1, ty0, ty1, live = _tile_ranges(view, tri, width, height, bottom_up, tile)
@@ -175,11 +183,23 @@ def tile_capacity(view: View, triangles: Triangles, width: int, height: int, *,
 def tile_counts(view: View, triangles: Triangles, width: int, height: int, *,
                 bottom_up: bool = False, tile: int = 16) -> np.ndarray:
     """Candidates per tile, sorted in decreasing order (host side), for `tile_budget`."""
-    tri = jnp.asarray(triangles, jnp.result_type(view.eye))
-    width, height, tile = (operator.index(v) for v in (width, height, tile))
-    _check_args(tri, width, height, tile)
-    c = np.asarray(jax.device_get(_tile_counts(view, tri, width, height, bottom_up, tile)))
-    return np.sort(c)[::-1]
+    return tile_counts_many(((view, triangles, width, height, bottom_up),), tile=tile)[0]
+
+
+def tile_counts_many(images, *, tile: int = 16) -> list[np.ndarray]:
+    """`tile_counts` of several images, (view, triangles, width, height, bottom_up) each,
+    by one program."""
+    views, tris, sizes = [], [], []
+    tile = operator.index(tile)
+    for view, triangles, width, height, bottom_up in images:
+        tri = jnp.asarray(triangles, jnp.result_type(view.eye))
+        width, height = operator.index(width), operator.index(height)
+        _check_args(tri, width, height, tile)
+        views.append(view)
+        tris.append(tri)
+        sizes.append((width, height, bool(bottom_up)))
+    counts = jax.device_get(_tile_counts(tuple(views), tuple(tris), tuple(sizes), tile))
+    return [np.sort(np.asarray(c))[::-1] for c in counts]
 
 
 class TileBudget(NamedTuple):
@@ -374,7 +394,7 @@ def slot_owners(counts, slots: int):
 
 
 def sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, slots: int,
-                     one_key: bool | None = None, keep=None):
+                     one_key: bool | None = None, keep=None, grids=None):
     """(tile [slots], item [slots]) int32: every (tile, item) pair of N items' inclusive
     tile boxes (tx0..tx1, ty0..ty1, int32 [N], where live [N]), sorted by tile and then
     item; unused slots (tile NT, item N) at the end, pairs past `slots` dropped. The pairs
@@ -382,7 +402,10 @@ def sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, slots: int,
     + item where it fits 32 bits (one_key None; a CPU sorts one array ~3x faster than a
     key and a value), else by a stable sort on the tile carrying the item. keep, if given,
     (item, tile x, tile y) int32 [slots] -> bool [slots], drops the pairs it is False for
-    (they sort with the unused slots): a box's tiles that its item cannot reach."""
+    (they sort with the unused slots): a box's tiles that its item cannot reach. grids, if
+    given, (first, across) int32 [N]: item i's box is in a grid of its own, across[i] tiles
+    wide, whose tiles are first[i] on in one sequence of ntx * nty tiles for all the grids
+    (several images binned by one sort; pass ntx the total and nty 1)."""
     n_items = tx0.shape[0]
     nt = ntx * nty
     wx = tx1 - tx0 + 1
@@ -392,7 +415,12 @@ def sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, slots: int,
     tx, ty = tx0[owner] + local % w, ty0[owner] + local // w
     if keep is not None:
         used = used & keep(owner, tx, ty)
-    key = jnp.where(used, ty * ntx + tx, nt)
+    if grids is None:
+        tile_of = ty * ntx + tx
+    else:
+        first, across = grids
+        tile_of = first[owner] + ty * across[owner] + tx
+    key = jnp.where(used, tile_of, nt)
     item = jnp.where(used, owner, n_items)
     if one_key is None:
         one_key = (nt + 1) * (n_items + 1) < 2**32
@@ -417,23 +445,33 @@ def first_of_keys(key, n: int):
                             method=method).astype(jnp.int32)
 
 
-def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int, pairs: int | None = None):
+def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int, pairs: int | None = None,
+         grids=None):
     """(NT, k) int32 candidate lists, tile-major, each in increasing face order; F marks an
     empty slot.
 
     Every (tile, triangle) pair of the boxes is enumerated into `pairs` slots (default
     NT * k, enough when no tile holds more than k; `TileBudget.pairs`, the total over tiles,
     is ~10x fewer for a real mesh), triangle-major, then sorted by (tile, face)
-    (`sorted_box_pairs`)."""
+    (`sorted_box_pairs`; grids: its grids, for the triangles of several images at once)."""
     f_count = tx0.shape[0]
     nt = ntx * nty
     n = nt * k if pairs is None else max(int(pairs), 1)
-    key, face = sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx, nty, n)
+    key, face = sorted_box_pairs(tx0, tx1, ty0, ty1, live, ntx, nty, n, grids=grids)
     first = first_of_keys(key, nt)
     count = first[1:] - first[:-1]
     j = jnp.arange(k, dtype=jnp.int32)[None, :]
     pos = jnp.minimum(first[:-1, None] + j, n - 1)
     return jnp.where(j < count[:, None], face[pos], f_count)
+
+
+class RasterTarget(NamedTuple):
+    """One image of `rasterize_many` (static): its size, its row order (`rasterize`'s
+    bottom_up) and its work budget (`rasterize`'s max_per_tile: an int or a `TileBudget`)."""
+    width: int
+    height: int
+    bottom_up: bool
+    budget: TileBudget | int
 
 
 def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
@@ -454,69 +492,148 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
     scan if it has a group: the same image, less work). chunk:
     candidates tested per scan step (`_frame.Layout.raster_chunk`).
     """
-    pairs = group = None
-    if isinstance(max_per_tile, TileBudget):
-        pairs = None if max_per_tile.pairs is None else operator.index(max_per_tile.pairs)
-        group = None if max_per_tile.group is None else operator.index(max_per_tile.group)
-        max_per_tile = max_per_tile.capacity
-    dt = jnp.result_type(view.eye)
-    tri = jnp.asarray(triangles, dt)
-    width, height, tile, max_per_tile = (
-        operator.index(v) for v in (width, height, tile, max_per_tile))
-    _check_args(tri, width, height, tile)
-    if max_per_tile < 1:
-        raise ValueError(f"max_per_tile must be >= 1, got {max_per_tile}")
-    if bottom_up and width != height:
-        raise ValueError(f"a bottom-up (shadow map) raster is square, got {width}x{height}")
-    f_count = tri.shape[0]
-    ntx, nty = tile_grid(width, height, tile)
-    nt, npx = ntx * nty, tile * tile
-    chunk = min(operator.index(chunk), max_per_tile)
-    k = -(-max_per_tile // chunk) * chunk
+    return rasterize_many((view,), (triangles,),
+                          (RasterTarget(width, height, bottom_up, max_per_tile),),
+                          tile=tile, chunk=chunk)[0]
 
-    # Per-pixel rays, padded to whole tiles and laid out (tile, pixel in tile).
-    rays = texel_rays(view, width) if bottom_up else pixel_rays(view, width, height)
-    rays = jnp.pad(rays, ((0, nty * tile - height), (0, ntx * tile - width), (0, 0)),
-                   mode="edge")
-    rays = rays.reshape(nty, tile, ntx, tile, 3).transpose(0, 2, 1, 3, 4).reshape(nt, npx, 3)
-    d = (rays[:, :, 0], rays[:, :, 1], rays[:, :, 2])  # (NT, P) each
-    dnorm = jnp.linalg.norm(rays, axis=2)
-    # GL's snapped window coordinates (1/SUBPIXEL px, pixel centres at integers, y up) of
-    # each tile's first pixel, and each pixel's offset from it in pixels: what the snapped
-    # edge functions are stepped over (_snapped_inside).
+
+def rasterize_many(views: tuple, triangles: tuple, targets: tuple, *, tile: int = 16,
+                   chunk: int = 8) -> tuple:
+    """`rasterize` of several images at once: views[i] and triangles[i] (F_i, 3, 3) into
+    the image targets[i] (`RasterTarget`), one `Fragments` each (faces index triangles[i]).
+
+    One program for all: the images' tiles are binned by one sort and scanned by one loop
+    body, so that a camera's G-buffer and a shadow map compile the rasteriser once, not once
+    per image size (a CPU's cold `jsmoke render` compiled it twice, ~1.2 s each). The
+    images' results are those of `rasterize` one image at a time (the same arithmetic per
+    pixel and candidate). Their budgets must agree on the grouped scan (`TileBudget.group`),
+    which sorts the tiles of all the images together."""
+    n = len(views)
+    if n < 1 or len(triangles) != n or len(targets) != n:
+        raise ValueError(f"rasterize_many: {n} views, {len(triangles)} triangle sets and "
+                         f"{len(targets)} targets (one each, at least one)")
+    caps, pair_slots, groups = [], [], set()
+    for t in targets:
+        b = t.budget
+        if isinstance(b, TileBudget):
+            caps.append(operator.index(b.capacity))
+            pair_slots.append(None if b.pairs is None else operator.index(b.pairs))
+            groups.add(None if b.group is None else operator.index(b.group))
+        else:
+            caps.append(operator.index(b))
+            pair_slots.append(None)
+            groups.add(None)
+    if len(groups) != 1:
+        raise ValueError(f"rasterize_many: the targets' budgets group differently: {groups}")
+    group = groups.pop()
+    dt = jnp.result_type(views[0].eye)
+    tris = [jnp.asarray(t, dt) for t in triangles]
+    sizes = [(operator.index(t.width), operator.index(t.height), bool(t.bottom_up))
+             for t in targets]
+    tile = operator.index(tile)
+    for tri, (width, height, bottom_up), cap in zip(tris, sizes, caps):
+        _check_args(tri, width, height, tile)
+        if cap < 1:
+            raise ValueError(f"max_per_tile must be >= 1, got {cap}")
+        if bottom_up and width != height:
+            raise ValueError(f"a bottom-up (shadow map) raster is square, got {width}x{height}")
     if tile > 32:
         raise ValueError(f"tile must be <= 32 (the snapped edge test's range), got {tile}")
-    tcol = jnp.arange(ntx, dtype=jnp.int32) * tile
-    trow = jnp.arange(nty, dtype=jnp.int32) * tile
-    trow = trow if bottom_up else (height - 1) - trow
-    origin = (jnp.broadcast_to(tcol[None, :], (nty, ntx)).reshape(nt, 1) * SUBPIXEL,
-              jnp.broadcast_to(trow[:, None], (nty, ntx)).reshape(nt, 1) * SUBPIXEL)
+    npx = tile * tile
+    chunk = min(operator.index(chunk), max(caps))
+    per_k = [-(-cap // chunk) * chunk for cap in caps]
+    k = max(per_k)
+    grids = [tile_grid(w, h, tile) for w, h, _ in sizes]
+    nts = [ntx * nty for ntx, nty in grids]
+    nt = sum(nts)
+    tile_at = np.cumsum([0] + nts)          # image i's tiles: tile_at[i] .. tile_at[i + 1]
+    f_counts = [tri.shape[0] for tri in tris]
+    face_at = np.cumsum([0] + f_counts)     # its triangles in the joint list: face_at[i] on
+    f_count = int(face_at[-1])              # the empty slot: a zero row (d . n == 0)
+
+    def tiled(view, width, height, bottom_up, ntx, nty):
+        """Per-pixel rays (NT, P, 3), padded to whole tiles, and each tile's first pixel in
+        GL's snapped window coordinates (1/SUBPIXEL px, pixel centres at integers, y up):
+        what the snapped edge functions are stepped over (_snapped_inside)."""
+        rays = texel_rays(view, width) if bottom_up else pixel_rays(view, width, height)
+        rays = jnp.pad(rays, ((0, nty * tile - height), (0, ntx * tile - width), (0, 0)),
+                       mode="edge")
+        rays = rays.reshape(nty, tile, ntx, tile, 3).transpose(0, 2, 1, 3, 4)
+        tcol = jnp.arange(ntx, dtype=jnp.int32) * tile
+        trow = jnp.arange(nty, dtype=jnp.int32) * tile
+        trow = trow if bottom_up else (height - 1) - trow
+        origin = (jnp.broadcast_to(tcol[None, :], (nty, ntx)).reshape(-1, 1) * SUBPIXEL,
+                  jnp.broadcast_to(trow[:, None], (nty, ntx)).reshape(-1, 1) * SUBPIXEL)
+        return rays.reshape(ntx * nty, npx, 3), origin
+
+    def coefficients(view, tri, width, height):
+        """Per-triangle coefficients (F, _NCOEF): the three edge normals (inside test,
+        barycentrics), the face normal n and n . (v0 - eye) (depth: better conditioned than
+        the sum of the edge functions), the inside tolerance without its |d|, and the
+        snapped edges."""
+        v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
+        eye = view.eye
+        n0, n1, n2 = (_edge_normal(v1, v2, eye), _edge_normal(v2, v0, eye),
+                      _edge_normal(v0, v1, eye))
+        nrm = jnp.cross(v1 - v0, v2 - v0)
+        vol = jnp.sum((v0 - eye[None, :]) * nrm, axis=1, keepdims=True)
+        reach = jnp.max(jnp.linalg.norm(tri - eye[None, None, :], axis=2), axis=1)
+        edge = jnp.max(jnp.linalg.norm(tri - jnp.roll(tri, 1, axis=1), axis=2), axis=1)
+        tol = (INSIDE_TOL * reach * edge)[:, None]
+        snapped, snap = _snapped_edges(view, tri, width, height)
+        return jnp.concatenate([n0, n1, n2, nrm, vol, tol, snapped,
+                                snap[:, None].astype(dt)], axis=1)
+
+    parts = [tiled(v, w, h, bu, ntx, nty)
+             for v, (w, h, bu), (ntx, nty) in zip(views, sizes, grids)]
+    rays = jnp.concatenate([p[0] for p in parts]) if n > 1 else parts[0][0]
+    origin = tuple(jnp.concatenate([p[1][i] for p in parts]) for i in range(2)) if n > 1 \
+        else parts[0][1]
+    d = (rays[:, :, 0], rays[:, :, 1], rays[:, :, 2])  # (NT, P) each
+    dnorm = jnp.linalg.norm(rays, axis=2)
+    # each pixel's offset in pixels from its tile's first one (window y up); per tile where
+    # the images' row orders differ
     pu = jnp.arange(npx, dtype=jnp.int32) % tile
     pv = jnp.arange(npx, dtype=jnp.int32) // tile
-    offset = (pu[None, :], (pv if bottom_up else -pv)[None, :])
+    ups = {bu for _, _, bu in sizes}
+    if len(ups) == 1:
+        offset = (pu[None, :], (pv if ups.pop() else -pv)[None, :])
+    else:
+        sign = np.concatenate([np.full(m, 1 if bu else -1, np.int32)
+                               for m, (_, _, bu) in zip(nts, sizes)])
+        offset = (pu[None, :], jnp.asarray(sign)[:, None] * pv[None, :])
+    # each tile's clip distances: the view's (scalars for one image)
+    if n == 1:
+        near, far = views[0].near, views[0].far
+    else:
+        near, far = (jnp.concatenate([jnp.broadcast_to(getattr(v, a), (m, 1))
+                                      for v, m in zip(views, nts)]) for a in ("near", "far"))
 
-    # Per-triangle coefficients: the three edge normals (inside test, barycentrics), the
-    # face normal n and n . (v0 - eye) (depth: better conditioned than the sum of the edge
-    # functions), and the inside tolerance without its |d|. A zero row at index F stands
-    # for an empty slot (d . n == 0: never a hit).
-    v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
-    eye = view.eye
-    n0, n1, n2 = _edge_normal(v1, v2, eye), _edge_normal(v2, v0, eye), _edge_normal(v0, v1, eye)
-    n = jnp.cross(v1 - v0, v2 - v0)
-    vol = jnp.sum((v0 - eye[None, :]) * n, axis=1, keepdims=True)
-    reach = jnp.max(jnp.linalg.norm(tri - eye[None, None, :], axis=2), axis=1)
-    edge = jnp.max(jnp.linalg.norm(tri - jnp.roll(tri, 1, axis=1), axis=2), axis=1)
-    tol = (INSIDE_TOL * reach * edge)[:, None]
-    snapped, snap = _snapped_edges(view, tri, width, height)
-    coef = jnp.concatenate([n0, n1, n2, n, vol, tol, snapped, snap[:, None].astype(dt)], axis=1)
-    coef = jnp.concatenate([coef, jnp.zeros((1, _NCOEF), dt)], axis=0)  # (F + 1, _NCOEF)
+    # A zero row at index F (the images' triangles in one list) stands for an empty slot
+    # (d . n == 0: never a hit).
+    coef = jnp.concatenate([coefficients(v, tri, w, h)
+                            for v, tri, (w, h, _) in zip(views, tris, sizes)]
+                           + [jnp.zeros((1, _NCOEF), dt)], axis=0)  # (F + 1, _NCOEF)
 
     def dots(d, kc):  # d . n0, d . n1, d . n2, d . n, for kc of d's rank + 1
         return [d[0] * kc[..., 3 * i] + d[1] * kc[..., 3 * i + 1] + d[2] * kc[..., 3 * i + 2]
                 for i in range(4)]
 
-    tx0, tx1, ty0, ty1, live = _tile_ranges(view, tri, width, height, bottom_up, tile)
-    cand = _bin(tx0, tx1, ty0, ty1, live, ntx, nty, k, pairs)  # (NT, K)
+    boxes = [_tile_ranges(v, tri, w, h, bu, tile)
+             for v, tri, (w, h, bu) in zip(views, tris, sizes)]
+    if n == 1:
+        (ntx, nty), = grids
+        cand = _bin(*boxes[0], ntx, nty, k, pair_slots[0])  # (NT, K)
+    else:
+        # one sort for all the images: each triangle's box in its image's grid
+        tx0, tx1, ty0, ty1, live = (jnp.concatenate([b[i] for b in boxes]) for i in range(5))
+        first = np.concatenate([np.full(f, tile_at[i], np.int32)
+                                for i, f in enumerate(f_counts)])
+        across = np.concatenate([np.full(f, grids[i][0], np.int32)
+                                 for i, f in enumerate(f_counts)])
+        slots = sum(m * kk if p is None else p for m, kk, p in zip(nts, per_k, pair_slots))
+        cand = _bin(tx0, tx1, ty0, ty1, live, nt, 1, k, slots,
+                    grids=(jnp.asarray(first), jnp.asarray(across)))
     inf = jnp.asarray(jnp.inf, dt)
     no_face = jnp.asarray(f_count, jnp.int32)
 
@@ -526,8 +643,11 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
         t, kk = cand.shape
         cand = cand.reshape(t, kk // chunk, chunk).transpose(1, 2, 0)  # (K / C, C, T)
         init = (jnp.full((t, npx), inf), jnp.full((t, npx), no_face))
-        step = functools.partial(_step, d, dnorm, origin, chunk)
+        step = functools.partial(_step, d, dnorm, origin, offset, near, far, chunk)
         return lax.scan(step, init, cand)[0]
+
+    def per_tile(x, at):   # a per-tile value [NT, ...] at tiles `at`; one shared by all as is
+        return x[at] if jnp.ndim(x) and x.shape[0] == nt else x
 
     def nearest_grouped(tiles, count):
         """(best_z, best_f) [G, P] of the tiles `tiles` [G] against their first
@@ -535,13 +655,15 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
         padding entry (tile nt, count 0) scans tile nt - 1's lists; its result is dropped."""
         at = jnp.minimum(tiles, nt - 1)
         dg, ng, og = tuple(x[at] for x in d), dnorm[at], tuple(o[at] for o in origin)
+        offg = tuple(per_tile(o, at) for o in offset)
+        near_g, far_g = per_tile(near, at), per_tile(far, at)
         cg = cand[at].reshape(-1, k // chunk, chunk).transpose(1, 2, 0)  # (K / C, C, G)
         steps = (jnp.max(count) + chunk - 1) // chunk
         init = (jnp.full((tiles.shape[0], npx), inf), jnp.full((tiles.shape[0], npx), no_face))
-        body = lambda i, carry: _step(dg, ng, og, chunk, carry, cg[i])[0]
+        body = lambda i, carry: _step(dg, ng, og, offg, near_g, far_g, chunk, carry, cg[i])[0]
         return lax.fori_loop(0, steps, body, init)
 
-    def _step(d, dnorm, origin, chunk, carry, cidx):  # cidx: (C, T) face indices
+    def _step(d, dnorm, origin, offset, near, far, chunk, carry, cidx):  # cidx: (C, T)
         kc = coef[cidx][:, :, None, :]  # (C, T, 1, _NCOEF)
         # One candidate at a time, elementwise over (NT, P): XLA fuses the chunk into one
         # loop over pixels that keeps the running nearest hit in registers (a reduction
@@ -558,7 +680,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
             by_gl = _snapped_inside(offset, sq[j], sx[j], sy[j])
             inside = jnp.where(kj[..., _NCOEF - 1] > 0, by_gl, by_ray)
             z = kj[..., 12] / s
-            take = inside & (z >= view.near) & (z <= view.far) & (z < best_z)
+            take = inside & (z >= near) & (z <= far) & (z < best_z)
             best_z = jnp.where(take, z, best_z)
             best_f = jnp.where(take, cidx[j][:, None], best_f)
         return (best_z, best_f), None
@@ -578,26 +700,40 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
         best_z = jnp.full((nt, npx), inf).at[order].set(bz.reshape(-1, npx), mode="drop")
         best_f = jnp.full((nt, npx), no_face).at[order].set(bf.reshape(-1, npx), mode="drop")
 
-    # Barycentrics of the winner only, from the same edge functions.
-    e0, e1, e2, s = dots(d, coef[best_f])  # (NT, P)
-    e = jnp.stack([e0, e1, e2], axis=-1) * jnp.sign(s)[..., None]
-    e = jnp.maximum(e, 0.0)  # tolerance-accepted centres: clamp, then renormalise
-    empty = best_f == f_count
-    tot = jnp.sum(e, axis=-1, keepdims=True)
-    bary = jnp.where(empty[..., None], 0.0, e / jnp.where(empty[..., None], 1.0, tot))
-    face = jnp.where(empty, -1, best_f)
-    depth = jnp.where(empty, view.far, best_z)
+    def fragments(i):
+        """Image i's Fragments: barycentrics of the winner only, from the same edge
+        functions."""
+        (ntx, nty), (width, height, _) = grids[i], sizes[i]
+        ts = slice(int(tile_at[i]), int(tile_at[i + 1]))
+        bz, bf = best_z[ts], best_f[ts]
+        # from the image's own rays, as one image's raster forms them (not a slice of all
+        # the images' rays: XLA rounded those apart, ~1e-6)
+        r = parts[i][0]
+        e0, e1, e2, s = dots((r[:, :, 0], r[:, :, 1], r[:, :, 2]), coef[bf])  # (NT_i, P)
+        e = jnp.stack([e0, e1, e2], axis=-1) * jnp.sign(s)[..., None]
+        e = jnp.maximum(e, 0.0)  # tolerance-accepted centres: clamp, then renormalise
+        empty = bf == f_count
+        tot = jnp.sum(e, axis=-1, keepdims=True)
+        bary = jnp.where(empty[..., None], 0.0, e / jnp.where(empty[..., None], 1.0, tot))
+        face = jnp.where(empty, -1, bf - int(face_at[i]))
+        depth = jnp.where(empty, views[i].far, bz)
 
-    def untile(v):
-        v = v.reshape((nty, ntx, tile, tile) + v.shape[2:])
-        v = jnp.swapaxes(v, 1, 2).reshape((nty * tile, ntx * tile) + v.shape[4:])
-        return v[:height, :width]
+        def untile(v):
+            v = v.reshape((nty, ntx, tile, tile) + v.shape[2:])
+            v = jnp.swapaxes(v, 1, 2).reshape((nty * tile, ntx * tile) + v.shape[4:])
+            return v[:height, :width]
 
-    return Fragments(untile(face), untile(bary.astype(dt)), untile(depth.astype(dt)))
+        return Fragments(untile(face), untile(bary.astype(dt)), untile(depth.astype(dt)))
+
+    return tuple(fragments(i) for i in range(n))
 
 
 rasterize_jit = stored_jit(rasterize, static_argnames=("width", "height", "max_per_tile",
                            "bottom_up", "tile", "chunk"), one_shot=True, keep=True)
+# a prepare's camera G-buffers and a still light's one shadow map, drawn by one program where
+# a later run reads them back (`_prepare.rasters`): the rasteriser compiled once, not twice
+rasterize_many_once_jit = stored_jit(rasterize_many, static_argnames=("targets", "tile", "chunk"),
+                                     one_shot=True, keep=True)
 
 
 def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_tile,

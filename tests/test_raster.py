@@ -9,12 +9,16 @@ import trimesh
 
 from jsmoke._camera import look_at_basis, make_view
 from jsmoke._raster import (
+    RasterTarget,
     rasterize,
     rasterize_jit,
+    rasterize_many,
+    rasterize_many_once_jit,
     shadow_map,
     tile_budget,
     tile_capacity,
     tile_counts,
+    tile_counts_many,
 )
 
 # Tolerances, one per buffer.
@@ -310,6 +314,48 @@ def test_tile_budgets_give_the_uniform_image(scene, tile, chunk):
             b = rasterize_jit(v, t, w, h, max_per_tile=budget, tile=tile, chunk=chunk)
             for x, y in zip(a, b):
                 np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("tile, chunk, group", [(16, 4, 16), (16, 4, 5), (8, 32, None)])
+def test_several_images_at_once_are_each_ones_raster(scene, tile, chunk, group):
+    """`rasterize_many`: a camera image, a shadow-map-like square bottom-up image of another
+    size and a third view of a subset of the triangles, binned by one sort and scanned by
+    one loop, each equal bit for bit to its own `rasterize` (faces indexing its own
+    triangles); with the grouped scan (a group size that divides no image's tiles) and
+    without. The counts of one program equal those of one image at a time."""
+    view, tris, w, h, _ = scene
+    light = make_view([-2.0, 4.0, 3.0], [0.2, 0.0, 0.1], [0, 1, 0], 60.0, 1.0, 0.5, 20.0)
+    other = make_view([-1.5, 2.0, 2.5], [0.4, 0.0, 0.0], [0, 1, 0], 50.0, 1.5, 0.1, 20.0)
+    t = jnp.asarray(tris)
+    images = [(view, t, w, h, False), (light, t, 40, 40, True), (other, t[::3], 36, 24, False)]
+    counts = tile_counts_many(images, tile=tile)
+    for im, c in zip(images, counts):
+        np.testing.assert_array_equal(c, tile_counts(*im[:4], bottom_up=im[4], tile=tile))
+    targets = [RasterTarget(iw, ih, up, tile_budget(c, pairs=group is not None, group=group))
+               for (_, _, iw, ih, up), c in zip(images, counts)]
+    # the images need different capacities (each is binned with its own, scanned to the
+    # largest)
+    assert len({b.budget.capacity for b in targets}) > 1
+    # both at the one-shot stages' compile level (programs of two levels round apart)
+    got = rasterize_many_once_jit(tuple(im[0] for im in images), tuple(im[1] for im in images),
+                                  targets=tuple(targets), tile=tile, chunk=chunk)
+    for (v, tt, iw, ih, up), tg, g in zip(images, targets, got):
+        one = rasterize_jit(v, tt, iw, ih, max_per_tile=tg.budget, bottom_up=up, tile=tile,
+                            chunk=chunk)
+        assert np.asarray(g.face).max() >= 0 and np.asarray(g.face).max() < tt.shape[0]
+        for x, y in zip(g, one):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_bad_arguments_of_several_images(scene):
+    view, tris, w, h, _ = scene
+    t = jnp.asarray(tris)
+    a, b = (RasterTarget(w, h, False, tile_budget(tile_counts(view, t, w, h), group=g))
+            for g in (16, None))
+    with pytest.raises(ValueError, match="group differently"):
+        rasterize_many((view, view), (t, t), (a, b))
+    with pytest.raises(ValueError, match="one each"):
+        rasterize_many((view,), (t, t), (a, a))
 
 
 def test_bad_arguments():

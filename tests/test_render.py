@@ -369,3 +369,29 @@ def test_auto_splat_bound_holds_the_largest_footprint():
                                atol=1e-7)
     with pytest.raises(FootprintError, match=f"at least {required_bound(worst)}"):
         prepare(load_scene(path, [f"render.splat_bound={required_bound(worst) - 1}"]))
+
+
+def test_a_still_lights_map_and_the_cameras_are_one_raster(monkeypatch):
+    """Where stage outputs are kept, `prepare` draws a still light's shadow map and every
+    camera's G-buffer by one program (`rasterize_many`: one compile of the rasteriser on a
+    first run, not one per image size); its maps and mesh depths are those of the stages
+    drawn one at a time (no outputs kept), the map to the rounding of its compile level."""
+    from jsmoke import _prepare, _stored_jit
+    scene = jsmoke.load_scene("tests/scenes/fit_two_views.toml")
+    assert len(scene.cameras) == 2 and scene.light.orbit is None
+    calls, many = [], _prepare.rasterize_many_once_jit
+    monkeypatch.setattr(_prepare, "rasterize_many_once_jit",
+                        lambda *a, **k: calls.append(k["targets"]) or many(*a, **k))
+    assert _stored_jit.keeps_outputs()
+    joint = jsmoke.prepare(scene)
+    # the light's image and both cameras', one call
+    assert [len(t) for t in calls] == [3]
+    assert calls[0][0].bottom_up and not any(t.bottom_up for t in calls[0][1:])
+    with _stored_jit.outputs_not_kept():
+        apart = jsmoke.prepare(scene)
+    assert len(calls) == 1
+    jm, am = np.asarray(joint.frames.shadow_map), np.asarray(apart.frames.shadow_map)
+    assert jm.shape == am.shape == (2, 64, 64) and (jm < scene.light.far).mean() > 0.1
+    np.testing.assert_allclose(jm, am, rtol=1e-5, atol=0)
+    np.testing.assert_array_equal(np.asarray(joint.frames.mesh.depth),
+                                  np.asarray(apart.frames.mesh.depth))
