@@ -374,7 +374,7 @@ MUTANTS = (
       '".off", ".glb")', '".off", ".glb", ".gltf")',
       k("tests/test_mesh_store.py", "self_contained")),
     M("stored_jit_equinox_sentinel_by_value", "4", "jax", "jsmoke/_stored_jit.py",
-      'return "equinox.MISSING" if obj is _missing() and obj is not None else None',
+      'return "equinox.MISSING" if missing is not None and obj is missing else None',
       "return None", k("tests/test_stored_jit.py", "equinox")),
     M("stored_jit_stores_what_the_compilation_cache_read", "4", "jax",
       "jsmoke/_stored_jit.py", "    exe = _compile_fresh(fresh or lower)\n",

@@ -61,6 +61,7 @@ import marshal
 import os
 import pickle
 import re
+import sys
 import threading
 import weakref
 from pathlib import Path
@@ -199,10 +200,14 @@ def file_key(name: str, statics: str, treedef, avals: tuple) -> str | None:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _missing():
+def _missing(load: bool = True):
     # equinox marks an absent field with one sentinel object, which its unflatten compares by
     # identity: a tree definition pickled by value would bring back a copy that is not it
-    # (the fit's solver state is an equinox module), so the sentinel travels by name
+    # (the fit's solver state is an equinox module), so the sentinel travels by name. A
+    # tree being written can hold it only where equinox is imported already (load=False:
+    # a render, which uses no equinox, does not import it to write its programs: 0.13 s)
+    if not load and "equinox._module._flatten" not in sys.modules:
+        return None
     try:
         from equinox._module._flatten import MISSING
     except ImportError:
@@ -212,7 +217,8 @@ def _missing():
 
 class _Pickler(pickle.Pickler):
     def persistent_id(self, obj):
-        return "equinox.MISSING" if obj is _missing() and obj is not None else None
+        missing = _missing(load=False)
+        return "equinox.MISSING" if missing is not None and obj is missing else None
 
 
 class _Unpickler(pickle.Unpickler):

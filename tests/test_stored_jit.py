@@ -506,11 +506,18 @@ def test_render_and_fit_read_back_in_a_new_process(tmp_path):
     _run("render", *small, "-o", str(tmp_path / "plain.png"), "--raw",
          str(tmp_path / "plain.npy"), cache=cache, stored=False)
     outs = []
+    # the first (which writes its programs) says at its exit whether it imported equinox
+    said = ("import atexit, sys; atexit.register(lambda: print('equinox imported:', "
+            "'equinox' in sys.modules)); sys.argv[0] = 'jsmoke'; "
+            "from jsmoke.cli import run; run()")
     for i in range(2):
         out = _run("render", *small, "-v", "-o", str(tmp_path / f"r{i}.png"),
-                   "--raw", str(tmp_path / f"r{i}.npy"), cache=cache)
+                   "--raw", str(tmp_path / f"r{i}.npy"), cache=cache,
+                   code=said if i == 0 else None)
         outs.append(out)
     assert "0 read back" in outs[0] and ", 0 compiled" in outs[1], outs
+    # a render uses no equinox, and writing its programs does not import it (0.13 s)
+    assert "equinox imported: False" in outs[0], outs[0]
     # the second render reads prepare's outputs back (the first wrote them) and writes none
     assert re.search(r"kept stage outputs: 0 read back, [1-9]\d* written", outs[0]), outs
     assert re.search(r"kept stage outputs: [1-9]\d* read back, 0 written", outs[1]), outs
