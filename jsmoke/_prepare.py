@@ -30,6 +30,7 @@ from ._frame import (
 from ._mesh import SceneMesh, load_meshes
 from ._raster import (
     RasterTarget,
+    host_tile_counts,
     rasterize_jit,
     rasterize_many_once_jit,
     shadow_map_jit,
@@ -56,8 +57,9 @@ _mesh_layer_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, keep=Tr
 # (the default scene at 256^2) and ~0.3 s less to compile
 _mesh_layer_once_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, one_shot=True,
                                   keep=True)
-#: the most (frame, view) items a prepare draws with the one-shot mesh layer and coverage
-#: sum: their level-0 runs cost ~35 ms more an item at 256^2 and save ~0.8 s of compiling
+#: the most (frame, view) items a prepare draws with the one-shot mesh layer, coverage sum
+#: and fragment count: their level-0 runs cost ~35 ms more an item at 256^2 and save ~1.2 s
+#: of compiling
 ONE_SHOT_ITEMS = 4
 
 
@@ -133,20 +135,31 @@ def rasters(scene: Scene, mesh: SceneMesh | None, light_views: list, cams: dict,
     """(`shadow_maps`, `gbuffers`). Where a later run reads them back (`keeps_outputs`), a
     still light's one map and the cameras' G-buffers are one stage: one program rasterises
     them all (`rasterize_many`), so that a first run compiles the rasteriser once, not once
-    for the map and once for the camera (on a 2-core CPU each compile took ~1.2 s)."""
+    for the map and once for the camera (on a 2-core CPU each compile took ~1.2 s). Its
+    budgets come from the host's estimate of the tile counts (`host_tile_counts`), not from
+    a compiled count (~0.5 s more on a first run); where the program says an estimate fell
+    short, the images are drawn again with the counted budgets."""
     if not (cfg.has_shadow and scene.light.orbit is None and keeps_outputs() and cams):
         return shadow_maps(scene, mesh, light_views, cfg), gbuffers(mesh, cams, cfg)
     lay = cfg.layout
-    occ = jnp.asarray(mesh.triangles[mesh.casts_shadow])
-    tris = jnp.asarray(mesh.triangles)
+    occ = mesh.triangles[mesh.casts_shadow]
     size = scene.light.shadow_map_size
     images = [(light_views[0], occ, size, size, True)] + [
-        (cv, tris, cfg.width, cfg.height, False) for cv in cams.values()]
-    counts = tile_counts_many(images, tile=lay.raster_tile)
-    targets = tuple(RasterTarget(w, h, up, lay.tile_budget(c))
-                    for (_, _, w, h, up), c in zip(images, counts))
-    out = rasterize_many_once_jit(tuple(im[0] for im in images), tuple(im[1] for im in images),
-                                  targets=targets, tile=lay.raster_tile, chunk=lay.raster_chunk)
+        (cv, mesh.triangles, cfg.width, cfg.height, False) for cv in cams.values()]
+
+    def draw(counts):
+        targets = tuple(RasterTarget(w, h, up, lay.tile_budget(c))
+                        for (_, _, w, h, up), c in zip(images, counts))
+        return rasterize_many_once_jit(
+            tuple(im[0] for im in images), tuple(jnp.asarray(im[1]) for im in images),
+            targets=targets, tile=lay.raster_tile, chunk=lay.raster_chunk, check=True)
+
+    out, held = draw([host_tile_counts(v, t, w, h, bottom_up=up, tile=lay.raster_tile)
+                      for v, t, w, h, up in images])
+    if not bool(held):
+        out, held = draw(tile_counts_many(images, tile=lay.raster_tile))
+        if not bool(held):
+            raise RuntimeError("rasterize_many: the counted tile budgets fell short")
     return [out[0].depth] * len(light_views), dict(zip(cams, out[1:]))
 
 
@@ -243,7 +256,8 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     args = lambda fr: _fragcache.fragment_args(fr, cfg)
     # the live count does not depend on the shadow mode: one compiled count ("center"), as
     # the over rung's, not one a mode
-    per_pixel = [np.asarray(_fragcache.count_jit(
+    count = _fragcache.count_once_jit if len(items) <= ONE_SHOT_ITEMS else _fragcache.count_jit
+    per_pixel = [np.asarray(count(
         *_fragcache.fragment_args(fr, cfg, "center"), chunk_pixels=cfg.layout.splat_chunk_pixels))
         for fr in items]
     capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)

@@ -202,6 +202,65 @@ def tile_counts_many(images, *, tile: int = 16) -> list[np.ndarray]:
     return [np.sort(np.asarray(c))[::-1] for c in counts]
 
 
+#: How far (pixels) `host_tile_counts` widens each box beyond the program's: many times the
+#: float32 rounding of a projected vertex (~1e-4 px at 512 px).
+_HOST_MARGIN_PX = 1.0 / 64.0
+
+
+def host_tile_counts(view: View, triangles, width: int, height: int, *,
+                     bottom_up: bool = False, tile: int = 16) -> np.ndarray:
+    """An estimate of `tile_counts` on the host, in float64 NumPy and without a compiled
+    program (a first run's tile-count program costs ~0.5 s on a 2-core CPU): each box as
+    `_tile_ranges` forms it, widened by _HOST_MARGIN_PX and kept where the program's test
+    could pass. Not a bound in every case (near-degenerate crossings of the near plane
+    round apart): `rasterize_many(check=True)` says whether a budget made from it held."""
+    f8 = lambda a: np.asarray(a, np.float64)
+    eye, right, up, fwd = (f8(getattr(view, a)) for a in ("eye", "right", "up", "forward"))
+    tan, aspect, near, far = (float(getattr(view, a)) for a in
+                              ("tan_half_fov", "aspect", "near", "far"))
+    d = f8(triangles) - eye
+    x, y, z = d @ right, d @ up, d @ fwd                      # (F, 3) each
+    zc = max(near, far * 1e-7)
+    x1, y1, z1 = (np.roll(v, -1, axis=1) for v in (x, y, z))
+    eps = 1e-6 * max(zc, 1.0)
+    front = z >= zc - eps
+    crosses = (z - zc) * (z1 - zc) <= 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(crosses, (zc - z) / np.where(z1 != z, z1 - z, 1.0), 0.0)
+        px = np.concatenate([x, x + t * (x1 - x)], axis=1)
+        py = np.concatenate([y, y + t * (y1 - y)], axis=1)
+        pz = np.concatenate([z, np.broadcast_to(zc, z.shape)], axis=1)
+        ok = np.concatenate([front, crosses], axis=1)
+        pz = np.where(ok & (pz > 0), pz, 1.0)
+        col = (px / (pz * (tan * aspect)) + 1.0) * (0.5 * width)
+        ndc_y = py / (pz * tan)
+        row = ((ndc_y + 1.0) if bottom_up else (1.0 - ndc_y)) * (0.5 * height)
+
+    def centre_range(p, n):
+        lo = np.min(np.where(ok, p, np.inf), axis=1)
+        hi = np.max(np.where(ok, p, -np.inf), axis=1)
+        good = np.isfinite(lo) & np.isfinite(hi)
+        m = _BBOX_MARGIN_PX + _HOST_MARGIN_PX
+        lo = np.clip(np.where(good, lo, 0.0) - 0.5 - m, -1.0, n + 1.0)
+        hi = np.clip(np.where(good, hi, 0.0) - 0.5 + m, -1.0, n + 1.0)
+        i0 = np.maximum(np.ceil(lo).astype(np.int64), 0)
+        i1 = np.minimum(np.floor(hi).astype(np.int64), n - 1)
+        return i0, i1, good & (i0 <= i1)
+
+    j0, j1, okx = centre_range(col, width)
+    i0, i1, oky = centre_range(row, height)
+    live = okx & oky & np.any(ok, axis=1) & (np.min(z, axis=1) <= far + eps)
+    ntx, nty = tile_grid(width, height, tile)
+    diff = np.zeros((nty + 1, ntx + 1), np.int64)
+    tx0, tx1, ty0, ty1 = (a[live] // tile for a in (j0, j1, i0, i1))
+    np.add.at(diff, (ty0, tx0), 1)
+    np.add.at(diff, (ty0, tx1 + 1), -1)
+    np.add.at(diff, (ty1 + 1, tx0), -1)
+    np.add.at(diff, (ty1 + 1, tx1 + 1), 1)
+    counts = np.cumsum(np.cumsum(diff, axis=0), axis=1)[:nty, :ntx].reshape(-1)
+    return np.sort(counts)[::-1]
+
+
 class TileBudget(NamedTuple):
     """The static work budget of `rasterize`: every tile holds up to `capacity` candidates;
     pairs: slots for all (tile, triangle) pairs of the binning sort (>= their total; None:
@@ -446,14 +505,16 @@ def first_of_keys(key, n: int):
 
 
 def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int, pairs: int | None = None,
-         grids=None):
+         grids=None, with_check: bool = False):
     """(NT, k) int32 candidate lists, tile-major, each in increasing face order; F marks an
     empty slot.
 
     Every (tile, triangle) pair of the boxes is enumerated into `pairs` slots (default
     NT * k, enough when no tile holds more than k; `TileBudget.pairs`, the total over tiles,
     is ~10x fewer for a real mesh), triangle-major, then sorted by (tile, face)
-    (`sorted_box_pairs`; grids: its grids, for the triangles of several images at once)."""
+    (`sorted_box_pairs`; grids: its grids, for the triangles of several images at once).
+    with_check: (cand, held), held a bool [] that is False where pairs or candidates were
+    cut (more pairs than slots, or a tile of more than k)."""
     f_count = tx0.shape[0]
     nt = ntx * nty
     n = nt * k if pairs is None else max(int(pairs), 1)
@@ -462,7 +523,13 @@ def _bin(tx0, tx1, ty0, ty1, live, ntx: int, nty: int, k: int, pairs: int | None
     count = first[1:] - first[:-1]
     j = jnp.arange(k, dtype=jnp.int32)[None, :]
     pos = jnp.minimum(first[:-1, None] + j, n - 1)
-    return jnp.where(j < count[:, None], face[pos], f_count)
+    cand = jnp.where(j < count[:, None], face[pos], f_count)
+    if not with_check:
+        return cand
+    # whether nothing was cut: every pair had a slot and no tile more than k candidates
+    wx, wy = tx1 - tx0 + 1, ty1 - ty0 + 1
+    pairs_needed = jnp.sum(jnp.where(live, wx * wy, 0))
+    return cand, (pairs_needed <= n) & (jnp.max(count) <= k)
 
 
 class RasterTarget(NamedTuple):
@@ -498,7 +565,7 @@ def rasterize(view: View, triangles: Triangles, width: int, height: int, *,
 
 
 def rasterize_many(views: tuple, triangles: tuple, targets: tuple, *, tile: int = 16,
-                   chunk: int = 8) -> tuple:
+                   chunk: int = 8, check: bool = False) -> tuple:
     """`rasterize` of several images at once: views[i] and triangles[i] (F_i, 3, 3) into
     the image targets[i] (`RasterTarget`), one `Fragments` each (faces index triangles[i]).
 
@@ -507,7 +574,10 @@ def rasterize_many(views: tuple, triangles: tuple, targets: tuple, *, tile: int 
     per image size (a CPU's cold `jsmoke render` compiled it twice, ~1.2 s each). The
     images' results are those of `rasterize` one image at a time (the same arithmetic per
     pixel and candidate). Their budgets must agree on the grouped scan (`TileBudget.group`),
-    which sorts the tiles of all the images together."""
+    which sorts the tiles of all the images together. check: return (fragments, held),
+    held a bool [] that is False where a budget was too small (a tile's candidates or the
+    binning's pairs were cut, and the images may be wrong): for budgets from an estimate
+    (`host_tile_counts`)."""
     n = len(views)
     if n < 1 or len(triangles) != n or len(targets) != n:
         raise ValueError(f"rasterize_many: {n} views, {len(triangles)} triangle sets and "
@@ -623,7 +693,7 @@ def rasterize_many(views: tuple, triangles: tuple, targets: tuple, *, tile: int 
              for v, tri, (w, h, bu) in zip(views, tris, sizes)]
     if n == 1:
         (ntx, nty), = grids
-        cand = _bin(*boxes[0], ntx, nty, k, pair_slots[0])  # (NT, K)
+        binned = _bin(*boxes[0], ntx, nty, k, pair_slots[0], with_check=check)  # (NT, K)
     else:
         # one sort for all the images: each triangle's box in its image's grid
         tx0, tx1, ty0, ty1, live = (jnp.concatenate([b[i] for b in boxes]) for i in range(5))
@@ -632,8 +702,9 @@ def rasterize_many(views: tuple, triangles: tuple, targets: tuple, *, tile: int 
         across = np.concatenate([np.full(f, grids[i][0], np.int32)
                                  for i, f in enumerate(f_counts)])
         slots = sum(m * kk if p is None else p for m, kk, p in zip(nts, per_k, pair_slots))
-        cand = _bin(tx0, tx1, ty0, ty1, live, nt, 1, k, slots,
-                    grids=(jnp.asarray(first), jnp.asarray(across)))
+        binned = _bin(tx0, tx1, ty0, ty1, live, nt, 1, k, slots,
+                      grids=(jnp.asarray(first), jnp.asarray(across)), with_check=check)
+    cand, held = binned if check else (binned, None)
     inf = jnp.asarray(jnp.inf, dt)
     no_face = jnp.asarray(f_count, jnp.int32)
 
@@ -725,14 +796,16 @@ def rasterize_many(views: tuple, triangles: tuple, targets: tuple, *, tile: int 
 
         return Fragments(untile(face), untile(bary.astype(dt)), untile(depth.astype(dt)))
 
-    return tuple(fragments(i) for i in range(n))
+    out = tuple(fragments(i) for i in range(n))
+    return (out, held) if check else out
 
 
 rasterize_jit = stored_jit(rasterize, static_argnames=("width", "height", "max_per_tile",
                            "bottom_up", "tile", "chunk"), one_shot=True, keep=True)
 # a prepare's camera G-buffers and a still light's one shadow map, drawn by one program where
 # a later run reads them back (`_prepare.rasters`): the rasteriser compiled once, not twice
-rasterize_many_once_jit = stored_jit(rasterize_many, static_argnames=("targets", "tile", "chunk"),
+rasterize_many_once_jit = stored_jit(rasterize_many,
+                                     static_argnames=("targets", "tile", "chunk", "check"),
                                      one_shot=True, keep=True)
 
 

@@ -10,6 +10,7 @@ import trimesh
 from jsmoke._camera import look_at_basis, make_view
 from jsmoke._raster import (
     RasterTarget,
+    host_tile_counts,
     rasterize,
     rasterize_jit,
     rasterize_many,
@@ -345,6 +346,46 @@ def test_several_images_at_once_are_each_ones_raster(scene, tile, chunk, group):
         assert np.asarray(g.face).max() >= 0 and np.asarray(g.face).max() < tt.shape[0]
         for x, y in zip(g, one):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_host_counts_and_the_programs_check_of_a_budget(scene):
+    """`host_tile_counts` (NumPy, no program) is at least the counted `tile_counts`, rank
+    by rank, for a camera, a bottom-up map and a view whose near plane cuts the meshes; a
+    budget made from it holds (`check`) and gives the counted budget's images bit for
+    bit; a budget too small in capacity or in pairs is reported, not drawn silently."""
+    view, tris, w, h, _ = scene
+    light = make_view([-2.0, 4.0, 3.0], [0.2, 0.0, 0.1], [0, 1, 0], 60.0, 1.0, 0.5, 20.0)
+    inside = make_view([1.3, -0.2, 1.0], [0.0, 0.0, -2.0], [0, 1, 0], 80.0, w / h, 0.3, 20.0)
+    t = jnp.asarray(tris)
+    images = [(view, t, w, h, False), (light, t, 40, 40, True), (inside, t, w, h, False)]
+    counted = tile_counts_many(images, tile=16)
+    hosted = [host_tile_counts(v, np.asarray(tt), iw, ih, bottom_up=up, tile=16)
+              for v, tt, iw, ih, up in images]
+    for c, e in zip(counted, hosted):
+        assert e.shape == c.shape and np.all(e >= c)
+    # the near plane cuts triangles in the third view (the clipped boxes are exercised)
+    x, y, z = (np.asarray(a) for a in __import__("jsmoke._camera", fromlist=["x"])
+               .to_view_space(inside, t))
+    assert ((z < 0.3).any(axis=1) & (z > 0.3).any(axis=1)).any()
+    many = lambda budgets: rasterize_many_once_jit(
+        tuple(im[0] for im in images), tuple(im[1] for im in images),
+        targets=tuple(RasterTarget(iw, ih, up, b) for (_, _, iw, ih, up), b in
+                      zip(images, budgets)), tile=16, chunk=4, check=True)
+    exact, held = many([tile_budget(c, pairs=True, group=16) for c in counted])
+    assert bool(held)
+    est, held = many([tile_budget(c, pairs=True, group=16) for c in hosted])
+    assert bool(held)
+    for a, b in zip(exact, est):
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # the images share the largest capacity: all of them too small
+    assert counted[0][0] > 8
+    assert not bool(many([tile_budget(c, pairs=True, group=16)._replace(capacity=8)
+                          for c in counted])[1])
+    # ... and too few binning slots for all the images' pairs
+    assert sum(int(c.sum()) for c in counted) > 3 * 64
+    assert not bool(many([tile_budget(c, pairs=True, group=16)._replace(pairs=64)
+                          for c in counted])[1])
 
 
 def test_bad_arguments_of_several_images(scene):

@@ -395,3 +395,11 @@ def test_a_still_lights_map_and_the_cameras_are_one_raster(monkeypatch):
     np.testing.assert_allclose(jm, am, rtol=1e-5, atol=0)
     np.testing.assert_array_equal(np.asarray(joint.frames.mesh.depth),
                                   np.asarray(apart.frames.mesh.depth))
+    # where the host's estimate of the tile counts falls short, the program says so and
+    # the images are drawn again with counted budgets: the same frames
+    monkeypatch.setattr(_prepare, "host_tile_counts",
+                        lambda *a, **k: np.ones_like(_prepare.tile_counts(*a, **k)))
+    again = jsmoke.prepare(scene)
+    assert len(calls) == 3
+    for a, b in zip(jax.tree.leaves(joint.frames), jax.tree.leaves(again.frames)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
