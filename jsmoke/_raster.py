@@ -251,13 +251,14 @@ def host_tile_counts(view: View, triangles, width: int, height: int, *,
     i0, i1, oky = centre_range(row, height)
     live = okx & oky & np.any(ok, axis=1) & (np.min(z, axis=1) <= far + eps)
     ntx, nty = tile_grid(width, height, tile)
-    diff = np.zeros((nty + 1, ntx + 1), np.int64)
+    # 2-D difference array (as `_counts_in_tiles`), its corners counted by one bincount
     tx0, tx1, ty0, ty1 = (a[live] // tile for a in (j0, j1, i0, i1))
-    np.add.at(diff, (ty0, tx0), 1)
-    np.add.at(diff, (ty0, tx1 + 1), -1)
-    np.add.at(diff, (ty1 + 1, tx0), -1)
-    np.add.at(diff, (ty1 + 1, tx1 + 1), 1)
-    counts = np.cumsum(np.cumsum(diff, axis=0), axis=1)[:nty, :ntx].reshape(-1)
+    w = ntx + 1
+    at = np.concatenate([ty0 * w + tx0, (ty1 + 1) * w + tx1 + 1,
+                         ty0 * w + tx1 + 1, (ty1 + 1) * w + tx0])
+    sign = np.repeat([1, 1, -1, -1], len(tx0))
+    diff = np.bincount(at, weights=sign, minlength=(nty + 1) * w).reshape(nty + 1, w)
+    counts = np.cumsum(np.cumsum(diff.astype(np.int64), axis=0), axis=1)[:nty, :ntx].reshape(-1)
     return np.sort(counts)[::-1]
 
 
