@@ -12,22 +12,23 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def bucket_sizes(bound: int, smallest: int = 8) -> tuple[int, ...]:
-    """Patch sizes of the footprint classes: the splat bound, then steps of 1/sqrt(2) (even
+def bucket_sizes(bound: int, smallest: int = 8, step: float = np.sqrt(2.0)) -> tuple[int, ...]:
+    """Patch sizes of the footprint classes: the splat bound, then steps of 1/step (even
     sizes) down to `smallest`."""
     sizes = [bound]
     while True:
-        nxt = 2 * int(round(sizes[-1] / np.sqrt(2.0) / 2.0))
+        nxt = 2 * int(round(sizes[-1] / step / 2.0))
         if nxt < smallest or nxt >= sizes[-1]:
             break
         sizes.append(nxt)
     return tuple(sizes)
 
 
-def assign_buckets(footprints: np.ndarray, bound: int):
+def assign_buckets(footprints: np.ndarray, bound: int, step: float = np.sqrt(2.0)):
     """footprints [K, N] px for each prepared item -> (buckets ((B, capacity), ...), class
-    [K, N] index into buckets). Capacities are the max over items, rounded up to 8."""
-    sizes = bucket_sizes(bound)
+    [K, N] index into buckets). Capacities are the max over items, rounded up to 8; step:
+    the ratio of one class's patch size to the next's."""
+    sizes = bucket_sizes(bound, step=step)
     cls = np.zeros(footprints.shape, np.int64)
     for k, b in enumerate(sizes):
         cls = np.where(footprints <= b - 2, k, cls)

@@ -57,6 +57,12 @@ _mesh_layer_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, keep=Tr
 # (the default scene at 256^2) and ~0.3 s less to compile
 _mesh_layer_once_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, one_shot=True,
                                   keep=True)
+#: The footprint classes' size ratio for a prepare drawn once (`prepare(once=True)`) of at
+#: most ONE_SHOT_ITEMS items: 2 instead of sqrt(2), so 3 classes instead of 5 for the default
+#: scene. Its render and coverage programs compile in ~0.9 and ~0.3 s instead of ~1.4 and
+#: ~0.45 s (less to lower too), for a frame of ~40 ms instead of ~17 ms (2-core CPU, 256^2):
+#: a few frames drawn once are mostly the compile.
+ONCE_CLASS_STEP = 2.0
 #: the most (frame, view) items a prepare draws with the one-shot mesh layer, coverage sum
 #: and fragment count: their level-0 runs cost ~35 ms more an item at 256^2 and save ~1.2 s
 #: of compiling
@@ -178,10 +184,11 @@ def measured_bound(scene: Scene, frames: int | None = None, views: tuple | None 
                                 for f in range(nframes) for v in views]))
 
 
-def footprint_classes(scene: Scene, smoke, cams: dict, pairs: list):
-    """(splat bound, buckets, classes [K, N]) for the K (frame, view) items. A bound the
-    scene sets is checked (FootprintError when a particle's footprint exceeds it); "auto"
-    is resolved from the particles' largest footprint over these frames and views."""
+def footprint_classes(scene: Scene, smoke, cams: dict, pairs: list, step: float = np.sqrt(2.0)):
+    """(splat bound, buckets, classes [K, N]) for the K (frame, view) items, the classes'
+    patch sizes `step` apart (`_buckets`). A bound the scene sets is checked
+    (FootprintError when a particle's footprint exceeds it); "auto" is resolved from the
+    particles' largest footprint over these frames and views."""
     r = scene.render
     fps = [footprint_px_jit(cams[v], r.height, smoke[0][f], smoke[1][f]) for f, v in pairs]
     if r.splat_bound == "auto":
@@ -191,7 +198,8 @@ def footprint_classes(scene: Scene, smoke, cams: dict, pairs: list):
         for (f, v), fp in zip(pairs, fps):
             check_footprint(cams[v], r.height, bound, None, None, footprints=fp,
                             where=f"{scene.path}: frame {f}, camera {v}: ")
-    buckets, classes = assign_buckets(np.stack([np.asarray(fp) for fp in fps]), bound)
+    buckets, classes = assign_buckets(np.stack([np.asarray(fp) for fp in fps]), bound,
+                                      step=step)
     return bound, buckets, classes
 
 
@@ -292,7 +300,8 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     fit): with `render.fragment_cache_mb = "auto"` no fragments are cached then, since a
     cache is a pass over every fragment (and a sort) made to spare the passes of later
     renders (the default scene's first `jsmoke render`: 13.0-13.3 s against 15.0-16.2 s,
-    its compiles fewer; a number set there is kept). Raises SceneError / FootprintError on
+    its compiles fewer; a number set there is kept), and a prepare of few items gets
+    coarser footprint classes (ONCE_CLASS_STEP). Raises SceneError / FootprintError on
     unusable input."""
     _cache.enable()
     r = scene.render
@@ -316,7 +325,8 @@ def prepare(scene: Scene, frames: int | None = None, views: tuple | None = None,
     opacity, cfg = _opacity.opacity_maps(scene, smoke, light_views, cfg)
     classes = None
     if smoke is not None:
-        bound, buckets, classes = footprint_classes(scene, smoke, cams, pairs)
+        step = ONCE_CLASS_STEP if once and len(pairs) <= ONE_SHOT_ITEMS else np.sqrt(2.0)
+        bound, buckets, classes = footprint_classes(scene, smoke, cams, pairs, step)
         cfg = replace(cfg, splat_bound=bound, buckets=buckets)
     items = frame_items(scene, cfg, mesh, smoke, classes, cams, gbuf, light_pos, light_views,
                         maps, pairs, opacity)

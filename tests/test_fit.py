@@ -585,7 +585,9 @@ def test_save_params_round_trips_through_render(tmp_path, capsys, smoke_only_cas
     assert read_params_file(saved) == fitted          # floats written exactly
     assert main(["render", scene, "--params", str(saved), "-o", str(tmp_path / "f.png"),
                  "--raw", str(raw)]) == 0
-    want = render_params(smoke_only_case.prepared, fitted)[0]
+    # prepared as `jsmoke render` prepares (drawn once: its own footprint classes)
+    want = render_params(prepare(load_scene(scene), frames=1, views=(0,), once=True),
+                         fitted)[0]
     np.testing.assert_array_equal(np.load(raw), want)
 
 

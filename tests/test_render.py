@@ -403,3 +403,23 @@ def test_a_still_lights_map_and_the_cameras_are_one_raster(monkeypatch):
     assert len(calls) == 3
     for a, b in zip(jax.tree.leaves(joint.frames), jax.tree.leaves(again.frames)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_prepare_drawn_once_has_coarser_classes_and_the_same_frame(monkeypatch):
+    """`prepare(once=True)` of few items (`jsmoke render`) sorts the particles into
+    footprint classes ONCE_CLASS_STEP apart, fewer than a fit's (less to compile for a
+    frame drawn once), and its frame is the finer classes' frame to float rounding."""
+    from jsmoke import _prepare
+    from jsmoke._render import render_jit
+    scene = jsmoke.load_scene(None, SMALL)
+    coarse = jsmoke.prepare(scene, once=True)
+    monkeypatch.setattr(_prepare, "ONCE_CLASS_STEP", float(np.sqrt(2.0)))
+    fine = jsmoke.prepare(scene, once=True)
+    big, small = ([b for b, _ in p.cfg.buckets] for p in (coarse, fine))
+    assert coarse.cfg.splat_bound == fine.cfg.splat_bound == 32 and big != small
+    assert set(big) <= set(bucket_sizes(32, step=2.0)) == {32, 16, 8}
+    assert set(small) <= set(bucket_sizes(32))
+    params = Params.from_scene(scene)
+    a, b = (np.asarray(render_jit(params, p.frame(0), p.cfg)) for p in (coarse, fine))
+    assert b.max() > 0.5
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * b.max())
