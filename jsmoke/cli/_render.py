@@ -148,14 +148,16 @@ def _render_jax(scene, params, frames: int, progress):
     if progress is not None and frames > 1:
         it = progress(it, desc="render", unit="frame")
     for k in it:
+        if k == 0:       # drawn already, by the call that compiled (timed apart, below)
+            out.append(np.asarray(img))
+            continue
         fr = prep.frame(k)
         ta = time.perf_counter()
         im = render_jit(params, fr, prep.cfg)
         im.block_until_ready()
         times.append(time.perf_counter() - ta)
         out.append(np.asarray(im))
-    if frames == 1:  # a few more runs, so that the figure is a steady-state median
-        times = []
+    if frames == 1:  # a few runs, so that the figure is a steady-state median
         for _ in range(5):
             ta = time.perf_counter()
             render_jit(params, first, prep.cfg).block_until_ready()
