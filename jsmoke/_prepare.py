@@ -36,7 +36,6 @@ from ._raster import (
     shadow_map_jit,
     shadow_map_once_jit,
     tile_counts,
-    tile_counts_many,
 )
 from ._scene import Scene, SceneError
 from ._setup import camera_view, draw_noise, frame_steps, light_position, light_view
@@ -143,8 +142,8 @@ def rasters(scene: Scene, mesh: SceneMesh | None, light_views: list, cams: dict,
     them all (`rasterize_many`), so that a first run compiles the rasteriser once, not once
     for the map and once for the camera (on a 2-core CPU each compile took ~1.2 s). Its
     budgets come from the host's estimate of the tile counts (`host_tile_counts`), not from
-    a compiled count (~0.5 s more on a first run); where the program says an estimate fell
-    short, the images are drawn again with the counted budgets."""
+    a compiled count (~0.5 s more on a first run); where the program says the estimate fell
+    short, the images are drawn one at a time with counted budgets instead."""
     if not (cfg.has_shadow and scene.light.orbit is None and keeps_outputs() and cams):
         return shadow_maps(scene, mesh, light_views, cfg), gbuffers(mesh, cams, cfg)
     lay = cfg.layout
@@ -163,9 +162,9 @@ def rasters(scene: Scene, mesh: SceneMesh | None, light_views: list, cams: dict,
     out, held = draw([host_tile_counts(v, t, w, h, bottom_up=up, tile=lay.raster_tile)
                       for v, t, w, h, up in images])
     if not bool(held):
-        out, held = draw(tile_counts_many(images, tile=lay.raster_tile))
-        if not bool(held):
-            raise RuntimeError("rasterize_many: the counted tile budgets fell short")
+        # the estimate fell short (a box it rounded narrower than the program): the images
+        # one at a time, each with the budget its own count gives, as without kept outputs
+        return shadow_maps(scene, mesh, light_views, cfg), gbuffers(mesh, cams, cfg)
     return [out[0].depth] * len(light_views), dict(zip(cams, out[1:]))
 
 

@@ -207,7 +207,7 @@ def tile_counts_many(images, *, tile: int = 16) -> list[np.ndarray]:
 _HOST_MARGIN_PX = 1.0 / 64.0
 
 
-def host_tile_counts(view: View, triangles, width: int, height: int, *,
+def host_tile_counts(view: View, triangles: Triangles, width: int, height: int, *,
                      bottom_up: bool = False, tile: int = 16) -> np.ndarray:
     """An estimate of `tile_counts` on the host, in float64 NumPy and without a compiled
     program (a first run's tile-count program costs ~0.5 s on a 2-core CPU): each box as
@@ -218,14 +218,14 @@ def host_tile_counts(view: View, triangles, width: int, height: int, *,
     eye, right, up, fwd = (f8(getattr(view, a)) for a in ("eye", "right", "up", "forward"))
     tan, aspect, near, far = (float(getattr(view, a)) for a in
                               ("tan_half_fov", "aspect", "near", "far"))
-    d = f8(triangles) - eye
-    x, y, z = d @ right, d @ up, d @ fwd                      # (F, 3) each
     zc = max(near, far * 1e-7)
-    x1, y1, z1 = (np.roll(v, -1, axis=1) for v in (x, y, z))
     eps = 1e-6 * max(zc, 1.0)
-    front = z >= zc - eps
-    crosses = (z - zc) * (z1 - zc) <= 0
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        d = f8(triangles) - eye
+        x, y, z = d @ right, d @ up, d @ fwd                  # (F, 3) each
+        x1, y1, z1 = (np.roll(v, -1, axis=1) for v in (x, y, z))
+        front = z >= zc - eps
+        crosses = (z - zc) * (z1 - zc) <= 0
         t = np.where(crosses, (zc - z) / np.where(z1 != z, z1 - z, 1.0), 0.0)
         px = np.concatenate([x, x + t * (x1 - x)], axis=1)
         py = np.concatenate([y, y + t * (y1 - y)], axis=1)
@@ -574,8 +574,11 @@ def rasterize_many(views: tuple, triangles: tuple, targets: tuple, *, tile: int 
     body, so that a camera's G-buffer and a shadow map compile the rasteriser once, not once
     per image size (a CPU's cold `jsmoke render` compiled it twice, ~1.2 s each). The
     images' results are those of `rasterize` one image at a time (the same arithmetic per
-    pixel and candidate). Their budgets must agree on the grouped scan (`TileBudget.group`),
-    which sorts the tiles of all the images together. check: return (fragments, held),
+    pixel and candidate; two programs may round a depth 1 ulp apart). Their budgets must
+    agree on the grouped scan (`TileBudget.group`), which sorts the tiles of all the images
+    together; every tile's candidate list is as
+    long as the largest capacity (the ungrouped scan, a GPU's, tests that many for every
+    tile, so that it suits images of like counts). check: return (fragments, held),
     held a bool [] that is False where a budget was too small (a tile's candidates or the
     binning's pairs were cut, and the images may be wrong): for budgets from an estimate
     (`host_tile_counts`)."""
@@ -698,13 +701,14 @@ def rasterize_many(views: tuple, triangles: tuple, targets: tuple, *, tile: int 
     else:
         # one sort for all the images: each triangle's box in its image's grid
         tx0, tx1, ty0, ty1, live = (jnp.concatenate([b[i] for b in boxes]) for i in range(5))
-        first = np.concatenate([np.full(f, tile_at[i], np.int32)
-                                for i, f in enumerate(f_counts)])
-        across = np.concatenate([np.full(f, grids[i][0], np.int32)
+        # (broadcasts, not F-long constants in the program)
+        first = jnp.concatenate([jnp.full((f,), int(tile_at[i]), jnp.int32)
                                  for i, f in enumerate(f_counts)])
+        across = jnp.concatenate([jnp.full((f,), grids[i][0], jnp.int32)
+                                  for i, f in enumerate(f_counts)])
         slots = sum(m * kk if p is None else p for m, kk, p in zip(nts, per_k, pair_slots))
-        binned = _bin(tx0, tx1, ty0, ty1, live, nt, 1, k, slots,
-                      grids=(jnp.asarray(first), jnp.asarray(across)), with_check=check)
+        binned = _bin(tx0, tx1, ty0, ty1, live, nt, 1, k, slots, grids=(first, across),
+                      with_check=check)
     cand, held = binned if check else (binned, None)
     inf = jnp.asarray(jnp.inf, dt)
     no_face = jnp.asarray(f_count, jnp.int32)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from jsmoke._camera import look_at_basis, make_view
+from jsmoke._camera import look_at_basis, make_view, to_view_space
 from jsmoke._raster import (
     RasterTarget,
     host_tile_counts,
@@ -320,15 +320,21 @@ def test_tile_budgets_give_the_uniform_image(scene, tile, chunk):
 @pytest.mark.parametrize("tile, chunk, group", [(16, 4, 16), (16, 4, 5), (8, 32, None)])
 def test_several_images_at_once_are_each_ones_raster(scene, tile, chunk, group):
     """`rasterize_many`: a camera image, a shadow-map-like square bottom-up image of another
-    size and a third view of a subset of the triangles, binned by one sort and scanned by
-    one loop, each equal bit for bit to its own `rasterize` (faces indexing its own
-    triangles); with the grouped scan (a group size that divides no image's tiles) and
-    without. The counts of one program equal those of one image at a time."""
+    size, a third view of a subset of the triangles and a fourth whose clip planes cut the
+    meshes, binned by one sort and scanned by one loop, each with the faces of its own
+    `rasterize` (indexing its own triangles) and its depths and barycentrics to float
+    rounding (two programs: 1 ulp of depth seen at a few pixels); with the grouped scan (a
+    group size that divides no image's tiles) and without. The counts of one program equal
+    those of one image at a time."""
     view, tris, w, h, _ = scene
     light = make_view([-2.0, 4.0, 3.0], [0.2, 0.0, 0.1], [0, 1, 0], 60.0, 1.0, 0.5, 20.0)
     other = make_view([-1.5, 2.0, 2.5], [0.4, 0.0, 0.0], [0, 1, 0], 50.0, 1.5, 0.1, 20.0)
+    # clip planes of its own that cut the meshes: from inside the box, near through its
+    # front, far short of its back wall (each image's tiles test their own near and far)
+    inside = make_view([1.3, -0.2, 1.0], [0.0, 0.0, -2.0], [0, 1, 0], 80.0, 1.0, 0.3, 1.0)
     t = jnp.asarray(tris)
-    images = [(view, t, w, h, False), (light, t, 40, 40, True), (other, t[::3], 36, 24, False)]
+    images = [(view, t, w, h, False), (light, t, 40, 40, True), (other, t[::3], 36, 24, False),
+              (inside, t, 32, 32, False)]
     counts = tile_counts_many(images, tile=tile)
     for im, c in zip(images, counts):
         np.testing.assert_array_equal(c, tile_counts(*im[:4], bottom_up=im[4], tile=tile))
@@ -344,15 +350,20 @@ def test_several_images_at_once_are_each_ones_raster(scene, tile, chunk, group):
         one = rasterize_jit(v, tt, iw, ih, max_per_tile=tg.budget, bottom_up=up, tile=tile,
                             chunk=chunk)
         assert np.asarray(g.face).max() >= 0 and np.asarray(g.face).max() < tt.shape[0]
-        for x, y in zip(g, one):
-            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        if v is inside:      # the far plane cuts: the back wall's pixels are empty
+            hit = np.asarray(g.face) >= 0
+            assert hit.any() and (~hit).any() and np.asarray(g.depth)[hit].max() <= 1.0
+        np.testing.assert_array_equal(np.asarray(g.face), np.asarray(one.face))
+        np.testing.assert_allclose(np.asarray(g.depth), np.asarray(one.depth), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(g.bary), np.asarray(one.bary), rtol=0, atol=1e-6)
 
 
 def test_host_counts_and_the_programs_check_of_a_budget(scene):
     """`host_tile_counts` (NumPy, no program) is at least the counted `tile_counts`, rank
     by rank, for a camera, a bottom-up map and a view whose near plane cuts the meshes; a
     budget made from it holds (`check`) and gives the counted budget's images bit for
-    bit; a budget too small in capacity or in pairs is reported, not drawn silently."""
+    bit (the same program but for its budget); a budget too small in capacity or pairs is
+    reported, not drawn silently."""
     view, tris, w, h, _ = scene
     light = make_view([-2.0, 4.0, 3.0], [0.2, 0.0, 0.1], [0, 1, 0], 60.0, 1.0, 0.5, 20.0)
     inside = make_view([1.3, -0.2, 1.0], [0.0, 0.0, -2.0], [0, 1, 0], 80.0, w / h, 0.3, 20.0)
@@ -364,8 +375,7 @@ def test_host_counts_and_the_programs_check_of_a_budget(scene):
     for c, e in zip(counted, hosted):
         assert e.shape == c.shape and np.all(e >= c)
     # the near plane cuts triangles in the third view (the clipped boxes are exercised)
-    x, y, z = (np.asarray(a) for a in __import__("jsmoke._camera", fromlist=["x"])
-               .to_view_space(inside, t))
+    z = np.asarray(to_view_space(inside, t)[2])
     assert ((z < 0.3).any(axis=1) & (z > 0.3).any(axis=1)).any()
     many = lambda budgets: rasterize_many_once_jit(
         tuple(im[0] for im in images), tuple(im[1] for im in images),

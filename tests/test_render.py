@@ -396,13 +396,20 @@ def test_a_still_lights_map_and_the_cameras_are_one_raster(monkeypatch):
     np.testing.assert_array_equal(np.asarray(joint.frames.mesh.depth),
                                   np.asarray(apart.frames.mesh.depth))
     # where the host's estimate of the tile counts falls short, the program says so and
-    # the images are drawn again with counted budgets: the same frames
+    # the images are drawn one at a time with counted budgets: the same frames
     monkeypatch.setattr(_prepare, "host_tile_counts",
                         lambda *a, **k: np.ones_like(_prepare.tile_counts(*a, **k)))
     again = jsmoke.prepare(scene)
-    assert len(calls) == 3
+    assert len(calls) == 2
     for a, b in zip(jax.tree.leaves(joint.frames), jax.tree.leaves(again.frames)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a moving light draws a map a frame, by the shadow map's own stage
+    orbit = jsmoke.load_scene("tests/scenes/gl_orbit_torus.toml", ["render.frames=2"])
+    assert orbit.light.orbit is not None
+    moving = jsmoke.prepare(orbit)
+    maps = np.asarray(moving.frames.shadow_map)
+    first, second = moving.frame_index.index(0), moving.frame_index.index(1)
+    assert len(calls) == 2 and not np.array_equal(maps[first], maps[second])
 
 
 def test_a_prepare_drawn_once_has_coarser_classes_and_the_same_frame(monkeypatch):
