@@ -153,8 +153,7 @@ def _tile_ranges(view: View, tri, width: int, height: int, bottom_up: bool, tile
 @stored_jit(static_argnames=("sizes", "tile"), one_shot=True, keep=True)
 def _tile_counts(views, tris, sizes, tile):
     """(NT_i,) int32 for each image i: views[i] and tris[i] at sizes[i] (width, height,
-    bottom_up). One program for a prepare's images (its camera and its light), not one an
-    image size."""
+    bottom_up); several images by one program (`tile_counts_many`)."""
     return tuple(_counts_in_tiles(v, t, w, h, bu, tile)
                  for v, t, (w, h, bu) in zip(views, tris, sizes))
 
