@@ -150,15 +150,8 @@ def _tile_ranges(view: View, tri, width: int, height: int, bottom_up: bool, tile
     return j0 // tile, j1 // tile, i0 // tile, i1 // tile, live
 
 
-@stored_jit(static_argnames=("sizes", "tile"), one_shot=True, keep=True)
-def _tile_counts(views, tris, sizes, tile):
-    """(NT_i,) int32 for each image i: views[i] and tris[i] at sizes[i] (width, height,
-    bottom_up); several images by one program (`tile_counts_many`)."""
-    return tuple(_counts_in_tiles(v, t, w, h, bu, tile)
-                 for v, t, (w, h, bu) in zip(views, tris, sizes))
-
-
-def _counts_in_tiles(view, tri, width, height, bottom_up, tile):
+@stored_jit(static_argnames=("width", "height", "bottom_up", "tile"), one_shot=True, keep=True)
+def _tile_counts(view, tri, width, height, bottom_up, tile):
     """(NT,) int32: the number of (near-clipped) triangle boxes meeting each tile."""
     ntx, nty = tile_grid(width, height, tile)
     tx0, tx1, ty0, ty1, live = _tile_ranges(view, tri, width, height, bottom_up, tile)
@@ -182,23 +175,11 @@ def tile_capacity(view: View, triangles: Triangles, width: int, height: int, *,
 def tile_counts(view: View, triangles: Triangles, width: int, height: int, *,
                 bottom_up: bool = False, tile: int = 16) -> np.ndarray:
     """Candidates per tile, sorted in decreasing order (host side), for `tile_budget`."""
-    return tile_counts_many(((view, triangles, width, height, bottom_up),), tile=tile)[0]
-
-
-def tile_counts_many(images, *, tile: int = 16) -> list[np.ndarray]:
-    """`tile_counts` of several images, (view, triangles, width, height, bottom_up) each,
-    by one program."""
-    views, tris, sizes = [], [], []
-    tile = operator.index(tile)
-    for view, triangles, width, height, bottom_up in images:
-        tri = jnp.asarray(triangles, jnp.result_type(view.eye))
-        width, height = operator.index(width), operator.index(height)
-        _check_args(tri, width, height, tile)
-        views.append(view)
-        tris.append(tri)
-        sizes.append((width, height, bool(bottom_up)))
-    counts = jax.device_get(_tile_counts(tuple(views), tuple(tris), tuple(sizes), tile))
-    return [np.sort(np.asarray(c))[::-1] for c in counts]
+    tri = jnp.asarray(triangles, jnp.result_type(view.eye))
+    width, height, tile = (operator.index(v) for v in (width, height, tile))
+    _check_args(tri, width, height, tile)
+    c = np.asarray(jax.device_get(_tile_counts(view, tri, width, height, bottom_up, tile)))
+    return np.sort(c)[::-1]
 
 
 #: How far (pixels) `host_tile_counts` widens each box beyond the program's: many times the
@@ -250,7 +231,7 @@ def host_tile_counts(view: View, triangles: Triangles, width: int, height: int, 
     i0, i1, oky = centre_range(row, height)
     live = okx & oky & np.any(ok, axis=1) & (np.min(z, axis=1) <= far + eps)
     ntx, nty = tile_grid(width, height, tile)
-    # 2-D difference array (as `_counts_in_tiles`), its corners counted by one bincount
+    # 2-D difference array (as `_tile_counts`), its corners counted by one bincount
     tx0, tx1, ty0, ty1 = (a[live] // tile for a in (j0, j1, i0, i1))
     w = ntx + 1
     at = np.concatenate([ty0 * w + tx0, (ty1 + 1) * w + tx1 + 1,

@@ -19,7 +19,6 @@ from jsmoke._raster import (
     tile_budget,
     tile_capacity,
     tile_counts,
-    tile_counts_many,
 )
 
 # Tolerances, one per buffer.
@@ -324,8 +323,7 @@ def test_several_images_at_once_are_each_ones_raster(scene, tile, chunk, group):
     meshes, binned by one sort and scanned by one loop, each with the faces of its own
     `rasterize` (indexing its own triangles) and its depths and barycentrics to float
     rounding (two programs: 1 ulp of depth seen at a few pixels); with the grouped scan (a
-    group size that divides no image's tiles) and without. The counts of one program equal
-    those of one image at a time."""
+    group size that divides no image's tiles) and without."""
     view, tris, w, h, _ = scene
     light = make_view([-2.0, 4.0, 3.0], [0.2, 0.0, 0.1], [0, 1, 0], 60.0, 1.0, 0.5, 20.0)
     other = make_view([-1.5, 2.0, 2.5], [0.4, 0.0, 0.0], [0, 1, 0], 50.0, 1.5, 0.1, 20.0)
@@ -335,9 +333,7 @@ def test_several_images_at_once_are_each_ones_raster(scene, tile, chunk, group):
     t = jnp.asarray(tris)
     images = [(view, t, w, h, False), (light, t, 40, 40, True), (other, t[::3], 36, 24, False),
               (inside, t, 32, 32, False)]
-    counts = tile_counts_many(images, tile=tile)
-    for im, c in zip(images, counts):
-        np.testing.assert_array_equal(c, tile_counts(*im[:4], bottom_up=im[4], tile=tile))
+    counts = [tile_counts(*im[:4], bottom_up=im[4], tile=tile) for im in images]
     targets = [RasterTarget(iw, ih, up, tile_budget(c, pairs=group is not None, group=group))
                for (_, _, iw, ih, up), c in zip(images, counts)]
     # the images need different capacities (each is binned with its own, scanned to the
@@ -369,7 +365,7 @@ def test_host_counts_and_the_programs_check_of_a_budget(scene):
     inside = make_view([1.3, -0.2, 1.0], [0.0, 0.0, -2.0], [0, 1, 0], 80.0, w / h, 0.3, 20.0)
     t = jnp.asarray(tris)
     images = [(view, t, w, h, False), (light, t, 40, 40, True), (inside, t, w, h, False)]
-    counted = tile_counts_many(images, tile=16)
+    counted = [tile_counts(*im[:4], bottom_up=im[4], tile=16) for im in images]
     hosted = [host_tile_counts(v, np.asarray(tt), iw, ih, bottom_up=up, tile=16)
               for v, tt, iw, ih, up in images]
     for c, e in zip(counted, hosted):
