@@ -228,8 +228,7 @@ def fragment_args(fr, cfg, mode: str | None = None, depth=None) -> tuple:
 count_jit = stored_jit(count, static_argnames=_STATIC + ("chunk_pixels",), keep=True)
 # for a prepare of few items (`_prepare.ONE_SHOT_ITEMS`): compiled at level 0 on a CPU (the
 # default scene's fit at 128^2: 0.85 -> 0.45 s to compile, 45 -> 60 ms a run)
-count_once_jit = stored_jit(count, static_argnames=_STATIC + ("chunk_pixels",), keep=True,
-                            one_shot=True)
+count_once_jit = count_jit.one_shot_twin()
 build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"),
                        keep=True)
 

@@ -50,12 +50,11 @@ from ._splat import (
 )
 from ._stored_jit import keeps_outputs, stored_jit
 
-_LAYER_STATICS = ("width", "height", "split_direct")
-_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, keep=True)
+_mesh_layer_jit = stored_jit(mesh_layer, static_argnames=("width", "height", "split_direct"),
+                             keep=True)
 # for a prepare of few items: compiled at level 0 (a CPU), which costs ~16 ms more a run
 # (the default scene at 256^2) and ~0.3 s less to compile
-_mesh_layer_once_jit = stored_jit(mesh_layer, static_argnames=_LAYER_STATICS, one_shot=True,
-                                  keep=True)
+_mesh_layer_once_jit = _mesh_layer_jit.one_shot_twin()
 #: The footprint classes' size ratio for a prepare drawn once (`prepare(once=True)`) of at
 #: most ONE_SHOT_ITEMS items: 2 instead of sqrt(2), so 3 classes instead of 5 for the default
 #: scene. Its render and coverage programs compile in ~0.9 and ~0.3 s instead of ~1.4 and

@@ -803,9 +803,8 @@ def shadow_map(light_view: View, triangles: Triangles, size: int, *, max_per_til
                      bottom_up=True, tile=tile, chunk=chunk).depth
 
 
-_SHADOW_STATICS = ("size", "max_per_tile", "tile", "chunk")
 # a moving light's maps, one a frame: optimised; a still light's one map, where a later run
 # reads it back (`_prepare.shadow_maps`): a one-shot stage
-shadow_map_jit = stored_jit(shadow_map, static_argnames=_SHADOW_STATICS, keep=True)
-shadow_map_once_jit = stored_jit(shadow_map, static_argnames=_SHADOW_STATICS, one_shot=True,
-                                 keep=True)
+shadow_map_jit = stored_jit(shadow_map, static_argnames=("size", "max_per_tile", "tile",
+                            "chunk"), keep=True)
+shadow_map_once_jit = shadow_map_jit.one_shot_twin()

@@ -239,10 +239,9 @@ def splat_sum(view: View, width: int, height: int, buckets: tuple, pos: Position
     return class_sum(1, slice(0, 0)) if total is None else total
 
 
-_SPLAT_STATICS = ("width", "height", "buckets", "chunk_pixels")
-splat_sum_jit = stored_jit(splat_sum, static_argnames=_SPLAT_STATICS, keep=True)
+splat_sum_jit = stored_jit(splat_sum, static_argnames=("width", "height", "buckets",
+                           "chunk_pixels"), keep=True)
 # for a prepare of few items (`_prepare.ONE_SHOT_ITEMS`): compiled at level 0 on a CPU
-splat_sum_once_jit = stored_jit(splat_sum, static_argnames=_SPLAT_STATICS, one_shot=True,
-                                keep=True)
+splat_sum_once_jit = splat_sum_jit.one_shot_twin()
 footprint_px_jit = stored_jit(footprint_px, static_argnames=("height",), one_shot=True,
                               keep=True)

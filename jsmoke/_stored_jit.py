@@ -607,6 +607,7 @@ class StoredJit:
         if isinstance(static_argnums, int):
             static_argnums = (static_argnums,)
         self._fun, self._one_shot, self._keep = fun, one_shot, keep
+        self._statics_given = (static_argnames, static_argnums)
         # None, not (), where unset: jax.jit then infers each from the other by the signature
         self._jit_args = dict(static_argnames=static_argnames or None,
                               static_argnums=static_argnums or None)
@@ -632,6 +633,13 @@ class StoredJit:
         self._mem: dict = {}
         functools.update_wrapper(self, fun)
         _INSTANCES.add(self)
+
+    def one_shot_twin(self) -> StoredJit:
+        """The same stage (function, statics, `keep`) as a one-shot one: for the callers that
+        run it once, beside this one for those that run it often."""
+        names, nums = self._statics_given
+        return StoredJit(self._fun, static_argnames=names, static_argnums=nums, one_shot=True,
+                         keep=self._keep)
 
     @property
     def jitted(self):

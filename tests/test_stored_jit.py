@@ -568,3 +568,16 @@ def test_a_render_read_back_binds_no_lapack(tmp_path):
                  code=code) for i in range(2)]
     assert ", 0 compiled" in outs[1], outs[1]
     assert "lapack 0" in outs[1], outs[1]
+
+
+def test_a_one_shot_twin_is_the_same_stage_compiled_apart(store):
+    """`one_shot_twin`: the function, statics and `keep` of its stage, under a program name
+    of its own (so the two never share an executable or kept outputs), the same results."""
+    x, y = np.arange(5, dtype=np.float32), np.float32(0.25)
+    stage = StoredJit(_affine, static_argnames=("n", "k"), keep=True)
+    twin = stage.one_shot_twin()
+    assert twin._name == stage._name + "/one_shot" and twin._one_shot and twin._keep
+    a, b = stage(x, y, n=3, k=4), twin(x, y, n=3, k=4)
+    for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(u), np.asarray(v), rtol=1e-6)
+    assert _stored_jit.stats["compiled"] == 2 and _stored_jit.result_stats["written"] == 2
