@@ -512,7 +512,9 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     limit = jnp.asarray(max_steps, jnp.int32)
     # the first call's carry_in is a stand-in of the carry's shapes (not read: resume False)
     shapes = jax.eval_shape(functools.partial(_solve_start, **static), u0, scale, tj, frames)
-    blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+    # host zeros, put on the device as they are: jnp.zeros compiles one small program
+    # per distinct shape (0.2-0.4 s of a first run)
+    blank = jax.device_put(jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), shapes))
     if sharded is not None:
         blank = _sharding.replicate(blank, sharded)
     args = (u0, scale, tj, frames, limit, limit, jnp.asarray(False), blank)

@@ -275,11 +275,11 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
         return items, cfg
     out = []
+    build = _fragcache.build_once_jit if len(items) <= ONE_SHOT_ITEMS else _fragcache.build_jit
     for fr in items:
-        cache, lit_outside = _fragcache.build_jit(*args(fr), capacity=capacity, slab=slab,
-                                                  one_sided=cfg.soft_weight == "one_sided",
-                                                  target=target_of(cfg),
-                                                  beta=cfg.shadow_blend)
+        cache, lit_outside = build(*args(fr), capacity=capacity, slab=slab,
+                                   one_sided=cfg.soft_weight == "one_sided",
+                                   target=target_of(cfg), beta=cfg.shadow_blend)
         out.append(fr._replace(smoke=fr.smoke._replace(cache=cache, lit_outside=lit_outside)))
     return out, replace(cfg, cached=True)
 
