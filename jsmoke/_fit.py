@@ -191,10 +191,15 @@ def _problem(cfg, fit_index, solver_name, rtol, atol, clip):
 def _start(problem, u0, args, capacity: int):
     """(the carry at the start u0, the static half of the solver's state)."""
     lsq, solver, fn, options, tags, residual = problem
-    f_struct, aux_struct = jax.eval_shape(fn, u0, args)
+    # the solver's output structure from the start's own residual (what fn returns: the
+    # residual, or its loss, and no aux), not from a trace of fn of its own: each trace of
+    # fn is a render's, and the start is traced up to three times in a first fit
+    r0 = residual(u0, args)
+    loss0 = loss_of(r0)
+    f0 = r0 if lsq else loss0
+    f_struct, aux_struct = jax.ShapeDtypeStruct(f0.shape, f0.dtype), None
     state = solver.init(fn, u0, args, options, f_struct, aux_struct, tags)
     dyn0, static = eqx.partition(state, eqx.is_array)
-    loss0 = loss_of(residual(u0, args))
     nan = jnp.full((capacity + 1,), jnp.nan, loss0.dtype)
     losses = nan.at[0].set(loss0)
     sizes = nan.at[0].set(0.0)
