@@ -518,7 +518,7 @@ def _fit_once(prepared, targets, names, start, truth, solver, max_steps, rtol, a
     # the first call's carry_in is a stand-in of the carry's shapes (not read: resume False)
     shapes = jax.eval_shape(functools.partial(_solve_start, **static), u0, scale, tj, frames)
     # host zeros, put on the device as they are: jnp.zeros compiles one small program
-    # per distinct shape (0.2-0.4 s of a first run)
+    # per distinct shape (0.4 s of the default scene's first fit)
     blank = jax.device_put(jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), shapes))
     if sharded is not None:
         blank = _sharding.replicate(blank, sharded)

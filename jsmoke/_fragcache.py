@@ -231,9 +231,9 @@ count_jit = stored_jit(count, static_argnames=_STATIC + ("chunk_pixels",), keep=
 count_once_jit = count_jit.one_shot_twin()
 build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "one_sided", "beta"),
                        keep=True)
-# ... and its one-shot twin, as the count's: the default scene's fit at 256^2 on a 2-core CPU,
-# 2.8-3.1 -> 1.2 s to compile, 0.5-0.7 -> 1.1-1.3 s a run (a kept cache is read back, not
-# rebuilt, so a second run pays neither)
+# ... and its one-shot twin, for a prepare whose cache is kept (`_prepare.with_fragment_cache`):
+# the default scene's fit at 256^2 on a 2-core CPU, 2.8-3.1 -> 1.2 s to compile, 0.5-0.7 ->
+# 1.1-1.3 s a run (a kept cache is read back, not rebuilt, so a second run pays neither)
 build_once_jit = build_jit.one_shot_twin()
 
 

@@ -430,3 +430,38 @@ def test_a_prepare_drawn_once_has_coarser_classes_and_the_same_frame(monkeypatch
     a, b = (np.asarray(render_jit(params, p.frame(0), p.cfg)) for p in (coarse, fine))
     assert b.max() > 0.5
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * b.max())
+
+
+def test_a_kept_fragment_cache_of_few_items_is_built_by_the_one_shot_program(monkeypatch):
+    """The fit's fragment-cache build compiles at level 0 (`build_once_jit`) only where its
+    cache is kept, so that a later run reads it back instead of paying the slower run, and
+    for at most ONE_SHOT_BUILD_ITEMS items; its frames are the other build's to rounding."""
+    from jsmoke import _fragcache, _prepare, _stored_jit
+    from jsmoke._render import render_jit
+    calls = []
+    for name in ("build_jit", "build_once_jit"):
+        stage = getattr(_fragcache, name)
+        monkeypatch.setattr(_fragcache, name,
+                            lambda *a, _s=stage, _n=name, **k: calls.append(_n) or _s(*a, **k))
+    scene = jsmoke.load_scene(None, SMALL)
+    assert _stored_jit.keeps_outputs()
+    kept = jsmoke.prepare(scene)
+    assert kept.cfg.cached and calls == ["build_once_jit"]
+    with _stored_jit.outputs_not_kept():
+        apart = jsmoke.prepare(scene)
+    assert apart.cfg.cached and calls == ["build_once_jit", "build_jit"]
+    params = Params.from_scene(scene)
+    a, b = (np.asarray(render_jit(params, p.frame(0), p.cfg)) for p in (kept, apart))
+    assert b.max() > 0.5
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * b.max())
+    # a cache too large to keep: the same
+    limit = _prepare.CALL_MAX_BYTES
+    monkeypatch.setattr(_prepare, "CALL_MAX_BYTES", 0)
+    jsmoke.prepare(scene)
+    assert calls[2:] == ["build_jit"]
+    monkeypatch.setattr(_prepare, "CALL_MAX_BYTES", limit)
+    del calls[2:]
+    # more items than that: the stored program, whose run is faster
+    frames = _prepare.ONE_SHOT_BUILD_ITEMS + 1
+    many = jsmoke.prepare(jsmoke.load_scene(None, SMALL + [f"render.frames={frames}"]))
+    assert many.count == frames and calls[2:] == ["build_jit"] * frames
