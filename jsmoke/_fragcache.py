@@ -237,6 +237,18 @@ build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "on
 build_once_jit = build_jit.one_shot_twin()
 
 
+def live_counts(items: list, cfg, once: bool, depth=lambda fr: None) -> tuple[list, int]:
+    """(each prepared item's live fragments a pixel, [H*W] int32 NumPy, the fragment capacity
+    that holds the fullest item: a multiple of 1024, at least 1024). The count does not
+    depend on the shadow mode: one compiled count ("center") for every mode and rung. once:
+    the one-shot count (a prepare of few items); depth(fr): the opaque depth [H, W] that
+    bounds the soft particles (None: the mesh layer's)."""
+    count = count_once_jit if once else count_jit
+    per_pixel = [np.asarray(count(*fragment_args(fr, cfg, "center", depth(fr)),
+                                  chunk_pixels=cfg.layout.splat_chunk_pixels)) for fr in items]
+    return per_pixel, max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
+
+
 def _fragment_values(cache: FragmentCache, softness):
     """Per-fragment kappa f phi lit and its derivative with respect to softness, [C] each
     ([S], per slab, in the slab layout)."""

@@ -398,12 +398,8 @@ def with_over_fragments(items: list, cfg, budget_mb):
     if not needs_fragments(cfg):
         return items, cfg
     from ._prepare import ONE_SHOT_ITEMS  # (prepare imports this module)
-    count = _fragcache.count_once_jit if len(items) <= ONE_SHOT_ITEMS else _fragcache.count_jit
-    # the live count does not depend on the shadow mode: one compiled count ("center")
-    per_pixel = [np.asarray(count(
-        *_fragcache.fragment_args(fr, cfg, "center", scene_depth(fr, cfg)),
-        chunk_pixels=cfg.layout.splat_chunk_pixels)) for fr in items]
-    capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
+    per_pixel, capacity = _fragcache.live_counts(items, cfg, len(items) <= ONE_SHOT_ITEMS,
+                                                 lambda fr: scene_depth(fr, cfg))
     cfg = replace(cfg, over_capacity=capacity)
     slab = None
     target = target_of(cfg)

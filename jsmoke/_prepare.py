@@ -263,13 +263,7 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     if _fragcache.budget_mb(budget_mb) <= 0:
         return items, cfg     # no cache: its fragments need not be counted (nor compiled)
     args = lambda fr: _fragcache.fragment_args(fr, cfg)
-    # the live count does not depend on the shadow mode: one compiled count ("center"), as
-    # the over rung's, not one a mode
-    count = _fragcache.count_once_jit if len(items) <= ONE_SHOT_ITEMS else _fragcache.count_jit
-    per_pixel = [np.asarray(count(
-        *_fragcache.fragment_args(fr, cfg, "center"), chunk_pixels=cfg.layout.splat_chunk_pixels))
-        for fr in items]
-    capacity = max(-(-max(int(c.sum()) for c in per_pixel) // 1024) * 1024, 1024)
+    per_pixel, capacity = _fragcache.live_counts(items, cfg, len(items) <= ONE_SHOT_ITEMS)
     slab = None
     nbytes = capacity * _fragcache.bytes_per_fragment(cfg.shadow_mode)
     if per_fragment(cfg.shadow_mode) and cfg.layout.lit_sum == "slabs":
