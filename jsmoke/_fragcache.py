@@ -39,7 +39,7 @@ from ._shadow import (
     tap_sum,
 )
 from ._splat import SPLAT_CHUNK_PIXELS, coverage, patches, splat_sum
-from ._stored_jit import stored_jit
+from ._stored_jit import CALL_MAX_BYTES, keeps_outputs, stored_jit
 
 
 class FragmentCache(NamedTuple):
@@ -235,6 +235,19 @@ build_jit = stored_jit(build, static_argnames=_STATIC + ("capacity", "slab", "on
 # the default scene's fit at 256^2 on a 2-core CPU, 2.8-3.1 -> 1.2 s to compile, 0.5-0.7 ->
 # 1.1-1.3 s a run (a kept cache is read back, not rebuilt, so a second run pays neither)
 build_once_jit = build_jit.one_shot_twin()
+
+#: the most (frame, view) items a prepare builds with a build's one-shot twin (`build_once`)
+ONE_SHOT_BUILD_ITEMS = 2
+
+
+def build_once(count: int, nbytes: int) -> bool:
+    """Whether a prepare of `count` items builds its fragments (the fit's cache, the over
+    rung's, the opacity rung's; nbytes an item) with the build's one-shot twin: only where a
+    later run reads them back (kept, and small enough to keep: `keeps_outputs`,
+    CALL_MAX_BYTES), so that the twin's slower run is paid once, and for at most
+    ONE_SHOT_BUILD_ITEMS items (the fit's cache at 256^2 saves ~1.7 s of compile and runs
+    ~0.6 s longer an item)."""
+    return count <= ONE_SHOT_BUILD_ITEMS and keeps_outputs() and nbytes <= CALL_MAX_BYTES
 
 
 def live_counts(items: list, cfg, once: bool, depth=lambda fr: None) -> tuple[list, int]:

@@ -307,7 +307,12 @@ def build(view, light, shadow_map, maps, bias, width, height, buckets, pos, radi
 
 
 build_jit = stored_jit(build, static_argnames=("width", "height", "buckets", "mode", "blend",
-                       "capacity", "one_sided", "beta"))
+                       "capacity", "one_sided", "beta"), keep=True)
+# ... and its one-shot twin, for a prepare whose fragments are kept (`_fragcache.build_once`):
+# the default scene's ladder at 128^2 on a 2-core CPU, its two opacity rungs' builds compile
+# in 2.9-3.1 s instead of 4.6-4.9 s and run ~0.35 s instead of ~0.23 s (a later run reads
+# the fragments back)
+build_once_jit = build_jit.one_shot_twin()
 
 
 def build_kwargs(cfg) -> dict:
@@ -346,8 +351,9 @@ def with_opacity_fragments(items: list, cfg, budget_mb):
     nbytes = capacity * bytes_per_fragment(cfg.blend, cfg.has_shadow)
     if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
         return items, cfg
+    build = build_once_jit if _fragcache.build_once(len(items), nbytes) else build_jit
     out = [fr._replace(smoke=fr.smoke._replace(
-        opacity=build_jit(*build_args(fr, cfg), **build_kwargs(cfg)))) for fr in items]
+        opacity=build(*build_args(fr, cfg), **build_kwargs(cfg)))) for fr in items]
     return out, cfg
 
 

@@ -349,7 +349,12 @@ def build_slabs(*args, capacity, slab=None, target=None, one_sided=False,
 
 
 build_jit = stored_jit(build_slabs, static_argnums=(4, 5, 6, 13), static_argnames=("capacity",
-                       "slab", "one_sided", "blend", "beta"))
+                       "slab", "one_sided", "blend", "beta"), keep=True)
+# ... and its one-shot twin, for a prepare whose fragments are kept (`_fragcache.build_once`):
+# the default scene's ladder at 128^2 on a 2-core CPU, its two over rungs' builds compile
+# in 1.9-2.6 s instead of 3.9-4.4 s and run ~0.35 s instead of ~0.22 s (a later run reads
+# the fragments back)
+build_once_jit = build_jit.one_shot_twin()
 
 
 def bytes_per_fragment(mode: str, falloff: bool = False) -> int:
@@ -409,7 +414,8 @@ def with_over_fragments(items: list, cfg, budget_mb):
         nbytes = slab_bytes(cfg.shadow_mode, *slab, falloff=target is not None)
     if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
         return items, cfg
-    out = [fr._replace(smoke=fr.smoke._replace(over=build_jit(
+    build = build_once_jit if _fragcache.build_once(len(items), nbytes) else build_jit
+    out = [fr._replace(smoke=fr.smoke._replace(over=build(
         *build_args(fr, cfg), capacity=capacity, slab=slab, target=target,
         one_sided=cfg.soft_weight == "one_sided", blend=cfg.blend, beta=cfg.shadow_blend)))
         for fr in items]

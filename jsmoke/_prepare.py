@@ -48,7 +48,7 @@ from ._splat import (
     splat_sum_jit,
     splat_sum_once_jit,
 )
-from ._stored_jit import CALL_MAX_BYTES, keeps_outputs, stored_jit
+from ._stored_jit import keeps_outputs, stored_jit
 
 _mesh_layer_jit = stored_jit(mesh_layer, static_argnames=("width", "height", "split_direct"),
                              keep=True)
@@ -65,9 +65,6 @@ ONCE_CLASS_STEP = 2.0
 #: and fragment count: their level-0 runs cost ~35 ms more an item at 256^2 and save ~1.2 s
 #: of compiling
 ONE_SHOT_ITEMS = 4
-#: ... and with the fit's one-shot fragment-cache build, whose level-0 run costs more
-#: (`with_fragment_cache`)
-ONE_SHOT_BUILD_ITEMS = 2
 
 
 @stored_jit(static_argnums=2, one_shot=True, keep=True)
@@ -272,11 +269,7 @@ def with_fragment_cache(items: list, cfg: RenderConfig, budget_mb):
     if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
         return items, cfg
     out = []
-    # the build's one-shot twin only where a later run reads its cache back (kept, and
-    # small enough to keep), so that its slower run is paid once, and for at most
-    # ONE_SHOT_BUILD_ITEMS items: at 256^2 it saves ~1.7 s of compile once and costs ~0.6 s
-    # more run an item
-    once = len(items) <= ONE_SHOT_BUILD_ITEMS and keeps_outputs() and nbytes <= CALL_MAX_BYTES
+    once = _fragcache.build_once(len(items), nbytes)
     build = _fragcache.build_once_jit if once else _fragcache.build_jit
     for fr in items:
         cache, lit_outside = build(*args(fr), capacity=capacity, slab=slab,

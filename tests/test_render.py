@@ -436,7 +436,7 @@ def test_a_kept_fragment_cache_of_few_items_is_built_by_the_one_shot_program(mon
     """The fit's fragment-cache build compiles at level 0 (`build_once_jit`) only where its
     cache is kept, so that a later run reads it back instead of paying the slower run, and
     for at most ONE_SHOT_BUILD_ITEMS items; its frames are the other build's to rounding."""
-    from jsmoke import _fragcache, _prepare, _stored_jit
+    from jsmoke import _fragcache, _stored_jit
     from jsmoke._render import render_jit
     calls = []
     for name in ("build_jit", "build_once_jit"):
@@ -455,13 +455,72 @@ def test_a_kept_fragment_cache_of_few_items_is_built_by_the_one_shot_program(mon
     assert b.max() > 0.5
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * b.max())
     # a cache too large to keep: the same
-    limit = _prepare.CALL_MAX_BYTES
-    monkeypatch.setattr(_prepare, "CALL_MAX_BYTES", 0)
+    limit = _fragcache.CALL_MAX_BYTES
+    monkeypatch.setattr(_fragcache, "CALL_MAX_BYTES", 0)
     jsmoke.prepare(scene)
     assert calls[2:] == ["build_jit"]
-    monkeypatch.setattr(_prepare, "CALL_MAX_BYTES", limit)
+    monkeypatch.setattr(_fragcache, "CALL_MAX_BYTES", limit)
     del calls[2:]
     # more items than that: the stored program, whose run is faster
-    frames = _prepare.ONE_SHOT_BUILD_ITEMS + 1
+    frames = _fragcache.ONE_SHOT_BUILD_ITEMS + 1
     many = jsmoke.prepare(jsmoke.load_scene(None, SMALL + [f"render.frames={frames}"]))
     assert many.count == frames and calls[2:] == ["build_jit"] * frames
+
+
+@pytest.mark.parametrize("module, sets", [
+    ("_over", ['smoke.blend="over"']),
+    ("_opacity", ['smoke.blend="over"', 'smoke.shadows="opacity"']),
+], ids=["over", "opacity"])
+def test_the_absorbing_rungs_kept_fragments_of_few_items_are_built_by_the_one_shot_program(
+        monkeypatch, module, sets):
+    """The over rung's and the opacity rung's fragment builds, as the fit's cache: their
+    one-shot twins (`build_once_jit`, level 0) only where the fragments are kept, and for
+    at most ONE_SHOT_BUILD_ITEMS items; the frames are the stored program's to rounding, and
+    a second prepare reads the kept fragments back instead of building them."""
+    import importlib
+
+    from jsmoke import _fragcache, _stored_jit
+    from jsmoke._render import render_jit
+    mod = importlib.import_module(f"jsmoke.{module}")
+    calls, reads = [], []
+
+    def spy(stage, name):
+        def call(*a, **k):
+            calls.append(name)
+            before = _stored_jit.result_stats["read"]
+            out = stage(*a, **k)
+            reads.append(_stored_jit.result_stats["read"] - before)   # kept outputs read
+            return out
+        return call
+
+    for name in ("build_jit", "build_once_jit"):
+        monkeypatch.setattr(mod, name, spy(getattr(mod, name), name))
+    scene = jsmoke.load_scene(None, SMALL + sets)
+    assert _stored_jit.keeps_outputs()
+    kept = jsmoke.prepare(scene)
+    # (the opacity rung's fragments are in place of a cache: cfg.cached tells of the others)
+    built = lambda p: (p.cfg.cached if module == "_over" else
+                       type(p.frame(0).smoke.opacity).__name__ == "OpacityFragments")
+    assert built(kept) and calls == ["build_once_jit"]
+    again = jsmoke.prepare(scene)
+    # (the first may have read what an earlier test of this run kept; the second must read)
+    assert calls == ["build_once_jit"] * 2 and reads[1] == 1
+    with _stored_jit.outputs_not_kept():
+        apart = jsmoke.prepare(scene)
+    assert built(apart) and calls[2:] == ["build_jit"]
+    params = Params.from_scene(scene)
+    a, b, c = (np.asarray(render_jit(params, p.frame(0), p.cfg)) for p in (kept, apart, again))
+    assert b.max() > 0.5
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * b.max())
+    np.testing.assert_array_equal(a, c)
+    # fragments too large to keep, or more items than that: the stored program
+    monkeypatch.setattr(_fragcache, "CALL_MAX_BYTES", 0)
+    jsmoke.prepare(scene)
+    assert calls[3:] == ["build_jit"]
+    monkeypatch.undo()
+    frames = _fragcache.ONE_SHOT_BUILD_ITEMS + 1
+    calls.clear()
+    for name in ("build_jit", "build_once_jit"):
+        monkeypatch.setattr(mod, name, spy(getattr(mod, name), name))
+    many = jsmoke.prepare(jsmoke.load_scene(None, SMALL + sets + [f"render.frames={frames}"]))
+    assert many.count == frames and calls == ["build_jit"] * frames
