@@ -39,7 +39,7 @@ from ._shadow import (
     tap_sum,
 )
 from ._splat import SPLAT_CHUNK_PIXELS, coverage, patches, splat_sum
-from ._stored_jit import CALL_MAX_BYTES, keeps_outputs, stored_jit
+from ._stored_jit import can_keep, stored_jit
 
 
 class FragmentCache(NamedTuple):
@@ -243,11 +243,11 @@ ONE_SHOT_BUILD_ITEMS = 2
 def build_once(count: int, nbytes: int) -> bool:
     """Whether a prepare of `count` items builds its fragments (the fit's cache, the over
     rung's, the opacity rung's; nbytes an item) with the build's one-shot twin: only where a
-    later run reads them back (kept, and small enough to keep: `keeps_outputs`,
-    CALL_MAX_BYTES), so that the twin's slower run is paid once, and for at most
-    ONE_SHOT_BUILD_ITEMS items (the fit's cache at 256^2 saves ~1.7 s of compile and runs
-    ~0.6 s longer an item)."""
-    return count <= ONE_SHOT_BUILD_ITEMS and keeps_outputs() and nbytes <= CALL_MAX_BYTES
+    later run reads them back (`_stored_jit.can_keep`: kept, small enough to keep, and
+    within what the process may still write), so that the twin's slower run is paid once,
+    and for at most ONE_SHOT_BUILD_ITEMS items (the fit's cache at 256^2 saves ~1.7 s of
+    compile and runs ~0.6 s longer an item)."""
+    return count <= ONE_SHOT_BUILD_ITEMS and can_keep(nbytes, count)
 
 
 def live_counts(items: list, cfg, once: bool, depth=lambda fr: None) -> tuple[list, int]:

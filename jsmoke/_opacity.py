@@ -321,10 +321,11 @@ def build_kwargs(cfg) -> dict:
     return dict(capacity=cfg.opacity_capacity, target=target_of(cfg),
                 one_sided=cfg.soft_weight == "one_sided", beta=cfg.shadow_blend)
 
-def bytes_per_fragment(blend: str, shadow: bool) -> int:
+def bytes_per_fragment(blend: str, shadow: bool, falloff: bool = False) -> int:
     """index, cov, opacity; + front for over (the depth weight for wboit); + 4 taps, 4
-    margins, inside with a shadow."""
-    return 12 + (4 if blend in ("over", "wboit") else 0) + (33 if shadow else 0)
+    margins, inside with a shadow; + F with the light's factor."""
+    return (12 + (4 if blend in ("over", "wboit") else 0) + (33 if shadow else 0)
+            + (4 if falloff else 0))
 
 
 def build_args(fr, cfg) -> tuple:
@@ -348,7 +349,8 @@ def with_opacity_fragments(items: list, cfg, budget_mb):
     counts = [_live_count(fr, cfg) for fr in items]
     capacity = max(-(-max(counts) // 1024) * 1024, 1024)
     cfg = replace(cfg, opacity_capacity=capacity)
-    nbytes = capacity * bytes_per_fragment(cfg.blend, cfg.has_shadow)
+    nbytes = capacity * bytes_per_fragment(cfg.blend, cfg.has_shadow,
+                                           target_of(cfg) is not None)
     if len(items) * nbytes / 2**20 > _fragcache.budget_mb(budget_mb):
         return items, cfg
     build = build_once_jit if _fragcache.build_once(len(items), nbytes) else build_jit

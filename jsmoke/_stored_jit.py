@@ -437,6 +437,14 @@ def outputs_not_kept():
         _kept["off"] -= 1
 
 
+def can_keep(nbytes: int, calls: int = 1) -> bool:
+    """Whether `calls` calls' outputs of nbytes each, written now, would be kept
+    (`write_result`'s limits): kept outputs on, each call's at most CALL_MAX_BYTES, and all
+    within what this process may still write."""
+    return (keeps_outputs() and nbytes <= CALL_MAX_BYTES
+            and _kept["written_bytes"] + calls * nbytes <= FOLDER_MAX_BYTES // 2)
+
+
 def result_path(key: str | None, leaves) -> Path | None:
     """Where the outputs of one call of a `keep` stage are kept: its program's file key
     (`file_key`) and the bytes, dtypes and shapes of its dynamic argument leaves (arrays,

@@ -445,6 +445,9 @@ def test_a_kept_fragment_cache_of_few_items_is_built_by_the_one_shot_program(mon
                             lambda *a, _s=stage, _n=name, **k: calls.append(_n) or _s(*a, **k))
     scene = jsmoke.load_scene(None, SMALL)
     assert _stored_jit.keeps_outputs()
+    # (as a process that has written no outputs yet: the suite's worker may have written
+    # up to its share of the folder before this test)
+    monkeypatch.setitem(_stored_jit._kept, "written_bytes", 0)
     kept = jsmoke.prepare(scene)
     assert kept.cfg.cached and calls == ["build_once_jit"]
     with _stored_jit.outputs_not_kept():
@@ -455,11 +458,11 @@ def test_a_kept_fragment_cache_of_few_items_is_built_by_the_one_shot_program(mon
     assert b.max() > 0.5
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * b.max())
     # a cache too large to keep: the same
-    limit = _fragcache.CALL_MAX_BYTES
-    monkeypatch.setattr(_fragcache, "CALL_MAX_BYTES", 0)
+    limit = _stored_jit.CALL_MAX_BYTES
+    monkeypatch.setattr(_stored_jit, "CALL_MAX_BYTES", 0)
     jsmoke.prepare(scene)
     assert calls[2:] == ["build_jit"]
-    monkeypatch.setattr(_fragcache, "CALL_MAX_BYTES", limit)
+    monkeypatch.setattr(_stored_jit, "CALL_MAX_BYTES", limit)
     del calls[2:]
     # more items than that: the stored program, whose run is faster
     frames = _fragcache.ONE_SHOT_BUILD_ITEMS + 1
@@ -497,6 +500,7 @@ def test_the_absorbing_rungs_kept_fragments_of_few_items_are_built_by_the_one_sh
         monkeypatch.setattr(mod, name, spy(getattr(mod, name), name))
     scene = jsmoke.load_scene(None, SMALL + sets)
     assert _stored_jit.keeps_outputs()
+    monkeypatch.setitem(_stored_jit._kept, "written_bytes", 0)   # (as the test above)
     kept = jsmoke.prepare(scene)
     # (the opacity rung's fragments are in place of a cache: cfg.cached tells of the others)
     built = lambda p: (p.cfg.cached if module == "_over" else
@@ -511,16 +515,37 @@ def test_the_absorbing_rungs_kept_fragments_of_few_items_are_built_by_the_one_sh
     params = Params.from_scene(scene)
     a, b, c = (np.asarray(render_jit(params, p.frame(0), p.cfg)) for p in (kept, apart, again))
     assert b.max() > 0.5
+    # (the suite compiles every program at level 0, tests/conftest.py: JSMOKE_TEST_XLA_OPT=
+    # default compares the twin with the users' level)
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * b.max())
     np.testing.assert_array_equal(a, c)
-    # fragments too large to keep, or more items than that: the stored program
-    monkeypatch.setattr(_fragcache, "CALL_MAX_BYTES", 0)
+    # fragments too large to keep, a process that may write no more, or more items than
+    # that: the stored program
+    monkeypatch.setattr(_stored_jit, "CALL_MAX_BYTES", 0)
     jsmoke.prepare(scene)
     assert calls[3:] == ["build_jit"]
     monkeypatch.undo()
-    frames = _fragcache.ONE_SHOT_BUILD_ITEMS + 1
     calls.clear()
     for name in ("build_jit", "build_once_jit"):
         monkeypatch.setattr(mod, name, spy(getattr(mod, name), name))
+    monkeypatch.setitem(_stored_jit._kept, "written_bytes", _stored_jit.FOLDER_MAX_BYTES // 2)
+    jsmoke.prepare(scene)
+    assert calls == ["build_jit"]
+    calls.clear()
+    monkeypatch.setitem(_stored_jit._kept, "written_bytes", 0)
+    frames = _fragcache.ONE_SHOT_BUILD_ITEMS + 1
     many = jsmoke.prepare(jsmoke.load_scene(None, SMALL + sets + [f"render.frames={frames}"]))
     assert many.count == frames and calls == ["build_jit"] * frames
+
+
+def test_the_opacity_rungs_fragment_bytes_are_its_outputs_bytes():
+    """The estimate that the budget and the one-shot rule (`_fragcache.build_once`) weigh is
+    what the build returns, the light's factor F included (falloff on, a shadow caster)."""
+    from jsmoke import _opacity
+    scene = jsmoke.load_scene(None, SMALL + ['smoke.blend="over"', 'smoke.shadows="opacity"',
+                                             'light.falloff="inverse_square"'])
+    p = jsmoke.prepare(scene)
+    frags = p.frame(0).smoke.opacity
+    assert frags.falloff is not None
+    got = sum(x.nbytes for x in jax.tree.leaves(frags))
+    assert got == p.cfg.opacity_capacity * _opacity.bytes_per_fragment(p.cfg.blend, True, True)
