@@ -432,54 +432,18 @@ def test_a_prepare_drawn_once_has_coarser_classes_and_the_same_frame(monkeypatch
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * b.max())
 
 
-def test_a_kept_fragment_cache_of_few_items_is_built_by_the_one_shot_program(monkeypatch):
-    """The fit's fragment-cache build compiles at level 0 (`build_once_jit`) only where its
-    cache is kept, so that a later run reads it back instead of paying the slower run, and
-    for at most ONE_SHOT_BUILD_ITEMS items; its frames are the other build's to rounding."""
-    from jsmoke import _fragcache, _stored_jit
-    from jsmoke._render import render_jit
-    calls = []
-    for name in ("build_jit", "build_once_jit"):
-        stage = getattr(_fragcache, name)
-        monkeypatch.setattr(_fragcache, name,
-                            lambda *a, _s=stage, _n=name, **k: calls.append(_n) or _s(*a, **k))
-    scene = jsmoke.load_scene(None, SMALL)
-    assert _stored_jit.keeps_outputs()
-    # (as a process that has written no outputs yet: the suite's worker may have written
-    # up to its share of the folder before this test)
-    monkeypatch.setitem(_stored_jit._kept, "written_bytes", 0)
-    kept = jsmoke.prepare(scene)
-    assert kept.cfg.cached and calls == ["build_once_jit"]
-    with _stored_jit.outputs_not_kept():
-        apart = jsmoke.prepare(scene)
-    assert apart.cfg.cached and calls == ["build_once_jit", "build_jit"]
-    params = Params.from_scene(scene)
-    a, b = (np.asarray(render_jit(params, p.frame(0), p.cfg)) for p in (kept, apart))
-    assert b.max() > 0.5
-    np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * b.max())
-    # a cache too large to keep: the same
-    limit = _stored_jit.CALL_MAX_BYTES
-    monkeypatch.setattr(_stored_jit, "CALL_MAX_BYTES", 0)
-    jsmoke.prepare(scene)
-    assert calls[2:] == ["build_jit"]
-    monkeypatch.setattr(_stored_jit, "CALL_MAX_BYTES", limit)
-    del calls[2:]
-    # more items than that: the stored program, whose run is faster
-    frames = _fragcache.ONE_SHOT_BUILD_ITEMS + 1
-    many = jsmoke.prepare(jsmoke.load_scene(None, SMALL + [f"render.frames={frames}"]))
-    assert many.count == frames and calls[2:] == ["build_jit"] * frames
-
-
 @pytest.mark.parametrize("module, sets", [
+    ("_fragcache", []),
     ("_over", ['smoke.blend="over"']),
     ("_opacity", ['smoke.blend="over"', 'smoke.shadows="opacity"']),
-], ids=["over", "opacity"])
-def test_the_absorbing_rungs_kept_fragments_of_few_items_are_built_by_the_one_shot_program(
-        monkeypatch, module, sets):
-    """The over rung's and the opacity rung's fragment builds, as the fit's cache: their
-    one-shot twins (`build_once_jit`, level 0) only where the fragments are kept, and for
-    at most ONE_SHOT_BUILD_ITEMS items; the frames are the stored program's to rounding, and
-    a second prepare reads the kept fragments back instead of building them."""
+], ids=["additive", "over", "opacity"])
+def test_kept_fragments_of_few_items_are_built_by_the_one_shot_program(monkeypatch, module,
+                                                                        sets):
+    """The fragment builds (the fit's cache, the over rung's, the opacity rung's) compile at
+    level 0 (`build_once_jit`) only where the fragments are kept, so that a later run reads
+    them back instead of paying the slower run, and for at most ONE_SHOT_BUILD_ITEMS items;
+    the frames are the stored program's to rounding, and a second prepare reads the kept
+    fragments back instead of building them."""
     import importlib
 
     from jsmoke import _fragcache, _stored_jit
@@ -500,10 +464,12 @@ def test_the_absorbing_rungs_kept_fragments_of_few_items_are_built_by_the_one_sh
         monkeypatch.setattr(mod, name, spy(getattr(mod, name), name))
     scene = jsmoke.load_scene(None, SMALL + sets)
     assert _stored_jit.keeps_outputs()
-    monkeypatch.setitem(_stored_jit._kept, "written_bytes", 0)   # (as the test above)
+    # (as a process that has written no outputs yet: the suite's worker may have written
+    # up to its share of the folder before this test)
+    monkeypatch.setitem(_stored_jit._kept, "written_bytes", 0)
     kept = jsmoke.prepare(scene)
     # (the opacity rung's fragments are in place of a cache: cfg.cached tells of the others)
-    built = lambda p: (p.cfg.cached if module == "_over" else
+    built = lambda p: (p.cfg.cached if module != "_opacity" else
                        type(p.frame(0).smoke.opacity).__name__ == "OpacityFragments")
     assert built(kept) and calls == ["build_once_jit"]
     again = jsmoke.prepare(scene)
