@@ -129,3 +129,28 @@ def test_plate_needs_a_target():
                         str(REFS / "default_128_plate.npy")],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "--plate goes with --target" in p.stderr, p.stderr
+
+
+def test_density_profile_finds_the_built_density_where_the_model_is_exact(tmp_path):
+    # fitting/density_profile.py solves the smoke ambient and lit gain linearly at each
+    # density; on the reference with only the model's light path (the point light scattered
+    # once) its least must be the medium's density and its lit gain the isotropic phase's
+    # 1/4, as the LM fit's above (measured: 0.0353, g 0.276, A_s -0.002)
+    import csv
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("density_profile",
+                                                  ROOT / "fitting" / "density_profile.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--size", "64", "--target", str(REFS / "default_64_single.npy"),
+                     "--plate", str(REFS / "default_64_single_plate.npy"), "--terms", "",
+                     "--out", str(tmp_path)]) == 0
+    rows = list(csv.DictReader((tmp_path / "profile.csv").read_text().splitlines()))
+    assert {r["terms"] for r in rows} == {"model"} and len(rows) == len(mod.GRID)
+    i = min(range(len(rows)), key=lambda k: float(rows[k]["ratio"]))
+    d = mod.least([{k: float(v) for k, v in r.items() if k in ("density", "ratio")}
+                   for r in rows], i)
+    assert d == pytest.approx(0.035, rel=0.05), rows
+    assert float(rows[i]["lit_gain"]) == pytest.approx(0.25, rel=0.15), rows[i]
+    assert abs(float(rows[i]["smoke_ambient"])) < 0.02, rows[i]
+    assert float(rows[i]["ratio"]) < 1.5, rows[i]
