@@ -196,6 +196,8 @@ class RenderConfig:
     # beta of shadow_mode = blend (`_shadow.shadow_point`); None in the other modes, which
     # ignore it, so that a beta they don't use never recompiles them
     shadow_blend: float | None = None
+    # [smoke] bounce (MODEL.md 8.7): the blur's standard deviation in pixels, 0 when off
+    bounce_px: float = 0.0
 
 
 def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> RenderConfig:
@@ -219,7 +221,8 @@ def render_config(scene: Scene, mesh: SceneMesh | None, layout: Layout) -> Rende
         has_opacity=sm is not None and sm.shadows == "opacity",
         opacity_layers=sm.opacity_layers if sm else 0,
         opacity_size=sm.opacity_map_size if sm else 0,
-        opacity_deep=sm is not None and sm.opacity_maps == "deep")
+        opacity_deep=sm is not None and sm.opacity_maps == "deep",
+        bounce_px=float(sm.bounce) * r.height if sm else 0.0)
 
 
 class SmokeFrame(NamedTuple):

@@ -14,13 +14,14 @@ if TYPE_CHECKING:
     import jax
 
 #: In the order of `Params`' fields (and of the fit's scale vector).
-#: `lit_gain` came last, so the earlier names keep their indices.
+#: `lit_gain`, then `bounce_gain`, came last, so the earlier names keep their indices.
 PARAM_NAMES = ("density", "softness", "smoke_ambient", "scao_ambient", "scao_gain", "scao_ridge",
-               "lit_gain")
+               "lit_gain", "bounce_gain")
 
 #: Parameters that `Params.make` may be given without: their value on the thesis's rung,
-#: where they change nothing (a lit gain of 1: c = rho_s (A_s + I_L lit)).
-THESIS_VALUES = {"lit_gain": 1.0}
+#: where they change nothing (a lit gain of 1: c = rho_s (A_s + I_L lit); no light of the
+#: surfaces scattered by the smoke, which only `[smoke] bounce` > 0 draws anyway).
+THESIS_VALUES = {"lit_gain": 1.0, "bounce_gain": 0.0}
 
 
 class ParamError(ValueError):
@@ -84,7 +85,9 @@ class Params(NamedTuple):
     density: particle opacity (per unit of kernel x fade x soft-particle coverage);
     softness: width of the external shadow's soft weight (scene units, > 0); smoke_ambient:
     A_s; scao_ambient: k_a; scao_gain: k_c (concavity); scao_ridge: k_r; lit_gain: g, the
-    lit term's gain, c = rho_s (A_s + g I_L lit) (MODEL.md 8.3; 1 on the thesis's rung)."""
+    lit term's gain, c = rho_s (A_s + g I_L lit) (MODEL.md 8.3; 1 on the thesis's rung);
+    bounce_gain: b, the share of the surfaces' light around the smoke that it scatters toward
+    the camera (MODEL.md 8.7; drawn only with `[smoke] bounce` > 0)."""
     density: jax.Array
     softness: jax.Array
     smoke_ambient: jax.Array
@@ -92,6 +95,7 @@ class Params(NamedTuple):
     scao_gain: jax.Array
     scao_ridge: jax.Array
     lit_gain: jax.Array
+    bounce_gain: jax.Array
 
     @classmethod
     def make(cls, dtype=None, **values) -> Params:

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _fragcache, _opacity, _over, _wboit
+from ._bounce import bounce_light
 from ._camera import lead
 from ._falloff import lit_and_falloff, target_of
 from ._frame import FrameData, Prepared, RenderConfig
@@ -70,7 +71,12 @@ def render(params: Params, frame: FrameData, cfg: RenderConfig) -> Image:
                                (cfg.height, cfg.width, 3))
     if cfg.has_smoke and cfg.blend in ("over", "wboit"):
         # seen through the smoke
-        img = smoke_layer(params, frame, cfg) + img * _over.transmittance(params, frame)[..., None]
+        t = _over.transmittance(params, frame)
+        out = smoke_layer(params, frame, cfg) + img * t[..., None]
+        if cfg.bounce_px > 0:   # and the surfaces' light the smoke scatters (MODEL.md 8.7)
+            out = out + bounce_light(params.bounce_gain, cfg.smoke_albedo, t, img,
+                                     cfg.bounce_px)
+        img = out
     elif cfg.has_smoke:
         img = img + smoke_layer(params, frame, cfg)
     return img

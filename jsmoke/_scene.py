@@ -336,6 +336,9 @@ class SmokeSettings:
     opacity_layers: int = 8      # K, 1..32
     opacity_map_size: int = 128  # texels, square
     opacity_maps: str = "uniform"  # uniform (Kim & Neumann) | deep (Yuksel & Keyser, MODEL.md 8.4)
+    # the surfaces' light scattered by the smoke (MODEL.md 8.7): the width of its blur, a
+    # fraction of the image's height; 0 (off) draws nothing of it
+    bounce: float = 0.0
 
     @property
     def count(self) -> int:
@@ -351,6 +354,7 @@ class ParamSettings:
     scao_gain: float = 2.0
     scao_ridge: float = 0.5
     lit_gain: float = 1.0
+    bounce_gain: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -450,7 +454,8 @@ _KINDS: dict[type, dict[str, Any]] = {
         growth=F(), fade_in=F(positive=True), fade_out=F(positive=True), albedo=V3(nonneg=True),
         soft_fade_distance=F(positive=True), blend=S("additive", "over", "wboit"),
         shadows=S("none", "opacity"), opacity_layers=Int(positive=True, at_most=32),
-        opacity_map_size=Int(positive=True), opacity_maps=S("uniform", "deep")),
+        opacity_map_size=Int(positive=True), opacity_maps=S("uniform", "deep"),
+        bounce=F(nonneg=True, at_most=1.0)),
     # the parameters' own rule (_params.value_problem), so that a value the fit or Params
     # would refuse is refused here, with the file and key, before anything is prepared
     ParamSettings: {k: (lambda name: lambda v, w: _param(name, v, w))(k) for k in PARAM_NAMES},
@@ -605,6 +610,10 @@ def _validate(scene: Scene):
     if scene.smoke is not None:
         lt = scene.smoke.lifetime / r.dt
         _check(round(lt) >= 1, f"{p}: smoke.lifetime: shorter than one step of dt={r.dt}")
+        # the surfaces' light scattered by the smoke is seen at the smoke's opacity 1 - T,
+        # which the additive and wboit blends do not form as such (MODEL.md 8.7)
+        _check(scene.smoke.bounce == 0 or scene.smoke.blend == "over",
+               f"{p}: smoke.bounce: needs smoke.blend = \"over\", got \"{scene.smoke.blend}\"")
     _check(scene.smoke is not None or scene.meshes, f"{p}: scene has neither smoke nor mesh")
 
 

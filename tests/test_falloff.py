@@ -51,7 +51,7 @@ ON = ["light.falloff=inverse_square"]
 def test_keys_defaults_and_errors():
     scene = jsmoke.load_scene(SCENES / "gl_box_sphere.toml")
     assert scene.light.falloff == "none" and scene.params.lit_gain == 1.0
-    assert PARAM_NAMES[-1] == "lit_gain" and PARAM_NAMES.index("scao_ridge") == 5
+    assert PARAM_NAMES.index("lit_gain") == 6 and PARAM_NAMES.index("scao_ridge") == 5
     with pytest.raises(SceneError) as e:
         jsmoke.load_scene(None, ["light.falloff=cubic"])
     msg = str(e.value)
@@ -64,8 +64,8 @@ def test_keys_defaults_and_errors():
         with pytest.raises(ParamError, match=f"lit_gain.*{needle}"):
             Params.make(**{**scene.param_values(), "lit_gain": float(bad)})
     # left out, Params.make takes the thesis's value
-    six = {k: v for k, v in scene.param_values().items() if k != "lit_gain"}
-    assert float(Params.make(**six).lit_gain) == 1.0
+    rest = {k: v for k, v in scene.param_values().items() if k != "lit_gain"}
+    assert float(Params.make(**rest).lit_gain) == 1.0
 
 
 def test_cli_render_refuses_a_bad_falloff(capsys, tmp_path):

@@ -32,9 +32,13 @@ GL_RTOL = 1e-3
 MAX_STEPS = 50
 # Every parameter starts 50% off the truth, alternately high and low, and the other way.
 STARTS = ((1.5, 0.5, 1.5, 0.5, 1.5, 0.5, 1.5), (0.5, 1.5, 0.5, 1.5, 0.5, 1.5, 0.5))
-# The parameters these (additive) scenes fit: all but the lit gain, which the additive rung
-# cannot tell from density (density * A_s and density * g are what its images fix).
-FITTED = tuple(n for n in PARAM_NAMES if n != "lit_gain")
+# The parameters the tests' scenes draw: all but the bounce gain, which only `[smoke] bounce`
+# draws (tests/test_bounce.py fits it).
+DRAWN = tuple(n for n in PARAM_NAMES if n != "bounce_gain")
+# The parameters these (additive) scenes fit: those drawn but the lit gain, which the
+# additive rung cannot tell from density (density * A_s and density * g are what its images
+# fix).
+FITTED = tuple(n for n in DRAWN if n != "lit_gain")
 
 # The default scene at test size, 96 px. GL-target fits reach 7.8e-5 here (and 1.4e-4 at
 # 48 px, since the JAX rasteriser follows GL's edge rules; before, two silhouette pixels

@@ -356,8 +356,8 @@ def test_frame_seconds_counts_every_pass_of_the_frame():
     from jsmoke.gl._renderer import FRAME_PASSES, GLResult
 
     secs = {"load": 100.0, "upload": 200.0, "particles": 1.0, "shadow": 2.0, "opacity": 4.0,
-            "mesh": 8.0, "smoke": 16.0, "readback": 32.0}
+            "mesh": 8.0, "smoke": 16.0, "bounce": 64.0, "readback": 32.0}
     res = GLResult(*([None] * 9), seconds=secs)
-    assert res.frame_seconds() == 63.0
-    assert res.frame_seconds(readback=False) == 31.0
+    assert res.frame_seconds() == 127.0
+    assert res.frame_seconds(readback=False) == 95.0
     assert set(FRAME_PASSES) == set(secs) - {"load", "upload", "readback"}

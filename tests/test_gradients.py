@@ -85,6 +85,16 @@ def prepare_float32(scene):
         jax.config.update("jax_enable_x64", x64)
 
 
+def assert_every_drawn_parameter_reaches(g):
+    """g [len(PARAM_NAMES)], the gradient in every parameter of a frame without `[smoke]
+    bounce`: each partial but the bounce gain's is nonzero (the frame depends on it), and
+    the bounce gain's is exactly 0 (nothing of its term is drawn)."""
+    g = np.asarray(g)
+    drawn = np.array([n != "bounce_gain" for n in PARAM_NAMES])
+    assert np.all(np.abs(g[drawn]) > 1e-5 * np.abs(g).max()), dict(zip(PARAM_NAMES, g))
+    assert np.all(g[~drawn] == 0.0), dict(zip(PARAM_NAMES, g))
+
+
 def check_frame_gradient(scene, fr, cfg, names, seed):
     """check_gradient of sum(w * render(params)) in the parameters `names` (the others at
     the scene's values), w standard normal weights of `seed`, at the float64 frame `fr`;
@@ -180,7 +190,7 @@ def test_render_gradient_every_parameter(x64, shadow_mode, scao_mode):
     f = lambda th: jnp.sum(w * render(Params(*th), fr, cfg))
     g = check_gradient(f, theta_of(scene), PARAM_NAMES)
     # every fitted parameter reaches this frame (else the check above would be vacuous)
-    assert np.all(np.abs(g) > 1e-5 * np.abs(g).max()), dict(zip(PARAM_NAMES, g))
+    assert_every_drawn_parameter_reaches(g)
 
 
 @pytest.mark.parametrize("shadow_mode", ["pixel", "center"])

@@ -30,6 +30,10 @@ CASES = {
         'render.shadow_mode="center"', 'render.soft_weight="one_sided"']),
     "orbit, over, falloff": (ROOT / "data/scenes/orbit.toml",
                              ['smoke.blend="over"', 'light.falloff="inverse_square"']),
+    # the surfaces' light scattered by the smoke (MODEL.md 8.7), composed by `render`
+    "orbit, over, bounce": (ROOT / "data/scenes/orbit.toml",
+                            ['smoke.blend="over"', "smoke.bounce=0.1",
+                             "params.bounce_gain=0.8"]),
     "smoke only, falloff": (ROOT / "tests/scenes/gl_smoke_only.toml",
                             ['light.falloff="inverse_square"']),
     # weighted blended OIT: its fragments built in the step, as the over rung's

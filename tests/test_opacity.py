@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference_formulas as ref
-from test_fit import GL_RTOL, STARTS, assert_recovered
+from test_fit import DRAWN, GL_RTOL, STARTS, assert_recovered
 from test_gradients import (
     as_float64,
     check_frame_gradient,
@@ -404,9 +404,9 @@ def test_gl_targets_recovered(gl):
     truth = {k: getattr(scene.params, k) for k in PARAM_NAMES}
     targets = np.asarray(gl.render_scene(scene, truth, mesh=prep.mesh).frames, np.float32)
     for factors in STARTS:
-        res = fit(prep, targets, PARAM_NAMES, perturbed(truth, PARAM_NAMES, factors), truth,
+        res = fit(prep, targets, DRAWN, perturbed(truth, DRAWN, factors), truth,
                   max_steps=50)
         assert not res.identifiability["unidentifiable"]
         # the smoke's shadow on the mesh fixes density apart from the lit term, so the lit
         # gain is recovered too, even on the additive rung
-        assert_recovered(res, GL_RTOL, PARAM_NAMES)
+        assert_recovered(res, GL_RTOL, DRAWN)

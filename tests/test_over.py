@@ -23,9 +23,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import reference_formulas as ref
-from test_fit import GL_RTOL, JAX_RTOL, MAX_STEPS, STARTS, assert_recovered
+from test_fit import DRAWN, GL_RTOL, JAX_RTOL, MAX_STEPS, STARTS, assert_recovered
 from test_gradients import (
     as_float64,
+    assert_every_drawn_parameter_reaches,
     check_frame_gradient,
     check_gradient,
     prepare_float32,
@@ -400,7 +401,7 @@ def test_over_gradient_every_parameter(x64):
     f = lambda th: jnp.sum(w * render(Params(*th), fr, cfg))
     th0 = np.array([getattr(scene.params, k) for k in PARAM_NAMES])
     g = check_gradient(f, th0, PARAM_NAMES)
-    assert np.all(np.abs(g) > 1e-5 * np.abs(g).max()), dict(zip(PARAM_NAMES, g))
+    assert_every_drawn_parameter_reaches(g)
 
 
 def test_uncached_over_is_the_same_function():
@@ -430,8 +431,8 @@ def fit_case():
 def fit_every_parameter(prep, targets, truth, factors):
     # every parameter, the lit gain too: where the smoke absorbs, its transmittance (or
     # wboit's revealage, the same product) fixes density
-    init = perturbed(truth, PARAM_NAMES, factors)
-    return fit(prep, targets, PARAM_NAMES, init, truth, max_steps=MAX_STEPS)
+    init = perturbed(truth, DRAWN, factors)
+    return fit(prep, targets, DRAWN, init, truth, max_steps=MAX_STEPS)
 
 
 def check_recovered_from_jax(case):
@@ -440,7 +441,7 @@ def check_recovered_from_jax(case):
     scene, prep, truth = case
     res = fit_every_parameter(prep, render_params(prep, truth), truth, STARTS[0])
     assert not res.identifiability["unidentifiable"]
-    assert_recovered(res, JAX_RTOL, PARAM_NAMES)
+    assert_recovered(res, JAX_RTOL, DRAWN)
 
 
 def check_recovered_from_gl(gl, case, remaining):
@@ -453,7 +454,7 @@ def check_recovered_from_gl(gl, case, remaining):
     for factors in STARTS:
         res = fit_every_parameter(prep, targets, truth, factors)
         assert not res.identifiability["unidentifiable"]
-        assert_recovered(res, GL_RTOL, PARAM_NAMES)
+        assert_recovered(res, GL_RTOL, DRAWN)
 
 
 def test_fit_jax_targets(fit_case):

@@ -90,7 +90,8 @@ out["residual_size"] = [int(res.size), int(ref_res.size)]
 out["residual_maxdiff"] = float(np.abs(res[:ref_res.size] - ref_res).max())
 out["residual_padding_max"] = float(np.abs(res[ref_res.size:]).max())
 
-names = tuple(n for n in PARAM_NAMES if n != "lit_gain")   # additive: g is density's
+# additive: g is density's; the bounce gain draws nothing without [smoke] bounce
+names = tuple(n for n in PARAM_NAMES if n not in ("lit_gain", "bounce_gain"))
 init = perturbed(truth, names, (1.5, 0.5, 1.5, 0.5, 1.5, 0.5))
 steps = []
 fits = {}

@@ -509,7 +509,7 @@ BASIN_RTOL = 1e-3     # JAX targets: a recovered start is exact to float32 round
 
 # the additive rung's parameters: the lit gain is density's there (density * g is what the
 # images fix)
-FITTED = tuple(n for n in PARAM_NAMES if n != "lit_gain")
+FITTED = tuple(n for n in PARAM_NAMES if n not in ("lit_gain", "bounce_gain"))
 
 
 def test_lm_succeeds_from_95_percent_of_starts_within_50_percent():

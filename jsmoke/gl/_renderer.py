@@ -52,6 +52,8 @@ _SHADOW_UNIT, _DEPTH_UNIT, _CORNER_UNIT = 0, 1, 2
 # The wboit composite's two targets, read after the particle pass: units the particle pass
 # has finished with (every pass binds what it reads before it draws).
 _ACCUM_UNIT, _WEIGHT_UNIT = 0, 1
+# The bounce passes' (MODEL.md 8.7) source and the smoke target, read after the particle pass.
+_BOUNCE_SRC_UNIT, _BOUNCE_SMOKE_UNIT = 0, 1
 
 
 @dataclass
@@ -90,15 +92,15 @@ class GLResult:
     revealage: np.ndarray | None = None
 
     def frame_seconds(self, readback: bool = True) -> float:
-        """Wall seconds of the frames' own passes: particles, shadow, opacity, mesh, smoke
-        (the passes a scene does not use are 0), with the readback to the host or not; not
+        """Wall seconds of the frames' own passes: particles, shadow, opacity, mesh, smoke,
+        bounce (the passes a scene does not use are 0), with the readback to the host or not; not
         the scene's loading and upload."""
         keys = FRAME_PASSES + (("readback",) if readback else ())
         return sum(self.seconds.get(k, 0.0) for k in keys)
 
 
 #: The passes of a frame, as `GLResult.seconds` names them.
-FRAME_PASSES = ("particles", "shadow", "opacity", "mesh", "smoke")
+FRAME_PASSES = ("particles", "shadow", "opacity", "mesh", "smoke", "bounce")
 
 
 def param_values(scene: Scene, params=None) -> dict[str, float]:
@@ -155,7 +157,7 @@ class _Targets:
     the revealage is each target's alpha."""
 
     def __init__(self, ctx, pool: Pool, width: int, height: int, shadow_size: int | None,
-                 wboit: bool = False):
+                 wboit: bool = False, bounce: bool = False):
         tex = lambda size, comps: pool(ctx.texture(size, comps, dtype="f4"))
         self.color = tex((width, height), 4)
         self.depth = tex((width, height), 1)
@@ -173,6 +175,11 @@ class _Targets:
             self.shadow = pool(ctx.texture((1, 1), 1, f32([1.0]).tobytes(), dtype="f4"))
             self.shadow_fbo = None
         read = [self.color, self.depth, self.smoke, self.shadow]
+        if bounce:   # the mesh colour blurred along x, then the frame it is added onto
+            self.bounce = tex((width, height), 4)
+            self.bounce_fbo = pool(ctx.framebuffer([self.bounce]))
+            self.color_fbo = pool(ctx.framebuffer([self.color]))
+            read.append(self.bounce)
         if wboit:
             self.accum = tex((width, height), 4)
             self.weight = tex((width, height), 4)
@@ -277,6 +284,9 @@ class GLRenderer:
             self._composite = program(ctx, "wboit_composite.vert", "wboit_composite.frag")
             set_uniforms(self._composite, u_accum=_ACCUM_UNIT, u_weight=_WEIGHT_UNIT)
             self._fullscreen = ctx.vertex_array(self._composite, [])
+            self._bounce = program(ctx, "wboit_composite.vert", "bounce.frag")
+            set_uniforms(self._bounce, u_src=_BOUNCE_SRC_UNIT, u_smoke=_BOUNCE_SMOKE_UNIT)
+            self._bounce_triangle = ctx.vertex_array(self._bounce, [])
             # Draw calls, transform feedback included, need a complete framebuffer bound;
             # a standalone EGL context has none of its own.
             self._idle_fbo = ctx.framebuffer([ctx.renderbuffer((1, 1))])
@@ -396,6 +406,25 @@ class GLRenderer:
         tg.weight.use(_WEIGHT_UNIT)
         self._fullscreen.render(moderngl.TRIANGLES, vertices=3)
 
+    def _bounce_pass(self, tg: _Targets, compose: bool):
+        """[smoke] bounce (MODEL.md 8.7), one axis of the blur: the mesh colour along x into
+        the bounce target (after the mesh pass), or that along y times b rho_s (1 - T) added
+        onto the frame (compose, after the smoke pass: blend ONE, ONE)."""
+        ctx = self.ctx
+        if compose:
+            tg.color_fbo.use()
+            ctx.enable_only(moderngl.BLEND)
+            ctx.blend_equation = moderngl.FUNC_ADD
+            ctx.blend_func = moderngl.ONE, moderngl.ONE
+            tg.bounce.use(_BOUNCE_SRC_UNIT)
+            tg.smoke.use(_BOUNCE_SMOKE_UNIT)
+        else:
+            tg.bounce_fbo.use()
+            ctx.enable_only(moderngl.NOTHING)
+            tg.color.use(_BOUNCE_SRC_UNIT)
+        set_uniforms(self._bounce, u_axis=1 if compose else 0, u_compose=compose)
+        self._bounce_triangle.render(moderngl.TRIANGLES, vertices=3)
+
     def _smoke_pass(self, tg: _Targets, sim: ParticleSim, cam: View, step: int,
                     positions: np.ndarray | None = None):
         """Billboards blended SRC_ALPHA, ONE onto the mesh colour and onto zero; with
@@ -478,7 +507,12 @@ class GLRenderer:
         try:
             with clock("upload"):
                 self._idle_fbo.use()
-                tg = _Targets(ctx, pool, w, h, size if has_shadow else None, wboit)
+                bounce = over and smoke.bounce > 0
+                tg = _Targets(ctx, pool, w, h, size if has_shadow else None, wboit, bounce)
+                if bounce:
+                    sigma = float(smoke.bounce) * h   # as RenderConfig.bounce_px
+                    set_uniforms(self._bounce, u_sigma=sigma, u_radius=int(np.ceil(3.0 * sigma)),
+                                 u_gain=pv["bounce_gain"], u_albedo=f32(smoke.albedo))
                 parts, tbo = [], None
                 if mesh is not None:
                     corners = np.concatenate([mesh.normals.reshape(-1, 3),
@@ -557,6 +591,9 @@ class GLRenderer:
                     with clock("readback"):
                         out.mesh[k] = _read_rgb(tg.color, w, h)
                         out.depth[k] = _read_r(tg.depth, w, h)
+                    if bounce:
+                        with clock("bounce"):
+                            self._bounce_pass(tg, compose=False)
                     if sim is not None:
                         with clock("smoke"):
                             if wboit:
@@ -564,6 +601,9 @@ class GLRenderer:
                             else:
                                 self._smoke_pass(tg, sim, cams[v], steps[f],
                                                  out.particles[f] if over else None)
+                        if bounce:
+                            with clock("bounce"):
+                                self._bounce_pass(tg, compose=True)
                         with clock("readback"):
                             out.frames[k] = _read_rgb(tg.color, w, h)
                             out.smoke[k] = _read_rgb(tg.smoke, w, h)
