@@ -166,6 +166,8 @@ def rung_label(scene) -> str:
         parts.append("opacity")
     if scene.light.falloff != "none":
         parts.append("falloff")
+    if scene.smoke.bounce > 0:
+        parts.append("bounce")
     return " + ".join(parts)
 
 

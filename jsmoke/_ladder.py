@@ -4,10 +4,12 @@ that explains it.
 Rungs (docs/MODEL.md section 8), smallest first: the thesis's additive smoke; the same with
 inverse-square light falloff; sorted "over" compositing (smoke that absorbs); over with
 falloff; over with opacity shadow maps (the smoke shadows itself and the meshes), without
-and with falloff. The scene's other settings (the soft weight, the shadow mode) are kept.
+and with falloff; and the last with the surfaces' light scattered by the smoke (bounce,
+MODEL.md 8.7). The scene's other settings (the soft weight, the shadow mode) are kept.
 A rung is a set of scene overrides; its fitted parameters are the passes' defaults
-(over adds the lit gain). The choice: the first rung whose smoke-pixel RMSE is within
-`CHOICE_FACTOR` x the target's noise RMS there, else the rung of least smoke-pixel RMSE.
+(over adds the lit gain, bounce the bounce gain). The choice: the first rung whose
+smoke-pixel RMSE is within `CHOICE_FACTOR` x the target's noise RMS there, else the rung of
+least smoke-pixel RMSE.
 """
 
 from __future__ import annotations
@@ -25,9 +27,14 @@ class Rung:
     needs: tuple = ()         # scene keys the rung needs ("light.falloff")
 
 
-def _rung(name, blend, falloff, shadows):
+#: The bounce rung's blur (`[smoke] bounce`, MODEL.md 8.7): a sixteenth of the image's height,
+#: where the density's profile on the committed references is flattest (8-12 px at 128²).
+BOUNCE = 0.0625
+
+
+def _rung(name, blend, falloff, shadows, bounce=0.0):
     return Rung(name, (f'smoke.blend="{blend}"', f'light.falloff="{falloff}"',
-                       f'smoke.shadows="{shadows}"'))
+                       f'smoke.shadows="{shadows}"', f"smoke.bounce={bounce}"))
 
 
 RUNGS = (
@@ -37,6 +44,8 @@ RUNGS = (
     _rung("over + falloff", "over", "inverse_square", "none"),
     _rung("over + opacity", "over", "none", "opacity"),
     _rung("over + opacity + falloff", "over", "inverse_square", "opacity"),
+    # the surfaces' light scattered by the smoke: light of paths the rungs above lack
+    _rung("over + opacity + falloff + bounce", "over", "inverse_square", "opacity", BOUNCE),
 )
 
 #: Rungs beside the ladder: weighted blended OIT, the real-time approximation of "over"

@@ -2,17 +2,18 @@
 no Mitsuba needed here): the model ladder on the default scene at its density and at 4x,
 with the smoke mask, the references' noise and their clean plate.
 
-What is asserted is what the ladder measures today (docs/MODEL.md 9, README "Fitting to a
-physically based reference"): the additive rung is reported as the wrong model (its density
-collapses and its smoke-pixel RMSE stays far above the noise), the chosen rung absorbs and
-shadows itself and comes within 1.5x (1x density) and 2x (4x) of the noise floor, and its
-density lies within 30% (1x) and 40% (4x) of the density built into the medium. Measured:
-1x, over + opacity + falloff, 1.36x the noise, density 26% low; 4x, over + opacity, 1.29x,
-35% low (with falloff 1.29x, 24% low). The density's bias is the model's, not the fit's or
-the export's: on a reference that has only the light path the model has (the point light
-scattered once, `default_64_single`) the same rung gets the density within 5%; the light
-paths it lacks (the smoke's shadow on ambient light, multiple scattering) are measured one
-by one in README "Fitting to a physically based reference" and docs/MODEL.md 9.2.
+What is asserted is what must hold (docs/MODEL.md 9, README "Fitting to a physically based
+reference"): the additive rung is reported as the wrong model (its density collapses and its
+smoke-pixel RMSE stays far above the noise); the chosen rung absorbs, shadows itself and
+scatters the light of the surfaces around it (bounce, MODEL.md 8.7), comes within 1.5x (1x
+density) and 2x (4x) of the noise floor, and its density lies within 10% (1x) and 20% (4x)
+of the density built into the medium. Measured: 1x, 1.26x the noise, density 7.8% low; 4x,
+1.19x, 0.4% high. The rungs without bounce get the density 24-35% low: on a reference that
+has only the light path they have (the point light scattered once, `default_64_single`) the
+same rung gets it within 5%, and the light paths they lack are measured one by one in
+README "Fitting to a physically based reference" and docs/MODEL.md 9.2. The ladder starts
+the shadow's softness at 0.3, the hard side where these images leave it unpinned (the
+scene file's note): from 0.9 the bounce rung's LM spends its steps walking it down.
 """
 
 from __future__ import annotations
@@ -31,10 +32,10 @@ BASE = ["--set", "render.width=128", "--set", "render.height=128",
 
 CASES = {
     # name: (target, density built into the medium, bound on the chosen rung's ratio, bound
-    # on its density's relative error: measured 26% and 35%, the model's light paths'
-    # doing, README "Fitting to a physically based reference")
-    "1x": ("default_128.npy", 0.035, 1.5, 0.30),
-    "4x": ("default_128_x4.npy", 0.14, 2.0, 0.40),
+    # on its density's relative error): the bounds of what must hold (README "Fitting to a
+    # physically based reference"); measured 1.26x and -7.8%, 1.19x and +0.4%
+    "1x": ("default_128.npy", 0.035, 1.5, 0.10),
+    "4x": ("default_128_x4.npy", 0.14, 2.0, 0.20),
 }
 
 
@@ -45,7 +46,8 @@ def ladder(request, tmp_path_factory):
     p = subprocess.run(
         [sys.executable, "-m", "jsmoke", "fit", *BASE, "--set", f"params.density={density}",
          "--target", str(REFS / target), "--plate", str(REFS / "default_128_plate.npy"),
-         "--mask", "smoke", "--ladder", "--max-steps", "100", "--report", str(report)],
+         "--mask", "smoke", "--ladder", "--max-steps", "100", "--init", "softness=0.3",
+         "--report", str(report)],
         capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr
     assert "chosen:" in p.stdout
@@ -66,8 +68,13 @@ def test_the_additive_rung_is_the_wrong_model(ladder):
 
 def test_the_chosen_rung_reaches_the_noise_floor(ladder):
     rep, density, bound, off = ladder
-    chosen = {r["rung"]: r for r in rep["rungs"]}[rep["chosen"]]
-    assert "opacity" in chosen["rung"] and "over" in chosen["rung"]
+    rungs = {r["rung"]: r for r in rep["rungs"]}
+    chosen = rungs[rep["chosen"]]
+    # the smoke absorbs, shadows itself and scatters the surfaces' light: without that light
+    # the density is 24-35% low (MODEL.md 9.2), with it inside the bounds
+    assert chosen["rung"] == "over + opacity + falloff + bounce", rep["chosen"]
+    assert chosen["usable"] and chosen["params"]["bounce_gain"] > 0.1, chosen
+    assert chosen["smoke_ratio"] < rungs["over + opacity + falloff"]["smoke_ratio"]
     assert chosen["smoke_ratio"] <= bound, chosen
     assert abs(chosen["params"]["density"] / density - 1.0) < off, chosen
     # and every absorbing rung beats both additive ones by far
