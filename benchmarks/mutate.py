@@ -72,6 +72,7 @@ OPACITY = "tests/test_opacity.py"
 SOFT = "tests/test_soft_weight.py"
 WBOIT = "tests/test_wboit.py"
 BLEND = "tests/test_shadow_blend.py"
+BOUNCE = "tests/test_bounce.py"
 
 
 def k(files, expr=None) -> tuple:
@@ -748,6 +749,23 @@ MUTANTS = (
       "float w = a * depth_weight(g_depth);",
       "float w = a;",
       k(WBOIT, "parity_accumulation or parity_sees_the_weight")),
+    M("bounce_at_transmittance", "8.7", "jax", "jsmoke/_bounce.py",
+      "(bounce_gain * (1.0 - transmittance))", "(bounce_gain * transmittance)",
+      k(BOUNCE, "by_hand")),
+    M("bounce_edge_skipped", "8.7", "jax", "jsmoke/_bounce.py",
+      "return np.where(j >= n, 2 * n - 1 - j, j)", "return np.where(j >= n, 2 * n - 2 - j, j)",
+      k(BOUNCE, "gaussian_filter")),
+    M("bounce_short_taps", "8.7", "jax", "jsmoke/_bounce.py",
+      "r = int(math.ceil(3.0 * sigma))", "r = int(math.ceil(2.0 * sigma))",
+      k(BOUNCE, "gaussian_filter")),
+    M("gl_bounce_without_albedo", "8.7", "gl", "jsmoke/gl/shaders/bounce.frag",
+      "o_color = vec4(u_gain * (1.0 - t) * u_albedo * blurred, 0.0);",
+      "o_color = vec4(u_gain * (1.0 - t) * blurred, 0.0);",
+      k(BOUNCE, "parity")),
+    M("gl_bounce_one_axis", "8.7", "gl", "jsmoke/gl/_renderer.py",
+      "set_uniforms(self._bounce, u_axis=1 if compose else 0, u_compose=compose)",
+      "set_uniforms(self._bounce, u_axis=0, u_compose=compose)",
+      k(BOUNCE, "parity")),
 )
 
 # Mutants that no test can kill, because they compute the same numbers on every input the
