@@ -26,10 +26,14 @@ free amplitude, multiplied by the smoke's albedo ρ_s, and by I_L where it is th
   spreadX   the same in 3D: each particle's direct light at its centre averaged over the
             particles within ~X scene units (`spread_light`): light carried by the lit smoke
             into the smoke in the external shadow
+  plateN    the plate blurred over N pixels (per channel, reflected edges), at the smoke's
+            opacity 1 - T, not times I_L: the surfaces' light around the smoke that it
+            scatters toward the camera (`plate` unblurred; the model's `[smoke] bounce`,
+            docs/MODEL.md 8.7, blurs the mesh layer with the smoke's shadow on it instead)
 Prints one row per term set: the ratio at each density, the least (the vertex of a parabola
 through the grid's least point and its neighbours), and A_s, g and the amplitude at that
 grid point; writes profile.csv and profile.png (ratio against density, the built density
-marked) to --out. On the 2-core CPU the default terms take ~13 s at 128².
+marked) to --out. On the 2-core CPU the default terms take ~40 s at 128².
 """
 
 from __future__ import annotations
@@ -45,7 +49,8 @@ ROOT = Path(__file__).resolve().parent.parent
 REFS = ROOT / "data" / "references"
 RUNG = ['render.soft_weight="one_sided"', 'smoke.blend="over"',
         'light.falloff="inverse_square"', 'smoke.shadows="opacity"']
-TERMS = ("(1-T)^2", "tauT", "L(1-T)", "blur4", "blur16", "spread0.2", "spread0.5")
+TERMS = ("(1-T)^2", "tauT", "L(1-T)", "blur4", "blur16", "spread0.2", "spread0.5", "plate",
+         "plate4", "plate8", "plate16")
 #: the density grid, as fractions of the built density
 GRID = (0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.2)
 
@@ -92,21 +97,40 @@ def spread_light(frame, cfg, density: float, softness: float, length: float):
     return np.asarray(num, np.float64) / np.maximum(cov, 1e-12) * (1 - np.exp(-density * cov))
 
 
-def term(name: str, t, tau, lit_sum, spread=None):
-    """A candidate term [H, W] (before ρ_s; times I_L where it is light of the lamp)."""
+def known_term(name: str) -> bool:
+    """Whether `name` is one of the module docstring's terms."""
+    for prefix in ("blur", "spread", "plate"):
+        if name.startswith(prefix) and name != prefix:
+            try:
+                return float(name[len(prefix):]) > 0
+            except ValueError:
+                return False
+    return name in ("(1-T)^2", "tauT", "L(1-T)", "plate")
+
+
+def term(name: str, t, tau, lit_sum, albedo, light, plate, spread=None):
+    """A candidate term [H, W, 3], its factors ρ_s (and I_L where it is the lamp's light)
+    included: t, tau, lit_sum [H, W]; albedo ρ_s, light I_L (3,); plate [H, W, 3]."""
     from scipy.ndimage import gaussian_filter
+    lamp = albedo * light
+    if name.startswith("plate"):
+        s = float(name[5:] or 0)
+        p = plate if s == 0 else np.stack(
+            [gaussian_filter(plate[..., c], s, mode="reflect") for c in range(3)], -1)
+        return albedo * p * (1 - t)[..., None]
     if name.startswith("spread"):
-        return spread(float(name[6:]))
+        return lamp * spread(float(name[6:]))[..., None]
     if name == "(1-T)^2":
-        return (1 - t) ** 2
+        return lamp * ((1 - t) ** 2)[..., None]
     if name == "tauT":
-        return tau * t
+        return lamp * (tau * t)[..., None]
     if name == "L(1-T)":
-        return lit_sum * (1 - t)
+        return lamp * (lit_sum * (1 - t))[..., None]
     if name.startswith("blur"):
         s = float(name[4:])
         a = 1 - t   # the light of what the pixel shows, spread and shown at its opacity
-        return gaussian_filter(lit_sum, s) / np.maximum(gaussian_filter(a, s), 1e-6) * a
+        return lamp * (gaussian_filter(lit_sum, s) / np.maximum(gaussian_filter(a, s), 1e-6)
+                       * a)[..., None]
     raise ValueError(name)
 
 
@@ -132,6 +156,11 @@ def main(argv=None) -> int:
                     help="comma-separated candidate terms, each fitted beside the model alone")
     ap.add_argument("--out", default="density-profile")
     args = ap.parse_args(argv)
+    sets = [tuple(t.split("+")) for t in args.terms.split(",") if t]
+    bad = [n for ts in sets for n in ts if not known_term(n)]
+    if bad:
+        ap.error(f"unknown term(s) {', '.join(bad)} (known: {', '.join(TERMS)}, blurN, "
+                 "spreadX, plateN)")
 
     import jax
 
@@ -141,7 +170,9 @@ def main(argv=None) -> int:
 
     scene = load_scene(None, RUNG + [f"render.width={args.size}", f"render.height={args.size}",
                                      f"params.density={args.density}"])
-    prepared = with_plate(prepare(scene), np.load(args.plate))
+    plate = np.load(args.plate)
+    prepared = with_plate(prepare(scene), plate)
+    plate = plate.astype(np.float64)
     frame = jax.tree_util.tree_map(lambda x: x[0], prepared.frames)
     cfg = prepared.cfg
     target = np.load(args.target).astype(np.float64)
@@ -154,13 +185,13 @@ def main(argv=None) -> int:
     light = np.asarray(frame.light_intensity, np.float64)
 
     rows = []
-    for extra in [()] + [tuple(t.split("+")) for t in args.terms.split(",") if t]:
+    for extra in [()] + sets:
         for share in GRID:
             d = share * args.density
             behind, t, lit_sum = frame_parts(frame, cfg, d, args.softness)
             cols = [albedo * (1 - t)[..., None], albedo * light * lit_sum[..., None]]
             spread = lambda length: spread_light(frame, cfg, d, args.softness, length)
-            cols += [albedo * light * term(e, t, d * cov, lit_sum, spread)[..., None]
+            cols += [term(e, t, d * cov, lit_sum, albedo, light, plate, spread)
                      for e in extra]
             a = np.stack([c[mask] for c in cols], -1)               # [n, 3, k]
             y = (target - behind)[mask]                              # [n, 3]
@@ -170,7 +201,7 @@ def main(argv=None) -> int:
             ratio = float(np.sqrt(np.mean(np.mean(r ** 2, -1)))) / floor
             rows.append({"terms": "+".join(extra) or "model", "density": d, "ratio": ratio,
                          "smoke_ambient": coef[0], "lit_gain": coef[1],
-                         "amplitude": coef[2] if extra else ""})
+                         "amplitude": " ".join(f"{c:.6g}" for c in coef[2:])})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "profile.csv", "w", newline="") as f:
@@ -186,7 +217,7 @@ def main(argv=None) -> int:
         rs = [r for r in rows if r["terms"] == n]
         i = min(range(len(rs)), key=lambda k: rs[k]["ratio"])
         best = rs[i]
-        amp = "" if best["amplitude"] == "" else f"{best['amplitude']:8.3f}"
+        amp = " ".join(f"{float(c):8.3f}" for c in best["amplitude"].split())
         d = least(rs, i)
         print(f"{n:10s} " + " ".join(f"{r['ratio']:7.3f}" for r in rs) +
               f"   {d:.4f} ({d / args.density - 1:+.1%})"

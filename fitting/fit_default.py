@@ -43,7 +43,9 @@ def main(argv=None) -> int:
                                         f"render.splat_bound={bound}"])
     prepared = jsmoke.prepare(scene)
     truth = {k: getattr(scene.params, k) for k in jsmoke.PARAM_NAMES}
-    names = tuple(a.params.split(",")) if a.params else jsmoke.PARAM_NAMES
+    # every parameter the scene draws (the bounce gain only with [smoke] bounce)
+    names = tuple(a.params.split(",")) if a.params else tuple(
+        n for n in jsmoke.PARAM_NAMES if n != "bounce_gain" or prepared.cfg.bounce_px > 0)
 
     if a.target_backend == "gl":
         from jsmoke.gl import GLRenderer

@@ -327,11 +327,14 @@ def run_solvers(out_dir: Path, scene_path=None, overrides=(), starts: int = 3, l
     targets = render_params(prep, truth)
     rng = np.random.default_rng(0)
     rows = []
+    # the parameters this scene draws (the bounce gain only with [smoke] bounce); the first
+    # six are perturbed, the lit gain starts at its truth, as before there was a bounce gain
+    names = tuple(n for n in PARAM_NAMES if n != "bounce_gain" or prep.cfg.bounce_px > 0)
     for solver in SOLVERS:
         for s in range(starts):
             factors = [1.5] * 6 if s == 0 else list(1.0 + rng.uniform(-0.5, 0.5, 6))
-            init = perturbed(truth, PARAM_NAMES, factors)
-            res = fit(prep, targets, PARAM_NAMES, init, truth, solver=solver, max_steps=200)
+            init = perturbed(truth, names, factors)
+            res = fit(prep, targets, names, init, truth, solver=solver, max_steps=200)
             rows.append(dict(solver=solver, start=s, converged=res.converged,
                              steps=res.num_steps, seconds_solve=res.seconds_solve,
                              seconds_compile=res.seconds_compile,

@@ -43,21 +43,25 @@ def reflect(i: np.ndarray, n: int) -> np.ndarray:
 
 @lru_cache(maxsize=16)
 def blur_matrix(n: int, sigma: float) -> np.ndarray:
-    """float32 [n, n]: row i the weights of the pixels that the blur of pixel i reads."""
+    """float64 [n, n]: row i the weights of the pixels that the blur of pixel i reads."""
     w = taps(sigma)
     r = (len(w) - 1) // 2
     m = np.zeros((n, n), np.float64)
     rows = np.arange(n)
     for k, x in enumerate(range(-r, r + 1)):
         np.add.at(m, (rows, reflect(rows + x, n)), w[k])
-    return m.astype(np.float32)
+    m.setflags(write=False)
+    return m
 
 
 def blur(image, sigma: float):
-    """G_sigma * image for image [H, W, C]: the separable blur of the module's docstring."""
+    """G_sigma * image for image [H, W, C]: the separable blur of the module's docstring, in
+    the image's dtype. Dense: the matrices are constants of the program (H² + W² values) and
+    the product costs H W (H + W) C multiply-adds, 0.8 G at 512², 6.4 G at 1024² (a banded
+    or FFT blur would scale better; the bundled scenes' sizes do not need it)."""
     h, w = image.shape[0], image.shape[1]
-    mh = jnp.asarray(blur_matrix(h, float(sigma)))
-    mw = jnp.asarray(blur_matrix(w, float(sigma)))
+    mh = jnp.asarray(blur_matrix(h, float(sigma)), image.dtype)
+    mw = jnp.asarray(blur_matrix(w, float(sigma)), image.dtype)
     return jnp.einsum("ij,jkc,lk->ilc", mh, image, mw)
 
 

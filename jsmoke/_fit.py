@@ -82,7 +82,7 @@ def default_names(cfg: RenderConfig) -> tuple:
     with blend = over or wboit: on the additive rung the smoke is density * rho_s (A_s sum
     kappa f phi + g I_L sum kappa f phi F lit), where density * A_s and density * g are all
     that the images see (MODEL.md 8.3). The bounce gain only where `[smoke] bounce` draws
-    its term (MODEL.md 8.7)."""
+    its term over meshes (MODEL.md 8.7)."""
     names = []
     if cfg.has_smoke:
         names.append("density")
@@ -91,7 +91,9 @@ def default_names(cfg: RenderConfig) -> tuple:
         names.append("smoke_ambient")
         if cfg.blend in ("over", "wboit"):
             names.append("lit_gain")
-        if cfg.bounce_px > 0:
+        if cfg.bounce_px > 0 and cfg.has_mesh:
+            # over a constant background the term is b rho_s (1 - T) bg, the ambient's
+            # shape: only surfaces give it a shape of its own
             names.append("bounce_gain")
     if cfg.has_mesh:
         names += ["scao_ambient", "scao_gain", "scao_ridge"]

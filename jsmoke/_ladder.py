@@ -27,8 +27,9 @@ class Rung:
     needs: tuple = ()         # scene keys the rung needs ("light.falloff")
 
 
-#: The bounce rung's blur (`[smoke] bounce`, MODEL.md 8.7): a sixteenth of the image's height,
-#: where the density's profile on the committed references is flattest (8-12 px at 128²).
+#: The bounce rung's blur (`[smoke] bounce`, MODEL.md 8.7): a sixteenth of the image's height
+#: (8 px at 128²), in the middle of the widths (4-16 px) whose profiles on the committed
+#: references put the density within 2.5 points of each other, nearest the built one.
 BOUNCE = 0.0625
 
 
@@ -124,13 +125,14 @@ def choose(results: list[RungResult]) -> tuple[int, str]:
 
 def table(results: list[RungResult], chosen: int) -> str:
     """One line per rung: parameters, steps, time per step, RMSEs and their noise ratio."""
-    head = (f"  {'rung':26s} {'params':>6s} {'steps':>5s} {'ms/step':>8s} {'RMSE':>8s} "
+    wide = max([26] + [len(r.rung) for r in results])
+    head = (f"  {'rung':{wide}s} {'params':>6s} {'steps':>5s} {'ms/step':>8s} {'RMSE':>8s} "
             f"{'smoke RMSE':>10s} {'/ noise':>7s}  density")
     lines = [head]
     for i, r in enumerate(results):
         ratio = r.smoke_ratio
         lines.append(
-            f"{'*' if i == chosen else ' '} {r.rung:26s} {len(r.names):6d} {r.steps:5d} "
+            f"{'*' if i == chosen else ' '} {r.rung:{wide}s} {len(r.names):6d} {r.steps:5d} "
             f"{1e3 * r.seconds_per_step:8.1f} {r.rmse:8.4f} "
             f"{'' if r.smoke_rmse is None else f'{r.smoke_rmse:10.4f}':>10s} "
             f"{'' if ratio is None else f'{ratio:7.2f}':>7s}  "

@@ -36,7 +36,8 @@ from jsmoke._scene import SceneError
 
 SCENES = Path(__file__).resolve().parent / "scenes"
 OVER = SCENES / "over_box_sphere.toml"
-ON = ["smoke.bounce=0.1", "params.bounce_gain=0.8"]
+# not square, so that an axis or the image's height taken for another shows
+ON = ["smoke.bounce=0.1", "params.bounce_gain=0.8", "render.width=80", "render.height=48"]
 
 
 @pytest.mark.parametrize("sigma, shape", [(2.0, (20, 17)), (6.4, (20, 17)), (5.0, (7, 9))])
@@ -56,7 +57,7 @@ def test_key_defaults_errors_and_fitted_names():
     assert PARAM_NAMES.index("lit_gain") == 6
     assert "bounce_gain" not in default_names(jsmoke.prepare(scene).cfg)
     on = jsmoke.prepare(jsmoke.load_scene(OVER, ON))
-    assert on.cfg.bounce_px == pytest.approx(0.1 * on.cfg.height)
+    assert on.cfg.bounce_px == pytest.approx(0.1 * 48) and on.cfg.width == 80
     assert "bounce_gain" in default_names(on.cfg)
     for ov, needle in (([*ON, "smoke.blend=additive"], 'needs smoke.blend = "over"'),
                        ([*ON, "smoke.blend=wboit"], 'needs smoke.blend = "over"'),
@@ -72,7 +73,7 @@ def test_key_defaults_errors_and_fitted_names():
 
 
 def test_off_is_todays_frame_and_the_term_by_hand():
-    scene = jsmoke.load_scene(OVER)
+    scene = jsmoke.load_scene(OVER, ON[2:])
     prep = jsmoke.prepare(scene)
     fr = prep.frame(0)
     base = np.asarray(render_jit(Params.from_scene(scene), fr, prep.cfg))
@@ -103,15 +104,21 @@ def test_off_is_todays_frame_and_the_term_by_hand():
     np.testing.assert_allclose(got, want, rtol=0, atol=2e-5 * np.abs(want).max() + 1e-6)
 
 
+# the edges: a bright background beside the floor's dark far edge at the image's top, and a
+# blur wider than the image is high (its taps fold over it twice)
+EDGES = ["render.background=[2.0, 0.2, 1.0]", "camera.eye=[1.8, 0.9, 3.2]",
+         "smoke.bounce=1.0"]
+
+
 @pytest.mark.gl
-@pytest.mark.parametrize("ov", [[], ["render.shadow_mode=center", "smoke.shadows=opacity"]],
-                         ids=["pixel", "center_opacity"])
+@pytest.mark.parametrize("ov", [[], ["render.shadow_mode=center", "smoke.shadows=opacity"],
+                                EDGES], ids=["pixel", "center_opacity", "edges"])
 def test_parity_per_buffer_and_of_the_term(gl, ov):
     scene = jsmoke.load_scene(OVER, ON + ov)
     prep = jsmoke.prepare(scene)
     res = gl.render_scene(scene, mesh=prep.mesh)
     jx = jax_buffers(scene, prep)
-    off = jsmoke.load_scene(OVER, ov)
+    off = jsmoke.load_scene(OVER, ON[2:] + [o for o in ov if "bounce" not in o])
     res0 = gl.render_scene(off, mesh=prep.mesh)
     jx0 = jax_buffers(off)
     term_jax, term_gl = jx["frames"] - jx0["frames"], res.frames - res0.frames

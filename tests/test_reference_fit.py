@@ -13,7 +13,9 @@ has only the light path they have (the point light scattered once, `default_64_s
 same rung gets it within 5%, and the light paths they lack are measured one by one in
 README "Fitting to a physically based reference" and docs/MODEL.md 9.2. The ladder starts
 the shadow's softness at 0.3, the hard side where these images leave it unpinned (the
-scene file's note): from 0.9 the bounce rung's LM spends its steps walking it down.
+scene file's note), and the bounce rung holds it there (auto-frozen): from 0.9 its LM
+spends its steps walking it down. The density does not hang on that value (held at 0.1,
+0.3 or 0.6: 0.0323 at 1x; 0.1405-0.1410 at 4x), which one test checks at 0.6.
 """
 
 from __future__ import annotations
@@ -81,6 +83,26 @@ def test_the_chosen_rung_reaches_the_noise_floor(ladder):
     ratios = {r["rung"]: r["smoke_ratio"] for r in rep["rungs"]}
     assert max(v for k, v in ratios.items() if k.startswith("over")) < \
         0.5 * min(v for k, v in ratios.items() if k.startswith("additive"))
+
+
+def test_the_bounce_rungs_density_does_not_hang_on_the_held_softness(tmp_path):
+    # the ladder's bounce rung holds softness at its start (0.3: the images leave it
+    # unpinned); held at the scene's 0.6 instead, the density is the same to 1% (measured
+    # 0.0323 at 0.1, 0.3 and 0.6) and still within the bound
+    report = tmp_path / "bounce.json"
+    p = subprocess.run(
+        [sys.executable, "-m", "jsmoke", "fit", *BASE, "--set", "smoke.blend=over", "--set",
+         "light.falloff=inverse_square", "--set", "smoke.shadows=opacity", "--set",
+         "smoke.bounce=0.0625", "--set", "params.softness=0.6", "--target",
+         str(REFS / "default_128.npy"), "--plate", str(REFS / "default_128_plate.npy"),
+         "--mask", "smoke", "--params", "density,smoke_ambient,lit_gain,bounce_gain",
+         "--max-steps", "100", "--report", str(report), "-q"],
+        capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(report.read_text())
+    assert rep["result"] == "successful", rep["failure"]
+    assert rep["params_fit"]["density"] == pytest.approx(0.035, rel=0.10), rep["params_fit"]
+    assert rep["noise_floor"]["smoke_ratio"] < 1.5, rep["noise_floor"]
 
 
 def test_opacity_shadows_lower_the_residual(ladder):

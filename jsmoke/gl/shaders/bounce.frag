@@ -18,8 +18,10 @@ uniform bool u_compose;
 out vec4 o_color;
 
 int reflected(int i, int n) {
+    // GLSL leaves % undefined for a negative operand (llvmpipe's differs from C's): mirror
+    // a negative index about the edge first (-1 reads 0, the period 2n's symmetry), then fold
+    if (i < 0) i = -i - 1;
     int j = i % (2 * n);
-    if (j < 0) j += 2 * n;
     return j >= n ? 2 * n - 1 - j : j;
 }
 
