@@ -59,6 +59,11 @@ def test_key_defaults_errors_and_fitted_names():
     on = jsmoke.prepare(jsmoke.load_scene(OVER, ON))
     assert on.cfg.bounce_px == pytest.approx(0.1 * 48) and on.cfg.width == 80
     assert "bounce_gain" in default_names(on.cfg)
+    # over the background alone the term has the smoke ambient's shape: not fitted there
+    bare = jsmoke.prepare(jsmoke.load_scene(SCENES / "gl_smoke_only.toml",
+                                            ["smoke.blend=over", *ON]))
+    assert bare.cfg.bounce_px > 0 and not bare.cfg.has_mesh
+    assert "bounce_gain" not in default_names(bare.cfg)
     for ov, needle in (([*ON, "smoke.blend=additive"], 'needs smoke.blend = "over"'),
                        ([*ON, "smoke.blend=wboit"], 'needs smoke.blend = "over"'),
                        (["smoke.bounce=-0.1"], ">= 0"), (["smoke.bounce=1.5"], "<= 1"),
