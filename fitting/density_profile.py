@@ -33,7 +33,7 @@ free amplitude, multiplied by the smoke's albedo ρ_s, and by I_L where it is th
 Prints one row per term set: the ratio at each density, the least (the vertex of a parabola
 through the grid's least point and its neighbours), and A_s, g and the amplitude at that
 grid point; writes profile.csv and profile.png (ratio against density, the built density
-marked) to --out. On the 2-core CPU the default terms take ~40 s at 128².
+marked) to --out. On the 2-core CPU the default terms take ~9 s at 128².
 """
 
 from __future__ import annotations
@@ -184,15 +184,18 @@ def main(argv=None) -> int:
     albedo = np.asarray(cfg.smoke_albedo, np.float64)
     light = np.asarray(frame.light_intensity, np.float64)
 
+    # what depends on the density alone is formed once per density, not once per term set
+    from functools import cache
+    parts = cache(lambda d: frame_parts(frame, cfg, d, args.softness))
+    spread_at = cache(lambda d, length: spread_light(frame, cfg, d, args.softness, length))
     rows = []
     for extra in [()] + sets:
         for share in GRID:
             d = share * args.density
-            behind, t, lit_sum = frame_parts(frame, cfg, d, args.softness)
+            behind, t, lit_sum = parts(d)
             cols = [albedo * (1 - t)[..., None], albedo * light * lit_sum[..., None]]
-            spread = lambda length: spread_light(frame, cfg, d, args.softness, length)
-            cols += [term(e, t, d * cov, lit_sum, albedo, light, plate, spread)
-                     for e in extra]
+            cols += [term(e, t, d * cov, lit_sum, albedo, light, plate,
+                          lambda length, d=d: spread_at(d, length)) for e in extra]
             a = np.stack([c[mask] for c in cols], -1)               # [n, 3, k]
             y = (target - behind)[mask]                              # [n, 3]
             coef = np.linalg.lstsq((a * sw[..., None]).reshape(-1, a.shape[-1]),
